@@ -1,0 +1,350 @@
+"""The `geonav` command: a thin argparse layer over plain functions.
+
+Exit codes: 0 success, 2 bad input (one line naming the file and what was
+expected), 1 anything else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from geonav.errors import GeonavError, InputError
+
+logger = logging.getLogger("geonav")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error and exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _positive(name: str) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected a number for {name}, got {text!r}"
+            ) from None
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"expected a positive {name}, got {text!r}")
+        return value
+
+    return parse
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def _at(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        x, y, yaw = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected X,Y,YAW_DEG (three numbers), got {text!r}"
+        ) from None
+    if not all(math.isfinite(v) for v in (x, y, yaw)):
+        raise argparse.ArgumentTypeError(f"expected finite X,Y,YAW_DEG, got {text!r}")
+    return x, y, yaw
+
+
+def _size(text: str) -> tuple[float, float]:
+    try:
+        w, h = (float(p) for p in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in metres, got {text!r}") from None
+    if not (math.isfinite(w) and math.isfinite(h) and w > 0 and h > 0):
+        raise argparse.ArgumentTypeError(f"expected positive WIDTHxHEIGHT, got {text!r}")
+    return w, h
+
+
+def _heading(text: str) -> float | None:
+    if text == "tangent":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'tangent' or degrees, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected finite degrees, got {text!r}")
+    return value
+
+
+def _progress(args: argparse.Namespace) -> bool:
+    return not args.quiet and sys.stderr.isatty()
+
+
+# -- commands -----------------------------------------------------------------------------------
+
+
+def _cmd_world_synth(args: argparse.Namespace) -> None:
+    from geonav.world import write_world
+
+    files = write_world(
+        args.out, size_m=args.size_m, seed=args.seed, epoch=args.epoch, gsd_m=args.gsd
+    )
+    print(f"orthophoto   {files.ortho}")
+    print(f"height layer {files.height}")
+    print(f"planned path {files.path}")
+
+
+def _cmd_render(args: argparse.Namespace) -> None:
+    from geonav.render import render_view
+
+    written = render_view(
+        ortho_path=args.ortho,
+        at_crs=(args.at[0], args.at[1]),
+        yaw_deg=args.at[2],
+        altitude_m=args.altitude,
+        out=args.out,
+        condition=args.condition,
+        ortho_crs=args.ortho_crs,
+        seed=args.seed,
+    )
+    print(written)
+
+
+def _cmd_map_build(args: argparse.Namespace) -> None:
+    from geonav.grid import GridConfig
+    from geonav.refmap import build_map
+
+    out = build_map(
+        args.ortho,
+        args.path,
+        args.out,
+        altitude_m=args.altitude,
+        grid_config=GridConfig(
+            spacing_m=args.spacing, lateral_m=args.lateral, heading_deg=args.heading
+        ),
+        ortho_crs=args.ortho_crs,
+        cache_views=args.cache,
+        overwrite=args.overwrite,
+        progress=_progress(args),
+    )
+    print(out)
+
+
+def _cmd_demo(args: argparse.Namespace) -> None:
+    from replay.demo import run_demo
+
+    summary = run_demo(args.out, size_m=args.size_m, seed=args.seed, progress=_progress(args))
+    print(summary)
+
+
+# -- parser -------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the `geonav` command."""
+    # -v/-q work before or after the command: the subcommands' copies leave the
+    # top-level defaults alone (argparse.SUPPRESS) unless given.
+    common = _Parser(add_help=False)
+    common.add_argument(
+        "-v", "--verbose", action="count", default=argparse.SUPPRESS, help="more log output"
+    )
+    common.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="no progress bars or info logs",
+    )
+
+    p = _Parser(
+        prog="geonav",
+        description="GPS-denied UAV navigation against a satellite orthophoto. "
+        "X, Y are in the orthophoto's own CRS units; yaw in degrees, counter-clockwise "
+        "from east.",
+    )
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars or info logs")
+    ortho_args = _Parser(add_help=False)
+    ortho_args.add_argument(
+        "--ortho", type=Path, required=True, help="GeoTIFF, or PNG/JPEG/BMP + world file"
+    )
+    ortho_args.add_argument(
+        "--ortho-crs",
+        default=None,
+        metavar="CRS",
+        help="CRS of an orthophoto whose file has none (EPSG code, WKT, PROJ)",
+    )
+    ortho_args.add_argument(
+        "--altitude",
+        type=_positive("altitude in metres"),
+        default=40.0,
+        help="camera height above ground, metres (default: %(default)s)",
+    )
+
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    world = sub.add_parser("world", help="procedural worlds", parents=[common])
+    wsub = world.add_subparsers(dest="world_command", required=True, parser_class=_Parser)
+    synth = wsub.add_parser(
+        "synth",
+        parents=[common],
+        help="write a seeded procedural orthophoto (GeoTIFF), its height layer and a path",
+        description="Write WORLD.tif (RGB, UTM 34N, 0.15 m/px by default), WORLD.height.tif "
+        "(metres above ground, for cast shadows) and WORLD.path.csv (a planned path, x,y in "
+        "the orthophoto's CRS).",
+    )
+    synth.add_argument("--out", type=Path, required=True, help="output GeoTIFF, e.g. world.tif")
+    synth.add_argument(
+        "--size-m",
+        type=_size,
+        default=(600.0, 400.0),
+        metavar="WxH",
+        help="extent east x north in metres (default: 600x400)",
+    )
+    synth.add_argument("--seed", type=int, default=0, help="layout seed (default: %(default)s)")
+    synth.add_argument(
+        "--epoch",
+        type=int,
+        default=0,
+        help="another date of the same place: 0 is the base, 1, 2, ... change "
+        "crops, cars and some buildings (default: %(default)s)",
+    )
+    synth.add_argument(
+        "--gsd",
+        type=_positive("ground sampling distance"),
+        default=0.15,
+        help="metres per pixel (default: %(default)s)",
+    )
+    synth.set_defaults(func=_cmd_world_synth)
+
+    from geonav.appearance import CONDITIONS
+
+    render = sub.add_parser(
+        "render",
+        parents=[common, ortho_args],
+        help="render one nadir view (for debugging)",
+        description="Render one 320x160 greyscale nadir view of the orthophoto for a camera at "
+        "X, Y (orthophoto CRS units), heading YAW_DEG (counter-clockwise from east) and "
+        "altitude above ground.",
+    )
+    render.add_argument(
+        "--at",
+        type=_at,
+        required=True,
+        metavar="X,Y,YAW_DEG",
+        help="camera position in the orthophoto's CRS and heading in degrees",
+    )
+    render.add_argument("--out", type=Path, required=True, help="output PNG")
+    render.add_argument(
+        "--condition",
+        choices=CONDITIONS,
+        default=None,
+        help="render as a live view under this lighting, with sensor effects",
+    )
+    render.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default: 0)")
+    render.set_defaults(func=_cmd_render)
+
+    mp = sub.add_parser("map", help="reference maps", parents=[common])
+    msub = mp.add_subparsers(dest="map_command", required=True, parser_class=_Parser)
+    build = msub.add_parser(
+        "build",
+        parents=[common, ortho_args],
+        help="lay the reference grid along a path and write MAP/",
+        description="Lay reference poses every SPACING metres along the path and every SPACING "
+        "metres across it out to +-LATERAL (paper III-A: 0.5 m and 5 m give 42 poses per "
+        "metre), check every view lies on the orthophoto, and write MAP/manifest.json with "
+        "the grid. Views are rendered on demand (or cached with --cache).",
+    )
+    build.add_argument(
+        "--path",
+        type=Path,
+        required=True,
+        help="planned path: GeoJSON LineString (WGS84), KML, GPX, or CSV x,y / lat,lon",
+    )
+    build.add_argument("--out", type=Path, required=True, help="map folder to write")
+    build.add_argument(
+        "--spacing",
+        type=_positive("spacing in metres"),
+        default=0.5,
+        help="grid step along and across the path, metres (default: %(default)s)",
+    )
+    build.add_argument(
+        "--lateral",
+        type=_non_negative,
+        default=5.0,
+        help="largest lateral offset, metres (default: %(default)s)",
+    )
+    build.add_argument(
+        "--heading",
+        type=_heading,
+        default=None,
+        metavar="tangent|DEG",
+        help="view heading: the path tangent, or constant degrees CCW from east",
+    )
+    build.add_argument("--cache", action="store_true", help="also render every view to views.npy")
+    build.add_argument("--overwrite", action="store_true", help="replace an existing MAP")
+    build.set_defaults(func=_cmd_map_build)
+
+    demo = sub.add_parser(
+        "demo",
+        parents=[common],
+        help="run the pipeline end to end on the procedural world",
+        description="Procedural world -> reference map -> views under every lighting "
+        "condition and another date, saved as a contact sheet.",
+    )
+    demo.add_argument(
+        "--out", type=Path, default=Path("demo_out"), help="output folder (default: %(default)s)"
+    )
+    demo.add_argument(
+        "--size-m",
+        type=_size,
+        default=(600.0, 400.0),
+        metavar="WxH",
+        help="world extent in metres (default: 600x400)",
+    )
+    demo.add_argument("--seed", type=int, default=0, help="world seed (default: %(default)s)")
+    demo.set_defaults(func=_cmd_demo)
+    return p
+
+
+def _setup_logging(verbose: int, quiet: bool) -> None:
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    for name in ("geonav", "factors", "replay"):
+        log = logging.getLogger(name)
+        log.setLevel(level)
+        log.addHandler(handler)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the `geonav` command; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _setup_logging(args.verbose, args.quiet)
+    try:
+        args.func(args)
+    except InputError as exc:
+        sys.stderr.write(f"geonav: error: {exc}\n")
+        return 2
+    except GeonavError as exc:
+        sys.stderr.write(f"geonav: error: {exc}\n")
+        return 1
+    except KeyboardInterrupt:
+        sys.stderr.write("geonav: interrupted\n")
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""`geonav demo`: the pipeline end to end on the embedded procedural world.
+
+So far: world -> reference map -> views of a few reference poses as reference
+(the orthophoto as it is), as live views under each of the paper's six
+lighting conditions with sensor effects, and from another date of the same
+place, saved as one contact sheet.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from geonav.appearance import CONDITIONS, apply_sensor, condition_lighting, sensor_preset
+from geonav.files import write_png
+from geonav.ortho import Orthophoto
+from geonav.refmap import ReferenceMap, build_map
+from geonav.render import Renderer
+from geonav.world import write_world
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class DemoResult:
+    """What the demo wrote, and how long each stage took."""
+
+    out_dir: Path
+    files: dict[str, Path] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)
+    num_references: int = 0
+    path_length_m: float = 0.0
+
+    def __str__(self) -> str:
+        lines = [f"geonav demo: {self.out_dir}"]
+        lines += [f"  {name:<14} {path}" for name, path in self.files.items()]
+        lines.append(
+            f"  reference map: {self.num_references} poses along {self.path_length_m:.0f} m "
+            f"({self.num_references / max(self.path_length_m, 1e-9):.1f} per metre)"
+        )
+        lines += [f"  {name:<14} {s:6.2f} s" for name, s in self.seconds.items()]
+        return "\n".join(lines)
+
+
+def contact_sheet(
+    rows: list[list[npt.NDArray[np.uint8]]],
+    column_titles: list[str],
+    row_titles: list[str],
+    scale: float = 0.5,
+) -> npt.NDArray[np.uint8]:
+    """Tile greyscale views into one labelled image, uint8 (H, W)."""
+    h, w = rows[0][0].shape
+    th, tw = round(h * scale), round(w * scale)
+    pad, head, side = 4, 22, 70
+    sheet = np.full(
+        (head + len(rows) * (th + pad), side + len(column_titles) * (tw + pad)), 255, np.uint8
+    )
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for j, title in enumerate(column_titles):
+        cv2.putText(sheet, title, (side + j * (tw + pad) + 2, 15), font, 0.42, 0, 1, cv2.LINE_AA)
+    for i, (row, title) in enumerate(zip(rows, row_titles, strict=True)):
+        y = head + i * (th + pad)
+        cv2.putText(sheet, title, (4, y + th // 2 + 5), font, 0.42, 0, 1, cv2.LINE_AA)
+        for j, view in enumerate(row):
+            x = side + j * (tw + pad)
+            sheet[y : y + th, x : x + tw] = cv2.resize(view, (tw, th), interpolation=cv2.INTER_AREA)
+    return sheet
+
+
+def run_demo(
+    out_dir: Path | str,
+    size_m: tuple[float, float] = (600.0, 400.0),
+    seed: int = 0,
+    num_rows: int = 4,
+    progress: bool = False,
+) -> DemoResult:
+    """Run the demo pipeline into `out_dir` (created; existing demo outputs are replaced)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    result = DemoResult(out)
+
+    t0 = time.perf_counter()
+    world = write_world(out / "world" / "world.tif", size_m=size_m, seed=seed)
+    other = write_world(out / "world" / "world_epoch1.tif", size_m=size_m, seed=seed, epoch=1)
+    result.seconds["world synth"] = time.perf_counter() - t0
+    result.files.update(orthophoto=world.ortho, other_date=other.ortho, path=world.path)
+
+    t0 = time.perf_counter()
+    map_dir = build_map(world.ortho, world.path, out / "map", overwrite=True, progress=progress)
+    result.seconds["map build"] = time.perf_counter() - t0
+    result.files["map"] = map_dir
+
+    t0 = time.perf_counter()
+    refmap = ReferenceMap.open(map_dir)
+    try:
+        result.num_references = len(refmap)
+        result.path_length_m = float(refmap.manifest["path"]["length_m"])
+        grid = refmap.grid
+        stations = np.linspace(0.1, 0.9, num_rows) * result.path_length_m
+        on_path = grid.lateral_index == 0
+        idx = [
+            int(np.flatnonzero(on_path)[np.argmin(np.abs(grid.station_m[on_path] - s))])
+            for s in stations
+        ]
+        poses = grid.world_xyyaw[idx]
+        rng = np.random.default_rng(seed)
+        columns: list[list[npt.NDArray[np.uint8]]] = [list(refmap.views(idx))]
+        for name in CONDITIONS:
+            live = Renderer(
+                refmap.ortho,
+                refmap.camera,
+                refmap.altitude_m,
+                lighting=condition_lighting(name),
+                chunk_px=256,
+            )
+            effects = sensor_preset(name)
+            columns.append([apply_sensor(live.render(p), effects, rng) for p in poses])
+        with Orthophoto.open(other.ortho, world=refmap.ortho.world) as ortho2:
+            columns.append(
+                list(Renderer(ortho2, refmap.camera, refmap.altitude_m).render_batch(poses))
+            )
+    finally:
+        refmap.close()
+    rows = [list(r) for r in zip(*columns, strict=True)]
+    sheet = contact_sheet(
+        rows,
+        ["reference", *CONDITIONS, "other date"],
+        [f"s={grid.station_m[i]:.0f} m" for i in idx],
+    )
+    result.files["contact_sheet"] = write_png(out / "contact_sheet.png", sheet)
+    result.seconds["views"] = time.perf_counter() - t0
+    return result
