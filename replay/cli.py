@@ -140,6 +140,83 @@ def _cmd_map_build(args: argparse.Namespace) -> None:
     print(out)
 
 
+def _cmd_sim_flight(args: argparse.Namespace) -> None:
+    from replay.sim import SimConfig, simulate_flight
+    from replay.sim_trajectory import TrajectoryConfig
+
+    condition = args.condition
+    if condition is None and args.live_ortho is None:
+        condition = "noon"
+    try:
+        cfg = SimConfig(
+            trajectory=TrajectoryConfig(cruise_speed_mps=args.speed, duration_s=args.duration),
+            imu_preset=args.imu_noise,
+            condition=condition,
+            sensor_effects=not args.no_sensor_effects,
+            seed=args.seed,
+        )
+    except ValueError as exc:  # the options do not make a flight
+        raise InputError(f"geonav sim flight: {exc}") from None
+    print(
+        simulate_flight(
+            args.map,
+            args.out,
+            cfg,
+            live_ortho=args.live_ortho,
+            overwrite=args.overwrite,
+            progress=_progress(args),
+        )
+    )
+
+
+def _cmd_import(args: argparse.Namespace) -> None:
+    from replay.importers import import_bag, import_ulog
+
+    if args.kind == "ulog":
+        out = import_ulog(args.source, args.out, overwrite=args.overwrite, progress=_progress(args))
+    else:
+        out = import_bag(
+            args.source,
+            args.out,
+            imu_topic=args.imu_topic,
+            image_topic=args.image_topic,
+            gnss_topic=args.gnss_topic,
+            pressure_topic=args.pressure_topic,
+            overwrite=args.overwrite,
+            progress=_progress(args),
+        )
+    print(out)
+
+
+def _cmd_flight_info(args: argparse.Namespace) -> None:
+    import json
+
+    from replay.flight_log import Flight
+
+    flight = Flight.open(args.flight, tolerant=args.tolerant)
+    print(json.dumps(flight.summary(), indent=2))
+
+
+def _cmd_flight_tum(args: argparse.Namespace) -> None:
+    from replay.flight_format import FlightLogError
+    from replay.flight_log import Flight
+    from replay.tum import write_tum
+
+    flight = Flight.open(args.flight, tolerant=args.tolerant)
+    gt = flight.read_ground_truth()
+    if gt is None:
+        raise FlightLogError(f"{args.flight}: has no ground truth (state_groundtruth_estimate0)")
+    print(
+        write_tum(
+            args.out,
+            gt.t_ns,
+            gt.world_t_body,
+            gt.world_quat_wxyz_body,
+            comment=f"ground truth of {args.flight}",
+        )
+    )
+
+
 def _cmd_demo(args: argparse.Namespace) -> None:
     from replay.demo import run_demo
 
@@ -294,6 +371,111 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--cache", action="store_true", help="also render every view to views.npy")
     build.add_argument("--overwrite", action="store_true", help="replace an existing MAP")
     build.set_defaults(func=_cmd_map_build)
+
+    from replay.sim_trajectory import IMU_PRESETS
+
+    sim = sub.add_parser("sim", help="simulation", parents=[common])
+    ssub = sim.add_subparsers(dest="sim_command", required=True, parser_class=_Parser)
+    simf = ssub.add_parser(
+        "flight",
+        parents=[common],
+        help="simulate a flight along a map's path (EuRoC layout)",
+        description="A smooth multirotor flight along the map's planned path: IMU at 200 Hz "
+        "(the exact derivative of the trajectory plus noise and bias random walk of a MEMS "
+        "preset), barometer at 25 Hz, gimballed nadir camera at 10 Hz rendered under a "
+        "lighting condition or from another orthophoto, and ground truth.",
+    )
+    simf.add_argument("--map", type=Path, required=True, help="map folder (geonav map build)")
+    simf.add_argument("--out", type=Path, required=True, help="flight folder to write")
+    simf.add_argument(
+        "--condition",
+        choices=CONDITIONS,
+        default=None,
+        help="lighting of the live views (default: noon; none with --live-ortho)",
+    )
+    simf.add_argument(
+        "--live-ortho",
+        type=Path,
+        default=None,
+        metavar="ORTHO2",
+        help="render the live views from this orthophoto (another date)",
+    )
+    simf.add_argument("--seed", type=int, default=0, help="seed (default: %(default)s)")
+    simf.add_argument(
+        "--imu-noise",
+        choices=sorted(IMU_PRESETS),
+        default="adis16448",
+        help="IMU noise preset; none for a perfect IMU (default: %(default)s)",
+    )
+    simf.add_argument(
+        "--speed",
+        type=_positive("speed in m/s"),
+        default=5.0,
+        help="cruise speed, m/s (default: %(default)s)",
+    )
+    simf.add_argument(
+        "--duration",
+        type=_positive("duration in seconds"),
+        default=None,
+        help="stop after this many seconds (default: the whole path)",
+    )
+    simf.add_argument(
+        "--no-sensor-effects", action="store_true", help="no camera noise, blur, vignetting or JPEG"
+    )
+    simf.add_argument("--overwrite", action="store_true", help="replace an existing FLIGHT")
+    simf.set_defaults(func=_cmd_sim_flight)
+
+    imp = sub.add_parser("import", help="bring real logs into the flight layout", parents=[common])
+    isub = imp.add_subparsers(dest="kind", required=True, parser_class=_Parser)
+    ulog = isub.add_parser(
+        "ulog",
+        parents=[common],
+        help="a PX4 ULog (.ulg)",
+        description="PX4 ULog -> flight folder: sensor_combined IMU (FRD -> FLU), "
+        "barometric altitude, GPS as a reference track.",
+    )
+    bag = isub.add_parser(
+        "bag",
+        parents=[common],
+        help="a ROS 1 bag, ROS 2 bag or MCAP",
+        description="ROS bag -> flight folder: sensor_msgs/Imu, Image or CompressedImage, "
+        "NavSatFix (reference track), FluidPressure (altitude). Topics are found by message "
+        "type; name them when there are several (an empty name skips a stream).",
+    )
+    for p_ in (ulog, bag):
+        p_.add_argument("source", type=Path, help="the log file (or ROS 2 bag folder)")
+        p_.add_argument("--out", type=Path, required=True, help="flight folder to write")
+        p_.add_argument("--overwrite", action="store_true", help="replace an existing FLIGHT")
+        p_.set_defaults(func=_cmd_import)
+    for topic in ("imu", "image", "gnss", "pressure"):
+        bag.add_argument(
+            f"--{topic}-topic",
+            default=None,
+            metavar="TOPIC",
+            help=f"the {topic} topic (default: found by message type)",
+        )
+
+    fl = sub.add_parser("flight", help="flight folders (EuRoC layout)", parents=[common])
+    fsub = fl.add_subparsers(dest="flight_command", required=True, parser_class=_Parser)
+    tolerant = _Parser(add_help=False)
+    tolerant.add_argument(
+        "--tolerant",
+        action="store_true",
+        help="mark bad rows and frames and skip them instead of refusing",
+    )
+    info = fsub.add_parser(
+        "info", parents=[common, tolerant], help="validate a flight and print its streams as JSON"
+    )
+    info.add_argument("flight", type=Path, help="flight folder (holds mav0/)")
+    info.set_defaults(func=_cmd_flight_info)
+    tum = fsub.add_parser(
+        "tum",
+        parents=[common, tolerant],
+        help="export the ground truth as a TUM trajectory (what evo reads)",
+    )
+    tum.add_argument("flight", type=Path, help="flight folder (holds mav0/)")
+    tum.add_argument("--out", type=Path, required=True, help="output .tum file")
+    tum.set_defaults(func=_cmd_flight_tum)
 
     demo = sub.add_parser(
         "demo",
