@@ -31,6 +31,7 @@ format: $(STAMP)
 bench: $(STAMP)  ## benchmarks; each prints JSON
 	$(PY) bench/render.py
 	$(PY) bench/flight_io.py
+	$(PY) bench/sim_imu.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .ruff_cache .mypy_cache

@@ -3,7 +3,8 @@
 So far: world -> reference map -> views of a few reference poses as reference
 (the orthophoto as it is), as live views under each of the paper's six
 lighting conditions with sensor effects, and from another date of the same
-place, saved as one contact sheet.
+place, saved as one contact sheet -> simulated flights along the path under
+noon and evening light (EuRoC layout), with their ground truth as TUM files.
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ from geonav.ortho import Orthophoto
 from geonav.refmap import ReferenceMap, build_map
 from geonav.render import Renderer
 from geonav.world import write_world
+from replay.flight_log import Flight
+from replay.sim import SimConfig, simulate_flight
+from replay.tum import write_tum
 
 logger = logging.getLogger(__name__)
 
@@ -78,6 +82,7 @@ def run_demo(
     size_m: tuple[float, float] = (600.0, 400.0),
     seed: int = 0,
     num_rows: int = 4,
+    flight_conditions: tuple[str, ...] = ("noon", "evening"),
     progress: bool = False,
 ) -> DemoResult:
     """Run the demo pipeline into `out_dir` (created; existing demo outputs are replaced)."""
@@ -135,4 +140,22 @@ def run_demo(
     )
     result.files["contact_sheet"] = write_png(out / "contact_sheet.png", sheet)
     result.seconds["views"] = time.perf_counter() - t0
+
+    for condition in flight_conditions:
+        t0 = time.perf_counter()
+        cfg = SimConfig(condition=condition, seed=seed)
+        flight = simulate_flight(
+            map_dir, out / "flights" / condition, cfg, overwrite=True, progress=progress
+        )
+        gt = Flight.open(flight).read_ground_truth()
+        if gt is not None:
+            write_tum(
+                out / "flights" / f"{condition}_groundtruth.tum",
+                gt.t_ns,
+                gt.world_t_body,
+                gt.world_quat_wxyz_body,
+                comment=f"ground truth of the simulated {condition} flight",
+            )
+        result.files[f"flight_{condition}"] = flight
+        result.seconds[f"sim {condition}"] = time.perf_counter() - t0
     return result

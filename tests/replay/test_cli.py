@@ -170,3 +170,5 @@ def test_demo_writes_a_contact_sheet(tmp_path: Path) -> None:
     assert sheet is not None and sheet.shape[1] > 8 * 160  # 8 columns of half-size views
     assert "contact_sheet" in res.stdout and "per metre" in res.stdout
     assert (tmp_path / "demo" / "map" / "manifest.json").is_file()
+    assert (tmp_path / "demo" / "flights" / "evening" / "mav0" / "cam0" / "data.csv").is_file()
+    assert (tmp_path / "demo" / "flights" / "noon_groundtruth.tum").is_file()

@@ -326,3 +326,46 @@ def test_tum_round_trip_is_exact(
     t2, p2, q2 = read_tum(tmp_path / "cli.tum")
     assert np.array_equal(t2, gt.t_ns) and np.array_equal(p2, gt.world_t_body)
     assert np.array_equal(q2, gt.world_quat_wxyz_body)
+
+
+EUROC_CAM_YAML = """# General sensor definitions.
+sensor_type: camera
+comment: VI-Sensor cam0 (MT9M034)
+
+# Sensor extrinsics wrt. the body-frame.
+T_BS:
+  cols: 4
+  rows: 4
+  data: [0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975,
+         0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768,
+        -0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949,
+         0.0, 0.0, 0.0, 1.0]
+
+# Camera specific definitions.
+rate_hz: 20
+resolution: [752, 480]
+camera_model: pinhole
+intrinsics: [458.654, 457.296, 367.215, 248.375] #fu, fv, cu, cv
+distortion_model: radial-tangential
+distortion_coefficients: [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]
+"""
+
+
+def test_a_euroc_folder_with_camera_opens_as_it_is(tmp_path: Path) -> None:
+    mav = tmp_path / "V1_01" / "mav0"
+    (mav / "imu0").mkdir(parents=True)
+    (mav / "imu0" / "sensor.yaml").write_text(EUROC_IMU_YAML)
+    rows = [f"{T0 + k * IMU_DT},0.0,0.0,0.0,0.0,0.0,9.81" for k in range(200)]
+    (mav / "imu0" / "data.csv").write_text("#timestamp [ns],w,w,w,a,a,a\n" + "\n".join(rows))
+    (mav / "cam0" / "data").mkdir(parents=True)
+    (mav / "cam0" / "sensor.yaml").write_text(EUROC_CAM_YAML)
+    names = []
+    for k in range(5):
+        t = T0 + 10 * IMU_DT + k * 50_000_000
+        cv2.imwrite(str(mav / "cam0" / "data" / f"{t}.png"), np.full((480, 752), k, np.uint8))
+        names.append(f"{t},{t}.png")
+    (mav / "cam0" / "data.csv").write_text("#timestamp [ns],filename\n" + "\n".join(names) + "\n")
+    fl = Flight.open(tmp_path / "V1_01")
+    assert fl.camera_info is not None and fl.camera_info.intrinsics[0] == 458.654
+    assert fl.camera_info.body_T_cam[0, 3] == -0.0216401454975
+    assert [int(f.image_gray_u8[0, 0]) for f in fl.frames()] == [0, 1, 2, 3, 4]  # type: ignore[index]

@@ -361,7 +361,7 @@ def test_bag_colour_images_to_grey(tmp_path: Path, bag_data: _BagData, encoding:
 
 
 def test_trim_keeps_the_flight_and_drops_a_startup_glitch() -> None:
-    from replay.importers import _trim_imu
+    from replay.import_common import _trim_imu
 
     t = np.concatenate([[0], 10**9 + 5_000_000 * np.arange(400)]).astype(np.int64)
     dropped: dict[str, int] = {}
