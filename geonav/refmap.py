@@ -31,6 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from geonav.camera import NadirCamera
+from geonav.encoder import Encoder, open_encoder
 from geonav.errors import InputError
 from geonav.files import atomic_dir
 from geonav.geo import WorldFrame
@@ -232,6 +233,8 @@ class ReferenceMap:
     ortho: Orthophoto
     _views: npt.NDArray[np.uint8] | None = None
     _renderer: Renderer | None = None
+    _codes: npt.NDArray[np.generic] | None = None
+    _code_scale: npt.NDArray[np.float32] | None = None
 
     @classmethod
     def open(cls, root: Path | str) -> ReferenceMap:
@@ -255,6 +258,9 @@ class ReferenceMap:
                 f"{mpath}: format_version {version} is newer than this geonav reads "
                 f"({FORMAT_VERSION}); upgrade geonav"
             )
+        from geonav.codestore import check_encoder
+
+        check_encoder(root, manifest)
         for name, digest in manifest["parts"].items():
             f = root / name
             if not f.is_file():
@@ -280,7 +286,44 @@ class ReferenceMap:
         views = None
         if manifest.get("views_cache"):
             views = np.load(root / manifest["views_cache"], mmap_mode="r")
-        return cls(root, manifest, grid, camera, float(c["altitude_m"]), ortho, views)
+        out = cls(root, manifest, grid, camera, float(c["altitude_m"]), ortho, views)
+        codes = manifest.get("codes")
+        if codes:
+            out._codes = np.load(root / codes["file"], mmap_mode="r")
+            if codes.get("scale_file"):
+                out._code_scale = np.load(root / codes["scale_file"], mmap_mode="r")
+            if out._codes.shape[0] != len(grid):
+                raise InputError(
+                    f"{root / codes['file']}: {out._codes.shape[0]} codes for "
+                    f"{len(grid)} reference poses"
+                )
+        return out
+
+    @property
+    def has_codes(self) -> bool:
+        """True once `geonav map train` has stored an encoder and codes."""
+        return self._codes is not None
+
+    def codes(self, index: slice | npt.ArrayLike = slice(None)) -> npt.NDArray[np.float32]:
+        """Reference codes, dequantised to float32 (K, D), read from the memory map."""
+        if self._codes is None:
+            raise InputError(f"{self.root}: has no codes yet (run geonav map train)")
+        from geonav.codestore import dequantise
+
+        idx = index if isinstance(index, slice) else np.asarray(index, dtype=np.intp)
+        scale = None if self._code_scale is None else self._code_scale[idx]
+        return dequantise(self._codes[idx], scale)
+
+    def window(self, station_m: float, half_width_m: float = 4.0) -> slice:
+        """Reference poses within +-half_width of a station (a slice: binary search)."""
+        return self.grid.window(station_m, half_width_m)
+
+    def encoder(self, threads: int = 1) -> Encoder:
+        """The map's encoder (onnxruntime or PCA; never torch)."""
+        enc = self.manifest.get("encoder")
+        if not enc:
+            raise InputError(f"{self.root}: has no encoder yet (run geonav map train)")
+        return open_encoder(self.root / enc["file"], threads=threads)
 
     def __len__(self) -> int:
         return len(self.grid)

@@ -217,10 +217,36 @@ def _cmd_flight_tum(args: argparse.Namespace) -> None:
     )
 
 
+def _cmd_map_train(args: argparse.Namespace) -> None:
+    from geonav.map_train import train_map
+
+    print(
+        train_map(
+            args.map,
+            encoder_kind=args.encoder,
+            preset=args.preset,
+            epochs=args.epochs,
+            code_dtype=args.code_dtype,
+            workdir=args.workdir,
+            resume=args.resume,
+            device=args.device,
+            threads=args.threads,
+            progress=_progress(args),
+        )
+    )
+
+
 def _cmd_demo(args: argparse.Namespace) -> None:
     from replay.demo import run_demo
 
-    summary = run_demo(args.out, size_m=args.size_m, seed=args.seed, progress=_progress(args))
+    summary = run_demo(
+        args.out,
+        size_m=args.size_m,
+        seed=args.seed,
+        progress=_progress(args),
+        train_epochs=args.epochs,
+        train_views=args.train_views,
+    )
     print(summary)
 
 
@@ -455,6 +481,44 @@ def build_parser() -> argparse.ArgumentParser:
             help=f"the {topic} topic (default: found by message type)",
         )
 
+    train = msub.add_parser(
+        "train",
+        parents=[common],
+        help="fit the encoder on the map's views and store their codes",
+        description="Train the paper's autoencoder (torch) on the map's own reference views, "
+        "or fit the PCA baseline; export the encoder (ONNX), encode every reference view "
+        "with it and store the codes in MAP (float16, or int8 with a per-vector scale).",
+    )
+    train.add_argument("map", type=Path, help="map folder (geonav map build)")
+    train.add_argument(
+        "--preset", default="cpu", help="autoencoder preset: cpu, paper, ... (default: %(default)s)"
+    )
+    train.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
+    train.add_argument(
+        "--encoder",
+        choices=["ae", "pca"],
+        default="ae",
+        help="the autoencoder or the PCA baseline (default: %(default)s)",
+    )
+    train.add_argument(
+        "--code-dtype",
+        choices=["float16", "int8"],
+        default="float16",
+        help="how codes are stored (default: %(default)s)",
+    )
+    train.add_argument(
+        "--workdir", type=Path, default=None, help="checkpoints (default: MAP.train beside the map)"
+    )
+    train.add_argument("--resume", action="store_true", help="continue from the checkpoint")
+    train.add_argument("--device", default=None, help="cpu or cuda (default: cuda if present)")
+    train.add_argument(
+        "--threads",
+        type=int,
+        default=2,
+        help="onnxruntime threads when encoding the map (default: %(default)s)",
+    )
+    train.set_defaults(func=_cmd_map_train)
+
     fl = sub.add_parser("flight", help="flight folders (EuRoC layout)", parents=[common])
     fsub = fl.add_subparsers(dest="flight_command", required=True, parser_class=_Parser)
     tolerant = _Parser(add_help=False)
@@ -495,6 +559,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="world extent in metres (default: 600x400)",
     )
     demo.add_argument("--seed", type=int, default=0, help="world seed (default: %(default)s)")
+    demo.add_argument(
+        "--epochs", type=int, default=2, help="autoencoder epochs (default: %(default)s)"
+    )
+    demo.add_argument(
+        "--train-views",
+        type=int,
+        default=6000,
+        help="views the autoencoder is fitted on (default: %(default)s)",
+    )
     demo.set_defaults(func=_cmd_demo)
     return p
 

@@ -1,10 +1,12 @@
 """`geonav demo`: the pipeline end to end on the embedded procedural world.
 
-So far: world -> reference map -> views of a few reference poses as reference
-(the orthophoto as it is), as live views under each of the paper's six
-lighting conditions with sensor effects, and from another date of the same
-place, saved as one contact sheet -> simulated flights along the path under
-noon and evening light (EuRoC layout), with their ground truth as TUM files.
+So far: world -> reference map -> the `cpu` autoencoder trained on its views (a
+quick run: a subset of the views, two epochs) and the codes of every view ->
+views of a few reference poses as reference (the orthophoto as it is), as live
+views under each of the paper's six lighting conditions with sensor effects,
+and from another date of the same place, saved as one contact sheet ->
+simulated flights along the path under noon and evening light (EuRoC layout),
+with their ground truth as TUM files.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy.typing as npt
 
 from geonav.appearance import CONDITIONS, apply_sensor, condition_lighting, sensor_preset
 from geonav.files import write_png
+from geonav.map_train import train_map
 from geonav.ortho import Orthophoto
 from geonav.refmap import ReferenceMap, build_map
 from geonav.render import Renderer
@@ -48,7 +51,7 @@ class DemoResult:
             f"  reference map: {self.num_references} poses along {self.path_length_m:.0f} m "
             f"({self.num_references / max(self.path_length_m, 1e-9):.1f} per metre)"
         )
-        lines += [f"  {name:<14} {s:6.2f} s" for name, s in self.seconds.items()]
+        lines += [f"  {name:<14} {s:6.1f} s" for name, s in self.seconds.items()]
         return "\n".join(lines)
 
 
@@ -83,6 +86,8 @@ def run_demo(
     seed: int = 0,
     num_rows: int = 4,
     flight_conditions: tuple[str, ...] = ("noon", "evening"),
+    train_epochs: int = 2,
+    train_views: int = 6000,
     progress: bool = False,
 ) -> DemoResult:
     """Run the demo pipeline into `out_dir` (created; existing demo outputs are replaced)."""
@@ -100,6 +105,18 @@ def run_demo(
     map_dir = build_map(world.ortho, world.path, out / "map", overwrite=True, progress=progress)
     result.seconds["map build"] = time.perf_counter() - t0
     result.files["map"] = map_dir
+
+    t0 = time.perf_counter()
+    train_map(
+        map_dir,
+        encoder_kind="ae",
+        preset="cpu",
+        epochs=train_epochs,
+        workdir=out / "map.train",
+        progress=progress,
+        max_train_views=train_views,
+    )
+    result.seconds["map train"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     refmap = ReferenceMap.open(map_dir)

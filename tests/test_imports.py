@@ -42,6 +42,20 @@ def test_online_path_does_not_import_torch_or_rerun(module: str) -> None:
     assert "torch" not in mods and "rerun" not in mods and "replay" not in mods
 
 
+def test_onnx_encoder_runs_without_torch(tmp_path: object) -> None:
+    # Opening a map's encoder and encoding must not pull torch in.
+    code = (
+        "import numpy as np, sys\n"
+        "from geonav.encoder import PcaEncoder, l2_normalise, preprocess\n"
+        "x = np.zeros((2, 160, 320), np.uint8)\n"
+        "preprocess(x); PcaEncoder.fit(np.random.default_rng(0).integers(0, 255, (8, 160, 320),"
+        " dtype=np.uint8), code_dim=4).encode(x)\n"
+        "import geonav.encoder as e; e.OnnxEncoder\n"
+        "assert 'torch' not in sys.modules\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
 def test_geonav_never_imports_replay_and_cli_loads() -> None:
     mods = _modules_after("import geonav.refmap, geonav.render")
     assert "replay" not in mods

@@ -164,11 +164,23 @@ def test_path_leaving_the_map_fails_clearly(world: Path, tmp_path: Path) -> None
 
 
 def test_demo_writes_a_contact_sheet(tmp_path: Path) -> None:
-    res = geonav("demo", "--out", tmp_path / "demo", "--size-m", "200x150", "-q")
+    res = geonav(
+        "demo",
+        "--out",
+        tmp_path / "demo",
+        "--size-m",
+        "200x150",
+        "-q",
+        "--epochs",
+        "1",
+        "--train-views",
+        "200",
+    )
     assert res.returncode == 0, res.stderr
     sheet = cv2.imread(str(tmp_path / "demo" / "contact_sheet.png"), cv2.IMREAD_UNCHANGED)
     assert sheet is not None and sheet.shape[1] > 8 * 160  # 8 columns of half-size views
     assert "contact_sheet" in res.stdout and "per metre" in res.stdout
-    assert (tmp_path / "demo" / "map" / "manifest.json").is_file()
+    manifest = json.loads((tmp_path / "demo" / "map" / "manifest.json").read_text())
+    assert manifest["encoder"]["kind"] == "ae" and manifest["codes"]["dtype"] == "float16"
     assert (tmp_path / "demo" / "flights" / "evening" / "mav0" / "cam0" / "data.csv").is_file()
     assert (tmp_path / "demo" / "flights" / "noon_groundtruth.tum").is_file()

@@ -1,0 +1,193 @@
+"""Image encoders behind one interface: the autoencoder through onnxruntime, and PCA.
+
+Neither imports torch: this is what runs on board. Both take greyscale uint8
+views (B, H, W) and return L2-normalised float32 codes (B, D), so that the
+kernel's inner products are cosine similarities in [-1, 1] whatever the
+image's overall brightness, and a code's scale can be stored per vector.
+
+`preprocess` is the one normalisation of images, shared with training
+(`geonav.train` calls it too), so that the ONNX encoder sees exactly what the
+network saw.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from geonav.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+F32 = npt.NDArray[np.float32]
+U8 = npt.NDArray[np.uint8]
+
+
+def preprocess(images_u8: npt.ArrayLike) -> F32:
+    """Images as the network sees them.
+
+    Shape:
+        images_u8: (B, H, W) or (H, W) uint8. Output: (B, 1, H, W) float32 in [0, 1].
+    """
+    x = np.asarray(images_u8)
+    if x.dtype != np.uint8:
+        raise ValueError(f"images must be uint8, got {x.dtype}")
+    if x.ndim == 2:
+        x = x[None]
+    if x.ndim != 3:
+        raise ValueError(f"images must be (B, H, W), got shape {x.shape}")
+    return (x.astype(np.float32) * np.float32(1.0 / 255.0))[:, None]
+
+
+def l2_normalise(codes: npt.ArrayLike) -> F32:
+    """Rows scaled to unit L2 norm (a zero row stays zero), float32 (B, D)."""
+    c = np.asarray(codes, dtype=np.float32)
+    n = np.linalg.norm(c, axis=1, keepdims=True)
+    return np.divide(c, n, out=np.zeros_like(c), where=n > 0)
+
+
+def file_sha256(path: Path) -> str:
+    """Hex sha256 of a file."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+class Encoder(Protocol):
+    """What the localizer needs of an encoder."""
+
+    code_dim: int
+    """Length D of a code."""
+
+    def encode(self, images_u8: npt.ArrayLike) -> F32:
+        """Codes of greyscale views (B, H, W) uint8 -> (B, D) float32, unit L2 norm."""
+        ...
+
+
+class OnnxEncoder:
+    """The trained encoder, run by onnxruntime.
+
+    Args:
+        path: The exported ``encoder.onnx`` (input ``images`` (B, 1, H, W) float32 in [0, 1],
+            output ``code`` (B, D)).
+        threads: Intra-op threads of the session (1 for a predictable on-board latency).
+        batch: Largest batch passed to the session at once.
+    """
+
+    def __init__(self, path: Path | str, threads: int = 1, batch: int = 64) -> None:
+        import onnxruntime as ort
+
+        path = Path(path)
+        if not path.is_file():
+            raise InputError(f"{path}: no such encoder file")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        try:
+            self._session = ort.InferenceSession(
+                str(path), sess_options=opts, providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise InputError(f"{path}: expected an ONNX encoder ({first})") from None
+        inp = self._session.get_inputs()[0]
+        self._input = inp.name
+        self.input_hw = (int(inp.shape[2]), int(inp.shape[3]))
+        self.code_dim = int(self._session.get_outputs()[0].shape[1])
+        self.batch = batch
+        self.path = path
+
+    def encode(self, images_u8: npt.ArrayLike) -> F32:
+        """Codes of greyscale views (B, H, W) uint8 -> (B, D) float32, unit L2 norm."""
+        x = preprocess(images_u8)
+        if x.shape[2:] != self.input_hw:
+            raise ValueError(f"encoder expects {self.input_hw} images, got {x.shape[2:]}")
+        out = [
+            self._session.run(None, {self._input: x[i : i + self.batch]})[0]
+            for i in range(0, len(x), self.batch)
+        ]
+        return l2_normalise(np.concatenate(out) if out else np.zeros((0, self.code_dim)))
+
+
+class PcaEncoder:
+    """PCA on small standardised views: the baseline the autoencoder must beat.
+
+    Each view is shrunk with area averaging to `small_hw`, standardised (zero mean, unit
+    standard deviation), projected on the principal components of the training views, and
+    L2-normalised.
+    """
+
+    def __init__(self, mean: F32, components: F32, small_hw: tuple[int, int]) -> None:
+        self.mean = np.asarray(mean, np.float32)
+        self.components = np.asarray(components, np.float32)  # (D, h*w)
+        self.small_hw = small_hw
+        self.code_dim = int(self.components.shape[0])
+
+    @staticmethod
+    def _small(images_u8: npt.ArrayLike, small_hw: tuple[int, int]) -> F32:
+        x = np.asarray(images_u8)
+        if x.ndim == 2:
+            x = x[None]
+        h, w = small_hw
+        out = (
+            np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in x])
+            .astype(np.float32)
+            .reshape(len(x), -1)
+        )
+        out -= out.mean(axis=1, keepdims=True)
+        std = out.std(axis=1, keepdims=True)
+        return np.divide(out, std, out=np.zeros_like(out), where=std > 1e-6)
+
+    @classmethod
+    def fit(
+        cls, images_u8: npt.ArrayLike, code_dim: int = 256, small_hw: tuple[int, int] = (40, 80)
+    ) -> PcaEncoder:
+        """Fit on views (N, H, W) uint8; keeps min(code_dim, N) components."""
+        x = cls._small(images_u8, small_hw)
+        mean = x.mean(axis=0)
+        _, _, vt = np.linalg.svd(x - mean, full_matrices=False)
+        return cls(mean, vt[: min(code_dim, len(vt))], small_hw)
+
+    def encode(self, images_u8: npt.ArrayLike) -> F32:
+        """Codes of greyscale views (B, H, W) uint8 -> (B, D) float32, unit L2 norm."""
+        x = self._small(images_u8, self.small_hw)
+        return l2_normalise((x - self.mean) @ self.components.T)
+
+    def save(self, path: Path | str) -> Path:
+        """Write as .npz (mean, components, small_hw)."""
+        path = Path(path)
+        with path.open("wb") as f:
+            np.savez(
+                f,
+                mean=self.mean,
+                components=self.components,
+                small_hw=np.asarray(self.small_hw, np.int64),
+            )
+        return path
+
+    @classmethod
+    def load(cls, path: Path | str) -> PcaEncoder:
+        """Read a file written by `save`."""
+        path = Path(path)
+        try:
+            with np.load(path) as d:
+                return cls(
+                    d["mean"], d["components"], (int(d["small_hw"][0]), int(d["small_hw"][1]))
+                )
+        except (OSError, KeyError, ValueError) as exc:
+            raise InputError(f"{path}: expected a PCA encoder .npz ({exc})") from None
+
+
+def open_encoder(path: Path | str, threads: int = 1) -> Encoder:
+    """An encoder from its file: ``*.onnx`` (autoencoder) or ``*.npz`` (PCA)."""
+    path = Path(path)
+    if path.suffix == ".onnx":
+        return OnnxEncoder(path, threads=threads)
+    if path.suffix == ".npz":
+        return PcaEncoder.load(path)
+    raise InputError(f"{path}: expected an encoder file ending in .onnx or .npz")

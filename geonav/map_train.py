@@ -1,0 +1,231 @@
+"""`geonav map train`: fit an encoder on a map's own reference views and store the codes.
+
+The reference views are rendered from the map's orthophoto (seeded by the grid
+itself, nothing random), split by station into training and held-out
+validation views, the encoder is fitted (the autoencoder with torch, or PCA),
+exported (ONNX for the autoencoder), every reference view is encoded with the
+exported encoder exactly as the flight will encode its live images
+(onnxruntime, no torch), and the codes are written into the map folder.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import tempfile
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from tqdm import tqdm
+
+from geonav.codestore import write_codes
+from geonav.encoder import Encoder, OnnxEncoder, PcaEncoder
+from geonav.errors import InputError
+from geonav.refmap import ReferenceMap
+
+logger = logging.getLogger(__name__)
+
+BoolArray = npt.NDArray[np.bool_]
+VAL_BLOCK_STATIONS = 8
+"""Validation holds out runs of 8 stations (4 m at 0.5 m spacing), so that held-out views
+are not training views shifted by half a metre."""
+
+
+def split_train_val(
+    station_ids: int | npt.ArrayLike, val_fraction: float, seed: int = 0, block_stations: int = 1
+) -> tuple[BoolArray, BoolArray]:
+    """Train and validation masks over views, holding out whole stations.
+
+    Views of one station (all its lateral offsets) land on the same side, so validation views
+    are not the training views shifted by half a metre sideways. Stations are grouped into runs
+    of `block_stations` consecutive stations before drawing; a larger block also keeps
+    validation stations away from their along-track neighbours.
+
+    Args:
+        station_ids: Station of every view (e.g. ``ReferenceGrid.station_m``), or a count N
+            meaning N views that are each their own station.
+        val_fraction: Share of stations (rounded, at least one when > 0) held out [-].
+        seed: Seed of the draw; the same arguments give the same split.
+        block_stations: Consecutive stations held out together [-].
+
+    Returns:
+        (train_mask, val_mask), boolean (N,), disjoint and covering every view.
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction=}")
+    if block_stations < 1:
+        raise ValueError(f"block_stations must be >= 1, got {block_stations=}")
+    ids = np.arange(station_ids) if isinstance(station_ids, int) else np.asarray(station_ids)
+    if ids.ndim != 1:
+        raise ValueError(f"station_ids must be 1-D, got shape {ids.shape}")
+    stations, index = np.unique(ids, return_inverse=True)  # sorted along track
+    blocks = np.arange(len(stations)) // block_stations
+    n_blocks = int(blocks[-1]) + 1 if len(stations) else 0
+    n_val = round(val_fraction * n_blocks)
+    if val_fraction > 0 and n_blocks > 1:
+        n_val = min(max(n_val, 1), n_blocks - 1)
+    rng = np.random.default_rng(seed)
+    val_blocks = np.zeros(n_blocks, bool)
+    val_blocks[rng.choice(n_blocks, size=n_val, replace=False)] = True
+    val = val_blocks[blocks][index]
+    return ~val, val
+
+
+def encode_all(
+    encoder: Encoder, views: npt.NDArray[np.uint8], batch: int = 256, progress: bool = False
+) -> npt.NDArray[np.float32]:
+    """Codes of every view, (N, D) float32."""
+    out = [
+        encoder.encode(views[i : i + batch])
+        for i in tqdm(
+            range(0, len(views), batch),
+            desc="encode",
+            unit="batch",
+            disable=not progress,
+            leave=False,
+        )
+    ]
+    return np.concatenate(out)
+
+
+def train_map(
+    map_dir: Path | str,
+    encoder_kind: str = "ae",
+    preset: str = "cpu",
+    epochs: int | None = None,
+    code_dtype: str = "float16",
+    workdir: Path | str | None = None,
+    resume: bool = False,
+    device: str | None = None,
+    threads: int = 2,
+    progress: bool = False,
+    max_steps: int | None = None,
+    max_train_views: int | None = None,
+) -> Path:
+    """Train the map's encoder and store its codes.
+
+    Args:
+        map_dir: A map folder (`geonav map build`).
+        encoder_kind: ``ae`` (the paper's autoencoder) or ``pca`` (the baseline).
+        preset: Autoencoder preset (`geonav.autoencoder.PRESETS`).
+        epochs: Override the preset's epochs.
+        code_dtype: ``float16`` or ``int8``.
+        workdir: Checkpoints go here (default: ``<MAP>.train`` beside the map).
+        resume: Continue from the checkpoint in `workdir`.
+        device: ``cpu``, ``cuda`` or None for automatic.
+        threads: onnxruntime threads when encoding the map.
+        progress: Show progress bars.
+        max_steps: Stop training after this many optimizer steps (tests).
+        max_train_views: Fit on at most this many of the training views, evenly spread
+            along the path (a quick model for a long map); every view is still encoded.
+
+    Returns:
+        The map folder.
+    """
+    root = Path(map_dir)
+    refmap = ReferenceMap.open(root)
+    try:
+        t0 = time.perf_counter()
+        views = refmap.views(np.arange(len(refmap)), progress=progress)
+        render_s = time.perf_counter() - t0
+        station = refmap.grid.station_m
+    finally:
+        refmap.close()
+    info: dict[str, Any] = {"render_s": render_s, "num_views": len(views)}
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        if encoder_kind == "pca":
+            train, _ = split_train_val(station, 0.1, seed=0, block_stations=VAL_BLOCK_STATIONS)
+            pca = PcaEncoder.fit(views[train][:: max(1, int(train.sum()) // 8000)])
+            enc_file = pca.save(Path(tmp) / "encoder_pca.npz")
+            encoder: Encoder = pca
+            info["preset"] = "pca"
+        elif encoder_kind == "ae":
+            enc_file, train_info = _train_ae(
+                views,
+                station,
+                max_train_views,
+                preset,
+                epochs,
+                workdir,
+                root,
+                resume,
+                device,
+                progress,
+                max_steps,
+                Path(tmp),
+            )
+            info.update(train_info)
+            if int(os.environ.get("RANK", "0")) != 0:
+                return root  # under torchrun, rank 0 alone encodes and writes the store
+            encoder = OnnxEncoder(enc_file, threads=threads)
+        else:
+            raise InputError(f"--encoder: expected ae or pca, got {encoder_kind!r}")
+        info["fit_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        codes = encode_all(encoder, views, progress=progress)
+        info["encode_s"] = time.perf_counter() - t0
+        info["codes_per_s"] = len(views) / max(info["encode_s"], 1e-9)
+        return write_codes(root, enc_file, encoder_kind, codes, dtype=code_dtype, info=info)
+
+
+def _train_ae(
+    views: npt.NDArray[np.uint8],
+    station: npt.NDArray[np.float64],
+    max_train_views: int | None,
+    preset: str,
+    epochs: int | None,
+    workdir: Path | str | None,
+    root: Path,
+    resume: bool,
+    device: str | None,
+    progress: bool,
+    max_steps: int | None,
+    tmp: Path,
+) -> tuple[Path, dict[str, Any]]:
+    try:
+        from geonav.autoencoder import PRESETS
+        from geonav.train import export_onnx, train_autoencoder
+    except ImportError as exc:  # torch is the train extra
+        raise InputError(
+            f"training the autoencoder needs torch: pip install 'geonav[train]' ({exc})"
+        ) from None
+    if preset not in PRESETS:
+        raise InputError(f"--preset: expected one of {sorted(PRESETS)}, got {preset!r}")
+    cfg = PRESETS[preset]
+    if epochs is not None:
+        cfg = replace(cfg, epochs=epochs)
+    train, val = split_train_val(station, cfg.val_fraction, cfg.seed, VAL_BLOCK_STATIONS)
+    train_idx, val_idx = np.flatnonzero(train), np.flatnonzero(val)
+    if max_train_views is not None and len(train_idx) > max_train_views:
+        keep_every = math.ceil(len(train_idx) / max_train_views)  # the same share of val
+        train_idx = train_idx[np.linspace(0, len(train_idx) - 1, max_train_views).astype(int)]
+        val_idx = val_idx[::keep_every]
+    work = Path(workdir) if workdir is not None else root.with_name(root.name + ".train")
+    work.mkdir(parents=True, exist_ok=True)
+    result = train_autoencoder(
+        views[train_idx],
+        views[val_idx],
+        cfg,
+        work,
+        resume=resume,
+        device=device,
+        progress=progress,
+        max_steps=max_steps,
+    )
+    enc_file = export_onnx(result.model, tmp / "encoder.onnx", cfg.input_hw)
+    info = {
+        "preset": preset,
+        "config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()},
+        "history": result.history,
+        "best_val_loss": result.best_val_loss,
+        "seconds_per_epoch": result.seconds_per_epoch,
+        "train_views": len(train_idx),
+        "val_views": len(val_idx),
+    }
+    return enc_file, info
