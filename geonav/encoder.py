@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 from pathlib import Path
 from typing import Protocol
 
@@ -50,6 +51,25 @@ def l2_normalise(codes: npt.ArrayLike) -> F32:
     c = np.asarray(codes, dtype=np.float32)
     n = np.linalg.norm(c, axis=1, keepdims=True)
     return np.divide(c, n, out=np.zeros_like(c), where=n > 0)
+
+
+def fit_whitening(codes: npt.ArrayLike, eps_rel: float = 1e-3) -> tuple[F32, F32]:
+    """PCA whitening of raw codes: (mean (D,), proj (D, D)) with (c - mean) @ proj white.
+
+    Each principal direction is divided by its singular value plus `eps_rel` times the
+    largest, so that near-empty directions are not blown up into noise.
+
+    Shape:
+        codes: (N, D), N >= 2.
+    """
+    c = np.asarray(codes, dtype=np.float64)
+    if c.ndim != 2 or len(c) < 2:
+        raise ValueError(f"codes must be (N >= 2, D), got {c.shape}")
+    mean = c.mean(axis=0)
+    _, s, vt = np.linalg.svd(c - mean, full_matrices=False)
+    s = s / math.sqrt(len(c) - 1)
+    proj = vt.T / (s + eps_rel * s[0])
+    return mean.astype(np.float32), proj.astype(np.float32)
 
 
 def file_sha256(path: Path) -> str:

@@ -24,7 +24,7 @@ import numpy.typing as npt
 from tqdm import tqdm
 
 from geonav.codestore import write_codes
-from geonav.encoder import Encoder, OnnxEncoder, PcaEncoder
+from geonav.encoder import Encoder, OnnxEncoder, PcaEncoder, fit_whitening
 from geonav.errors import InputError
 from geonav.refmap import ReferenceMap
 
@@ -190,7 +190,7 @@ def _train_ae(
 ) -> tuple[Path, dict[str, Any]]:
     try:
         from geonav.autoencoder import PRESETS
-        from geonav.train import export_onnx, train_autoencoder
+        from geonav.train import encode_torch, export_onnx, train_autoencoder
     except ImportError as exc:  # torch is the train extra
         raise InputError(
             f"training the autoencoder needs torch: pip install 'geonav[train]' ({exc})"
@@ -218,13 +218,18 @@ def _train_ae(
         progress=progress,
         max_steps=max_steps,
     )
-    enc_file = export_onnx(result.model, tmp / "encoder.onnx", cfg.input_hw)
+    # Whiten the codes with the statistics of the training views (see WhitenedEncoder).
+    fit_idx = train_idx[:: max(1, len(train_idx) // 4000)]
+    raw = encode_torch(result.model, views[fit_idx], normalise=False)
+    whitening = fit_whitening(raw)
+    enc_file = export_onnx(result.model, tmp / "encoder.onnx", cfg.input_hw, whitening=whitening)
     info = {
         "preset": preset,
         "config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()},
         "history": result.history,
         "best_val_loss": result.best_val_loss,
         "seconds_per_epoch": result.seconds_per_epoch,
+        "whitening": {"fitted_on_views": len(fit_idx), "eps_rel": 1e-3},
         "train_views": len(train_idx),
         "val_views": len(val_idx),
     }

@@ -303,21 +303,55 @@ def train_autoencoder(
     return result
 
 
-def export_onnx(model: Autoencoder, path: Path, input_hw: tuple[int, int] | None = None) -> Path:
+class WhitenedEncoder(nn.Module):
+    """The encoder followed by a fixed whitening: ``(code - mean) @ proj``.
+
+    Raw autoencoder codes share one dominant direction (reference codes of a map have a
+    mean cosine near 0.9999), so their inner products barely discriminate; whitening them
+    with the statistics of the map's own training views fixes that (see
+    `geonav.encoder.fit_whitening`).
+    """
+
+    def __init__(self, encoder: nn.Module, mean: npt.ArrayLike, proj: npt.ArrayLike) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.register_buffer("mean", torch.as_tensor(np.asarray(mean, np.float32)))
+        self.register_buffer("proj", torch.as_tensor(np.asarray(proj, np.float32)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Images (B, 1, H, W) in [0, 1] -> whitened codes (B, D')."""
+        return (self.encoder(x) - self.mean) @ self.proj
+
+
+Whitening = tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]
+
+
+def _encoder_module(model: Autoencoder, whitening: Whitening | None) -> nn.Module:
+    enc = copy.deepcopy(model.encoder).to("cpu").eval()
+    return enc if whitening is None else WhitenedEncoder(enc, *whitening).eval()
+
+
+def export_onnx(
+    model: Autoencoder,
+    path: Path,
+    input_hw: tuple[int, int] | None = None,
+    whitening: Whitening | None = None,
+) -> Path:
     """Write the encoder as ONNX: input ``images`` (B, 1, H, W) float32, output ``code`` (B, D).
 
-    The code is raw (not normalised); the batch axis is dynamic; BatchNorm uses its running
-    statistics (eval mode). Uses torch's TorchScript-based exporter (``dynamo=False``), which
-    needs no onnxscript. The file is written atomically.
+    The code is not L2-normalised (the runtime does that); the batch axis is dynamic;
+    BatchNorm uses its running statistics (eval mode). Uses torch's TorchScript-based
+    exporter (``dynamo=False``), which needs no onnxscript. The file is written atomically.
 
     Args:
         model: A trained autoencoder (left unchanged).
         path: Output ``.onnx`` file.
         input_hw: Input height and width [px]; defaults to ``model.config.input_hw``.
+        whitening: (mean (D,), proj (D, D')) baked into the graph after the encoder.
     """
     path = Path(path)
     hw = model.config.input_hw if input_hw is None else input_hw
-    encoder = copy.deepcopy(model.encoder).to("cpu").eval()
+    encoder = _encoder_module(model, whitening)
     dummy = torch.zeros(1, 1, *hw)
     tmp = path.with_name(path.name + ".tmp")
     with warnings.catch_warnings():
@@ -339,20 +373,20 @@ def export_onnx(model: Autoencoder, path: Path, input_hw: tuple[int, int] | None
 
 
 def encode_torch(
-    model: Autoencoder, images_u8: npt.ArrayLike, batch: int = 64
+    model: Autoencoder,
+    images_u8: npt.ArrayLike,
+    batch: int = 64,
+    whitening: Whitening | None = None,
+    normalise: bool = True,
 ) -> npt.NDArray[np.float32]:
-    """L2-normalised codes of uint8 views (B, H, W) -> float32 (B, D), in eval mode.
+    """Codes of uint8 views (B, H, W) -> float32 (B, D), in eval mode, on the CPU.
 
-    The torch twin of `geonav.encoder.OnnxEncoder.encode`, for parity checks.
+    The torch twin of `geonav.encoder.OnnxEncoder.encode` (L2-normalised unless
+    `normalise` is False), for parity checks and for fitting the whitening.
     """
     x = preprocess(images_u8)
-    was_training = model.training
-    model.eval()
-    dev = next(model.parameters()).device
+    enc = _encoder_module(model, whitening)
     with torch.no_grad():
-        out = [
-            model.encoder(torch.from_numpy(x[i : i + batch]).to(dev)).cpu().numpy()
-            for i in range(0, len(x), batch)
-        ]
-    model.train(was_training)
-    return l2_normalise(np.concatenate(out) if out else np.zeros((0, model.config.code_dim)))
+        out = [enc(torch.from_numpy(x[i : i + batch])).numpy() for i in range(0, len(x), batch)]
+    codes = np.concatenate(out) if out else np.zeros((0, model.config.code_dim), np.float32)
+    return l2_normalise(codes) if normalise else codes.astype(np.float32)

@@ -6,6 +6,7 @@ import copy
 import os
 import subprocess
 import sys
+import tempfile
 import textwrap
 from dataclasses import replace
 from pathlib import Path
@@ -220,3 +221,26 @@ def test_ddp_two_processes_on_gloo(tmp_path: Path) -> None:
     vals = {line.split()[-1] for line in out.stdout.splitlines() if line.startswith("rank")}
     assert len(vals) == 1  # the validation loss is averaged over ranks
     assert (tmp_path / "work" / "checkpoint.pt").is_file()
+
+
+def test_whitened_export_matches_torch_and_whitens() -> None:
+    from geonav.encoder import fit_whitening
+    from geonav.train import encode_torch, export_onnx
+
+    torch.manual_seed(0)
+    model = Autoencoder(PRESETS["tiny"]).eval()
+    rng = np.random.default_rng(0)
+    views = rng.integers(0, 256, (40, 160, 320), dtype=np.uint8)
+    raw = encode_torch(model, views, normalise=False)
+    mean, proj = fit_whitening(raw)
+    white = (raw - mean) @ proj
+    # White on the data it was fitted on: zero mean, identity covariance (up to eps).
+    assert np.abs(white.mean(axis=0)).max() < 1e-3
+    cov = np.cov(white.T)
+    k = np.linalg.matrix_rank(raw - raw.mean(0))
+    assert np.allclose(np.diag(cov)[:k], 1.0, atol=0.05)
+    with tempfile.TemporaryDirectory() as d:
+        onnx = export_onnx(model, Path(d) / "w.onnx", whitening=(mean, proj))
+        got = OnnxEncoder(onnx).encode(views)
+    want = encode_torch(model, views, whitening=(mean, proj))
+    assert np.abs(got - want).max() <= 1e-4
