@@ -28,24 +28,18 @@ import numpy as np
 from geonav.codestore import dequantise, quantise
 from geonav.map_train import train_map
 from geonav.ortho import Orthophoto
+from geonav.path import PathPolyline
 from geonav.refmap import ReferenceMap, build_map
 from geonav.render import Renderer
+from geonav.retrieval import best_match, random_live_poses
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def live_poses(m: ReferenceMap, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Random poses between grid points; returns (n, 3) poses and their stations."""
-    rng = np.random.default_rng(seed)
-    from geonav.path import PathPolyline
-
     path = PathPolyline.from_world_xy(np.asarray(m.manifest["path"]["world_xy"]))
-    s = rng.uniform(4.0, path.length_m - 4.0, n)
-    lat = rng.uniform(-4.0, 4.0, n)
-    yaw = path.tangent_yaw_at(s)
-    left = np.column_stack([-np.sin(yaw), np.cos(yaw)])
-    xy = path.point_at(s) + lat[:, None] * left
-    return np.column_stack([xy, yaw + np.radians(rng.normal(0, 0.5, n))]), s
+    return random_live_poses(path, n, seed)
 
 
 def best_match_rates(
@@ -53,26 +47,13 @@ def best_match_rates(
 ) -> dict[str, float]:
     enc = m.encoder(threads=2)
     y = enc.encode(live)
-    stored = m.codes()  # as stored (float16 or int8), dequantised
+    ref32 = _encode_refs(m, enc)  # the references at full precision, for the float32 figure
     out: dict[str, float] = {}
-    # Re-encode references at full precision for the float32 figure.
-    ref32 = None
     for name in ("float32", "float16", "int8"):
-        if name == "float32":
-            if ref32 is None:
-                ref32 = _encode_refs(m, enc)
-            ref = ref32
-        else:
-            ref = dequantise(*quantise(ref32 if ref32 is not None else stored, name))
-        hits, errs = [], []
-        for k in range(len(y)):
-            sl = m.window(float(stations[k]), 4.0)
-            j = sl.start + int(np.argmax(ref[sl] @ y[k]))
-            e = float(np.linalg.norm(m.grid.world_xyyaw[j, :2] - poses[k, :2]))
-            hits.append(e <= 0.5)
-            errs.append(e)
-        out[f"within_0.5m_{name}"] = float(np.mean(hits))
-        out[f"median_error_m_{name}"] = float(np.median(errs))
+        ref = ref32 if name == "float32" else dequantise(*quantise(ref32, name))
+        r = best_match(ref, m.grid, y, poses, stations)
+        out[f"within_0.5m_{name}"] = r.hit_rate
+        out[f"median_error_m_{name}"] = r.median_error_m
     return out
 
 
@@ -116,6 +97,9 @@ def run_case(
             if "seconds_per_epoch" in enc:
                 r["seconds_per_epoch"] = round(enc["seconds_per_epoch"], 1)
                 r["epochs"] = len(enc.get("history", []))
+                r["selected_by"] = enc.get("selected_by")
+                r["best_epoch"] = enc.get("best_epoch")
+                r["held_out_hit_rate_per_epoch"] = [h.get("score") for h in enc["history"]]
             res[kind] = r
         finally:
             m.close()
@@ -137,7 +121,6 @@ def main() -> int:
     try:
         if not args.skip_turku:
             turku = DATA / "turku"
-            from geonav.path import PathPolyline
             from geonav.waypoints import read_waypoints
 
             with Orthophoto.open(turku / "turku_mosaic.tif") as o:

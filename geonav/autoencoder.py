@@ -63,6 +63,9 @@ class AutoencoderConfig:
     """Seed of weight initialisation, shuffling and the validation split."""
     weight_decay: float = 0.0
     """Adam L2 weight decay [-]."""
+    patience: int | None = None
+    """Stop when the model selection score (`geonav.train.train_autoencoder`'s `score_fn`)
+    has not improved for this many epochs; None trains every epoch [epochs]."""
 
     def __post_init__(self) -> None:
         if not self.channels or any(int(c) < 1 for c in self.channels):
@@ -88,6 +91,8 @@ class AutoencoderConfig:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction=}")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay=}")
+        if self.patience is not None and self.patience < 1:
+            raise ValueError(f"patience must be >= 1 or None, got {self.patience=}")
 
     @property
     def bottom_hw(self) -> tuple[int, int]:
@@ -105,8 +110,10 @@ PRESETS: dict[str, AutoencoderConfig] = {
     # included), so 6,300 views x 6 epochs ~ 9.8 min. Six epochs instead of twenty, so a 10x
     # larger learning rate: the small BatchNorm net is stable at 1e-3, and at 1e-4 its loss
     # falls visibly slower over the few hundred steps it gets.
+    # Held-out retrieval on turku peaked after the first epoch (95.3% of live views within
+    # 0.5 m, then 84.7% and 86.3%) while the loss kept falling: stop two epochs after the best.
     "cpu": AutoencoderConfig(
-        channels=(8, 16, 32, 64, 128), code_dim=256, lr=1e-3, batch_size=32, epochs=6
+        channels=(8, 16, 32, 64, 128), code_dim=256, lr=1e-3, batch_size=32, epochs=6, patience=2
     ),
     # For tests only.
     "tiny": AutoencoderConfig(

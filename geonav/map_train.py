@@ -15,6 +15,7 @@ import math
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,9 @@ from tqdm import tqdm
 from geonav.codestore import write_codes
 from geonav.encoder import Encoder, OnnxEncoder, PcaEncoder, fit_whitening
 from geonav.errors import InputError
+from geonav.path import PathPolyline
 from geonav.refmap import ReferenceMap
+from geonav.retrieval import HeldOutRetrieval
 
 logger = logging.getLogger(__name__)
 
@@ -106,6 +109,7 @@ def train_map(
     progress: bool = False,
     max_steps: int | None = None,
     max_train_views: int | None = None,
+    select: str = "retrieval",
 ) -> Path:
     """Train the map's encoder and store its codes.
 
@@ -123,19 +127,59 @@ def train_map(
         max_steps: Stop training after this many optimizer steps (tests).
         max_train_views: Fit on at most this many of the training views, evenly spread
             along the path (a quick model for a long map); every view is still encoded.
+        select: How the autoencoder's epoch is chosen: ``retrieval`` (the highest best-match
+            rate of live views rendered between the grid points of the held-out stations,
+            `geonav.retrieval.HeldOutRetrieval`) or ``loss`` (the lowest validation loss).
+            Reconstruction loss keeps falling while the codes' discrimination does not, so
+            the default is retrieval.
 
     Returns:
         The map folder.
     """
     root = Path(map_dir)
+    if select not in ("retrieval", "loss"):
+        raise InputError(f"--select: expected retrieval or loss, got {select!r}")
     refmap = ReferenceMap.open(root)
     try:
-        t0 = time.perf_counter()
-        views = refmap.views(np.arange(len(refmap)), progress=progress)
-        render_s = time.perf_counter() - t0
-        station = refmap.grid.station_m
+        return _train_map(
+            refmap,
+            encoder_kind,
+            preset,
+            epochs,
+            code_dtype,
+            workdir,
+            resume,
+            device,
+            threads,
+            progress,
+            max_steps,
+            max_train_views,
+            select,
+        )
     finally:
         refmap.close()
+
+
+def _train_map(
+    refmap: ReferenceMap,
+    encoder_kind: str,
+    preset: str,
+    epochs: int | None,
+    code_dtype: str,
+    workdir: Path | str | None,
+    resume: bool,
+    device: str | None,
+    threads: int,
+    progress: bool,
+    max_steps: int | None,
+    max_train_views: int | None,
+    select: str,
+) -> Path:
+    root = refmap.root
+    t0 = time.perf_counter()
+    views = refmap.views(np.arange(len(refmap)), progress=progress)
+    render_s = time.perf_counter() - t0
+    station = refmap.grid.station_m
     info: dict[str, Any] = {"render_s": render_s, "num_views": len(views)}
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -147,18 +191,18 @@ def train_map(
             info["preset"] = "pca"
         elif encoder_kind == "ae":
             enc_file, train_info = _train_ae(
+                refmap,
                 views,
-                station,
                 max_train_views,
                 preset,
                 epochs,
                 workdir,
-                root,
                 resume,
                 device,
                 progress,
                 max_steps,
                 Path(tmp),
+                select,
             )
             info.update(train_info)
             if int(os.environ.get("RANK", "0")) != 0:
@@ -175,21 +219,21 @@ def train_map(
 
 
 def _train_ae(
+    refmap: ReferenceMap,
     views: npt.NDArray[np.uint8],
-    station: npt.NDArray[np.float64],
     max_train_views: int | None,
     preset: str,
     epochs: int | None,
     workdir: Path | str | None,
-    root: Path,
     resume: bool,
     device: str | None,
     progress: bool,
     max_steps: int | None,
     tmp: Path,
+    select: str,
 ) -> tuple[Path, dict[str, Any]]:
     try:
-        from geonav.autoencoder import PRESETS
+        from geonav.autoencoder import PRESETS, Autoencoder
         from geonav.train import encode_torch, export_onnx, train_autoencoder
     except ImportError as exc:  # torch is the train extra
         raise InputError(
@@ -200,12 +244,36 @@ def _train_ae(
     cfg = PRESETS[preset]
     if epochs is not None:
         cfg = replace(cfg, epochs=epochs)
+    root, station = refmap.root, refmap.grid.station_m
     train, val = split_train_val(station, cfg.val_fraction, cfg.seed, VAL_BLOCK_STATIONS)
     train_idx, val_idx = np.flatnonzero(train), np.flatnonzero(val)
     if max_train_views is not None and len(train_idx) > max_train_views:
         keep_every = math.ceil(len(train_idx) / max_train_views)  # the same share of val
         train_idx = train_idx[np.linspace(0, len(train_idx) - 1, max_train_views).astype(int)]
         val_idx = val_idx[::keep_every]
+    # The whitening is fitted on (a subsample of) the training views' raw codes.
+    fit_idx = train_idx[:: max(1, len(train_idx) // 4000)]
+
+    def whitened(model: Autoencoder) -> Callable[[npt.NDArray[np.uint8]], npt.NDArray[np.float32]]:
+        w = fit_whitening(encode_torch(model, views[fit_idx], normalise=False))
+        return lambda v: encode_torch(model, v, whitening=w)
+
+    score_fn = None
+    check = None
+    if select == "retrieval" and len(val_idx):
+        path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
+        try:
+            check = HeldOutRetrieval.build(
+                refmap.grid, path, refmap.renderer.render_batch, station[val], seed=cfg.seed + 1
+            )
+        except ValueError as exc:  # a path too short for a +-4 m window: select by loss
+            logger.warning("no held-out retrieval check (%s); selecting by validation loss", exc)
+        if check is not None:
+            ref_views = views[check.ref_index]
+
+            def score_fn(model: Autoencoder) -> float:
+                return check.score(whitened(model), ref_views)
+
     work = Path(workdir) if workdir is not None else root.with_name(root.name + ".train")
     work.mkdir(parents=True, exist_ok=True)
     result = train_autoencoder(
@@ -217,9 +285,9 @@ def _train_ae(
         device=device,
         progress=progress,
         max_steps=max_steps,
+        score_fn=score_fn,
     )
     # Whiten the codes with the statistics of the training views (see WhitenedEncoder).
-    fit_idx = train_idx[:: max(1, len(train_idx) // 4000)]
     raw = encode_torch(result.model, views[fit_idx], normalise=False)
     whitening = fit_whitening(raw)
     enc_file = export_onnx(result.model, tmp / "encoder.onnx", cfg.input_hw, whitening=whitening)
@@ -228,6 +296,10 @@ def _train_ae(
         "config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()},
         "history": result.history,
         "best_val_loss": result.best_val_loss,
+        "selected_by": "retrieval" if score_fn is not None else "loss",
+        "best_epoch": result.best_epoch,
+        "held_out_hit_rate": None if math.isnan(result.best_score) else result.best_score,
+        "held_out_live_views": 0 if check is None else len(check.live_views),
         "seconds_per_epoch": result.seconds_per_epoch,
         "whitening": {"fitted_on_views": len(fit_idx), "eps_rel": 1e-3},
         "train_views": len(train_idx),

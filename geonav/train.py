@@ -17,6 +17,7 @@ import math
 import os
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,11 +46,15 @@ class TrainResult:
     """What `train_autoencoder` returns.
 
     Attributes:
-        model: The weights of the epoch with the lowest validation loss (the training loss
-            when there are no validation views), in eval mode.
+        model: The weights of the best epoch, in eval mode: the highest `score_fn` when one
+            is given, else the lowest validation loss (the training loss when there are no
+            validation views).
         history: One entry per epoch: train_loss, photometric and skip (training means),
-            val_loss, val_photometric, val_skip, seconds, steps (cumulative optimizer steps).
-        best_val_loss: The lowest validation loss seen.
+            val_loss, val_photometric, val_skip, seconds, steps (cumulative optimizer steps),
+            and score when `score_fn` is given.
+        best_val_loss: The validation loss of the best epoch.
+        best_score: The `score_fn` value of the best epoch (NaN without one).
+        best_epoch: The epoch (1-based) whose weights `model` holds.
         epochs_run: Epochs completed in total, including those before a resume.
         seconds_per_epoch: Mean wall time of the epochs run in this call [s].
     """
@@ -57,6 +62,8 @@ class TrainResult:
     model: Autoencoder
     history: list[dict[str, float]] = field(default_factory=list)
     best_val_loss: float = math.inf
+    best_score: float = math.nan
+    best_epoch: int = 0
     epochs_run: int = 0
     seconds_per_epoch: float = math.nan
 
@@ -132,6 +139,7 @@ def train_autoencoder(
     device: str | None = None,
     progress: bool = False,
     max_steps: int | None = None,
+    score_fn: Callable[[Autoencoder], float] | None = None,
 ) -> TrainResult:
     """Train an autoencoder on greyscale views; checkpoints go to `workdir`.
 
@@ -147,6 +155,12 @@ def train_autoencoder(
         progress: Show a tqdm bar per epoch (on rank 0, on a terminal).
         max_steps: Stop after this many optimizer steps in total (tests, smoke runs); the epoch
             it stops in counts as done.
+        score_fn: Scores the model (in eval mode) after every epoch, higher is better, and
+            then picks the best epoch instead of the validation loss, stopping early after
+            ``config.patience`` epochs without a better score: for example the
+            retrieval rate on held-out stations (`geonav.map_train`), since a lower
+            reconstruction loss need not mean codes that discriminate better. Under DDP
+            every rank calls it; it must give the same value on each.
 
     Returns:
         The best model, the per-epoch history and timings.
@@ -196,6 +210,8 @@ def train_autoencoder(
         result.history = list(ckpt["history"])
         result.epochs_run = int(ckpt["epoch"])
         result.best_val_loss = float(ckpt["best_val_loss"])
+        result.best_score = float(ckpt.get("best_score", math.nan))
+        result.best_epoch = int(ckpt.get("best_epoch", 0))
         steps = int(ckpt["steps"])
         best_state = torch.load(workdir / BEST, map_location="cpu", weights_only=True)["model"]
         logger.info("resumed from %s after epoch %d", workdir / CHECKPOINT, result.epochs_run)
@@ -210,6 +226,18 @@ def train_autoencoder(
 
     epoch_seconds = []
     while result.epochs_run < config.epochs and (max_steps is None or steps < max_steps):
+        if (
+            score_fn is not None
+            and config.patience is not None
+            and result.epochs_run - result.best_epoch >= config.patience
+        ):
+            logger.info(
+                "stopping after epoch %d: no better score for %d epochs (best: epoch %d)",
+                result.epochs_run,
+                config.patience,
+                result.best_epoch,
+            )
+            break
         t0 = time.perf_counter()
         order = _shard(rng.permutation(len(train_views)), rank, world)
         starts = range(0, len(order), config.batch_size)
@@ -253,10 +281,19 @@ def train_autoencoder(
             "seconds": seconds,
             "steps": float(steps),
         }
+        loss = entry["val_loss"] if len(val_views) else entry["train_loss"]
+        if score_fn is not None:
+            model.eval()
+            entry["score"] = float(score_fn(model))
+            model.train()
+            better = best_state is None or entry["score"] > result.best_score
+        else:
+            better = best_state is None or loss < result.best_val_loss
         result.history.append(entry)
-        score = entry["val_loss"] if len(val_views) else entry["train_loss"]
-        if best_state is None or score < result.best_val_loss:
-            result.best_val_loss = score
+        if better:
+            result.best_val_loss = loss
+            result.best_score = entry.get("score", math.nan)
+            result.best_epoch = result.epochs_run
             best_state = {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
             if rank == 0:
                 _save_atomic(
@@ -264,7 +301,8 @@ def train_autoencoder(
                         "model": best_state,
                         "config": asdict(config),
                         "epoch": result.epochs_run,
-                        "val_loss": score,
+                        "val_loss": loss,
+                        "score": result.best_score,
                     },
                     workdir / BEST,
                 )
@@ -280,15 +318,18 @@ def train_autoencoder(
                     "history": result.history,
                     "config": asdict(config),
                     "best_val_loss": result.best_val_loss,
+                    "best_score": result.best_score,
+                    "best_epoch": result.best_epoch,
                 },
                 workdir / CHECKPOINT,
             )
         logger.info(
-            "epoch %d/%d: train %.5f val %.5f (%.0f s)",
+            "epoch %d/%d: train %.5f val %.5f score %.4f (%.0f s)",
             result.epochs_run,
             config.epochs,
             entry["train_loss"],
             entry["val_loss"],
+            entry.get("score", math.nan),
             seconds,
         )
     if world > 1:

@@ -569,6 +569,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="views the autoencoder is fitted on (default: %(default)s)",
     )
     demo.set_defaults(func=_cmd_demo)
+
+    from replay.cli_eval import add_commands
+
+    add_commands(sub, common)
     return p
 
 

@@ -244,3 +244,37 @@ def test_whitened_export_matches_torch_and_whitens() -> None:
         got = OnnxEncoder(onnx).encode(views)
     want = encode_torch(model, views, whitening=(mean, proj))
     assert np.abs(got - want).max() <= 1e-4
+
+
+def test_a_score_picks_the_epoch(views: np.ndarray, tmp_path: Path) -> None:
+    # The score, not the loss, chooses: the second of three epochs scores best.
+    scores = iter([0.2, 0.9, 0.5])
+    snapshots: list[dict[str, torch.Tensor]] = []
+
+    def score(model: Autoencoder) -> float:
+        assert not model.training
+        snapshots.append({k: v.clone() for k, v in model.state_dict().items()})
+        return next(scores)
+
+    cfg = replace(TINY, epochs=3)
+    result = train_autoencoder(views[:24], views[40:], cfg, tmp_path, score_fn=score)
+    assert [h["score"] for h in result.history] == [0.2, 0.9, 0.5]
+    assert result.best_epoch == 2 and result.best_score == 0.9
+    assert result.best_val_loss == result.history[1]["val_loss"]
+    for k, v in result.model.state_dict().items():
+        torch.testing.assert_close(v, snapshots[1][k], rtol=0, atol=0)
+    best = torch.load(tmp_path / "best.pt", weights_only=True)
+    assert best["epoch"] == 2 and best["score"] == 0.9
+
+
+def test_patience_stops_when_the_score_stops_improving(views: np.ndarray, tmp_path: Path) -> None:
+    scores = iter([0.5, 0.7, 0.6, 0.65, 0.9, 0.95])
+    cfg = replace(TINY, epochs=6, patience=2)
+    result = train_autoencoder(
+        views[:16], views[40:], cfg, tmp_path, score_fn=lambda m: next(scores)
+    )
+    # Best at epoch 2; epochs 3 and 4 do not beat it: stop there, never seeing 0.9.
+    assert result.epochs_run == 4 and result.best_epoch == 2 and result.best_score == 0.7
+    # Without a score, patience has nothing to watch: every epoch runs.
+    plain = train_autoencoder(views[:16], views[40:], replace(cfg, epochs=3), tmp_path / "p")
+    assert plain.epochs_run == 3

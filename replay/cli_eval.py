@@ -1,0 +1,110 @@
+"""CLI of `geonav localize` and `geonav eval` (registered by `replay.cli.build_parser`)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+
+def _cmd_localize(args: argparse.Namespace) -> None:
+    from geonav.localizer import LocalizerConfig
+    from replay.localize_run import localize_flight
+
+    try:
+        cfg = LocalizerConfig(
+            window_half_m=args.window,
+            reject_sigma_m=args.reject_sigma,
+            heading=not args.no_heading,
+        )
+    except ValueError as exc:
+        from geonav.errors import InputError
+
+        raise InputError(f"geonav localize: {exc}") from None
+    out = localize_flight(
+        args.map,
+        args.flight,
+        args.out,
+        method=args.method,
+        prior_tum=args.prior,
+        config=cfg,
+        threads=args.threads,
+        every=args.every,
+        max_frames=args.max_frames,
+        tolerant=args.tolerant,
+        overwrite=args.overwrite,
+        progress=not getattr(args, "quiet", False),
+    )
+    print(out)
+
+
+def _cmd_eval(args: argparse.Namespace) -> None:
+    from replay.report import METRICS, REPORT, evaluate_run, evaluate_runs
+
+    if len(args.runs) == 1 and args.out is None:
+        evaluate_run(args.runs[0], args.flight)
+        print(args.runs[0] / METRICS)
+        print(args.runs[0] / REPORT)
+        return
+    evaluate_runs(args.runs, args.out, args.flight)
+    out = args.out if args.out is not None else args.runs[0].parent
+    print(out / REPORT)
+
+
+def add_commands(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add `localize` and `eval` to the `geonav` subcommands."""
+    loc = sub.add_parser(
+        "localize",
+        parents=[common],
+        help="the localizer alone on a flight's camera frames",
+        description="Localize every camera frame against the map on its own (paper "
+        "section V): the window is centred on the true station, or on a prior track. "
+        "Writes RUN/frames.jsonl, fixes.csv, trajectory.tum, run.json and, with ground "
+        "truth, metrics.json.",
+    )
+    loc.add_argument("--map", type=Path, required=True, help="reference map with codes")
+    loc.add_argument("--flight", type=Path, required=True, help="flight folder (holds mav0/)")
+    loc.add_argument("--out", type=Path, required=True, help="run folder to write")
+    loc.add_argument(
+        "--method",
+        choices=("kernel", "nid"),
+        default="kernel",
+        help="kernel (the paper's) or nid (MI baseline) (default: %(default)s)",
+    )
+    loc.add_argument(
+        "--prior", type=Path, default=None, help="centre windows on this TUM track, not the truth"
+    )
+    loc.add_argument(
+        "--window", type=float, default=4.0, help="window half length, m (default: %(default)s)"
+    )
+    loc.add_argument(
+        "--reject-sigma",
+        type=float,
+        default=5.0,
+        help="reject when sigma_x or sigma_y exceeds this, m (default: %(default)s)",
+    )
+    loc.add_argument("--no-heading", action="store_true", help="skip the heading search")
+    loc.add_argument("--threads", type=int, default=2, help="encoder threads (default: 2)")
+    loc.add_argument("--every", type=int, default=1, help="localize every n-th frame")
+    loc.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    loc.add_argument("--tolerant", action="store_true", help="skip unreadable frames")
+    loc.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
+    loc.set_defaults(func=_cmd_localize)
+
+    ev = sub.add_parser(
+        "eval",
+        parents=[common],
+        help="metrics.json, report.md and plots of runs",
+        description="Evaluate runs against the flight's ground truth: RUN/metrics.json, "
+        "RUN/report.md with the paper's Tables I and II recomputed beside the published "
+        "numbers, and PNG plots. Several runs (one per lighting condition, say) make one "
+        "table in OUT/report.md.",
+    )
+    ev.add_argument("runs", type=Path, nargs="+", metavar="RUN", help="run folders")
+    ev.add_argument(
+        "--flight", type=Path, default=None, help="flight folder (default: the run's own)"
+    )
+    ev.add_argument(
+        "--out", type=Path, default=None, help="folder of the combined report (several runs)"
+    )
+    ev.set_defaults(func=_cmd_eval)
