@@ -32,6 +32,7 @@ bench: $(STAMP)  ## benchmarks; each prints JSON
 	$(PY) bench/render.py
 	$(PY) bench/flight_io.py
 	$(PY) bench/sim_imu.py
+	$(PY) bench/localizer.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .ruff_cache .mypy_cache

@@ -99,7 +99,10 @@ def run_case(
                 r["epochs"] = len(enc.get("history", []))
                 r["selected_by"] = enc.get("selected_by")
                 r["best_epoch"] = enc.get("best_epoch")
-                r["held_out_hit_rate_per_epoch"] = [h.get("score") for h in enc["history"]]
+                r["held_out_scores"] = [
+                    (int(e["step"]), round(e["score"], 4)) for e in enc.get("held_out_scores", [])
+                ]
+                r["best_step"] = enc.get("best_step")
             res[kind] = r
         finally:
             m.close()

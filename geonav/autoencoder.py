@@ -65,7 +65,10 @@ class AutoencoderConfig:
     """Adam L2 weight decay [-]."""
     patience: int | None = None
     """Stop when the model selection score (`geonav.train.train_autoencoder`'s `score_fn`)
-    has not improved for this many epochs; None trains every epoch [epochs]."""
+    has not improved for this many evaluations; None trains every epoch [-]."""
+    score_every: int | None = None
+    """Also evaluate that score every this many optimizer steps, not only at epoch ends
+    [steps]; None: at epoch ends only."""
 
     def __post_init__(self) -> None:
         if not self.channels or any(int(c) < 1 for c in self.channels):
@@ -93,6 +96,8 @@ class AutoencoderConfig:
             raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay=}")
         if self.patience is not None and self.patience < 1:
             raise ValueError(f"patience must be >= 1 or None, got {self.patience=}")
+        if self.score_every is not None and self.score_every < 1:
+            raise ValueError(f"score_every must be >= 1 or None, got {self.score_every=}")
 
     @property
     def bottom_hw(self) -> tuple[int, int]:
@@ -110,10 +115,19 @@ PRESETS: dict[str, AutoencoderConfig] = {
     # included), so 6,300 views x 6 epochs ~ 9.8 min. Six epochs instead of twenty, so a 10x
     # larger learning rate: the small BatchNorm net is stable at 1e-3, and at 1e-4 its loss
     # falls visibly slower over the few hundred steps it gets.
-    # Held-out retrieval on turku peaked after the first epoch (95.3% of live views within
-    # 0.5 m, then 84.7% and 86.3%) while the loss kept falling: stop two epochs after the best.
+    # Model selection by held-out retrieval (see geonav.map_train): on turku the share of
+    # live views whose best match is within 0.5 m peaked early (97.5% at step 0, 98.25% at
+    # step 50, 96.75% at step 100, 92.75% after the first epoch of 176 steps, 84.7% after
+    # the second) while the loss kept falling; so score every 25 steps and stop 4 scores
+    # after the best.
     "cpu": AutoencoderConfig(
-        channels=(8, 16, 32, 64, 128), code_dim=256, lr=1e-3, batch_size=32, epochs=6, patience=2
+        channels=(8, 16, 32, 64, 128),
+        code_dim=256,
+        lr=1e-3,
+        batch_size=32,
+        epochs=6,
+        patience=4,
+        score_every=25,
     ),
     # For tests only.
     "tiny": AutoencoderConfig(

@@ -300,6 +300,8 @@ def _train_ae(
         "best_epoch": result.best_epoch,
         "held_out_hit_rate": None if math.isnan(result.best_score) else result.best_score,
         "held_out_live_views": 0 if check is None else len(check.live_views),
+        "held_out_scores": result.scores,
+        "best_step": result.best_step,
         "seconds_per_epoch": result.seconds_per_epoch,
         "whitening": {"fitted_on_views": len(fit_idx), "eps_rel": 1e-3},
         "train_views": len(train_idx),

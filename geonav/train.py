@@ -52,9 +52,12 @@ class TrainResult:
         history: One entry per epoch: train_loss, photometric and skip (training means),
             val_loss, val_photometric, val_skip, seconds, steps (cumulative optimizer steps),
             and score when `score_fn` is given.
-        best_val_loss: The validation loss of the best epoch.
+        best_val_loss: The validation loss of the best epoch (NaN when the best score came
+            between epoch ends, where no validation loss is computed).
         best_score: The `score_fn` value of the best epoch (NaN without one).
-        best_epoch: The epoch (1-based) whose weights `model` holds.
+        best_epoch: The epoch (1-based) in which the weights `model` holds were reached.
+        best_step: The optimizer step at which they were reached.
+        scores: Every `score_fn` evaluation: step and score.
         epochs_run: Epochs completed in total, including those before a resume.
         seconds_per_epoch: Mean wall time of the epochs run in this call [s].
     """
@@ -64,6 +67,8 @@ class TrainResult:
     best_val_loss: float = math.inf
     best_score: float = math.nan
     best_epoch: int = 0
+    best_step: int = 0
+    scores: list[dict[str, float]] = field(default_factory=list)
     epochs_run: int = 0
     seconds_per_epoch: float = math.nan
 
@@ -155,9 +160,10 @@ def train_autoencoder(
         progress: Show a tqdm bar per epoch (on rank 0, on a terminal).
         max_steps: Stop after this many optimizer steps in total (tests, smoke runs); the epoch
             it stops in counts as done.
-        score_fn: Scores the model (in eval mode) after every epoch, higher is better, and
-            then picks the best epoch instead of the validation loss, stopping early after
-            ``config.patience`` epochs without a better score: for example the
+        score_fn: Scores the model (in eval mode) after every epoch and every
+            ``config.score_every`` steps, higher is better; the best scored weights are
+            kept instead of those of the lowest validation loss, and training stops after
+            ``config.patience`` evaluations without a better score: for example the
             retrieval rate on held-out stations (`geonav.map_train`), since a lower
             reconstruction loss need not mean codes that discriminate better. Under DDP
             every rank calls it; it must give the same value on each.
@@ -212,6 +218,8 @@ def train_autoencoder(
         result.best_val_loss = float(ckpt["best_val_loss"])
         result.best_score = float(ckpt.get("best_score", math.nan))
         result.best_epoch = int(ckpt.get("best_epoch", 0))
+        result.best_step = int(ckpt.get("best_step", 0))
+        result.scores = list(ckpt.get("scores", []))
         steps = int(ckpt["steps"])
         best_state = torch.load(workdir / BEST, map_location="cpu", weights_only=True)["model"]
         logger.info("resumed from %s after epoch %d", workdir / CHECKPOINT, result.epochs_run)
@@ -225,18 +233,50 @@ def train_autoencoder(
     from tqdm.auto import tqdm
 
     epoch_seconds = []
-    while result.epochs_run < config.epochs and (max_steps is None or steps < max_steps):
-        if (
-            score_fn is not None
-            and config.patience is not None
-            and result.epochs_run - result.best_epoch >= config.patience
-        ):
-            logger.info(
-                "stopping after epoch %d: no better score for %d epochs (best: epoch %d)",
-                result.epochs_run,
-                config.patience,
-                result.best_epoch,
+    state = {"since_best": 0, "stop": False}
+    if result.scores:
+        best_i = int(np.argmax([e["score"] for e in result.scores]))
+        state["since_best"] = len(result.scores) - 1 - best_i
+
+    def keep_best(loss: float, score: float) -> None:
+        nonlocal best_state
+        result.best_val_loss = loss
+        result.best_score = score
+        result.best_epoch = result.epochs_run + 1  # counted up after the epoch's scoring
+        result.best_step = steps
+        best_state = {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
+        if rank == 0:
+            _save_atomic(
+                {
+                    "model": best_state,
+                    "config": asdict(config),
+                    "epoch": result.best_epoch,
+                    "step": steps,
+                    "val_loss": loss,
+                    "score": score,
+                },
+                workdir / BEST,
             )
+
+    def rate(loss: float) -> float:
+        """Score the model now, keep it if best, and count evaluations since the best."""
+        assert score_fn is not None  # noqa: S101 (internal invariant)
+        model.eval()
+        score = float(score_fn(model))
+        model.train()
+        result.scores.append({"step": float(steps), "score": score})
+        if best_state is None or score > result.best_score:
+            keep_best(loss, score)
+            state["since_best"] = 0
+        else:
+            state["since_best"] += 1
+        if config.patience is not None and state["since_best"] >= config.patience:
+            state["stop"] = True
+        logger.info("step %d: held-out score %.4f (best %.4f)", steps, score, result.best_score)
+        return score
+
+    while result.epochs_run < config.epochs and (max_steps is None or steps < max_steps):
+        if state["stop"]:
             break
         t0 = time.perf_counter()
         order = _shard(rng.permutation(len(train_views)), rank, world)
@@ -249,6 +289,7 @@ def train_autoencoder(
             leave=False,
         )
         sums = torch.zeros(4, dtype=torch.float64, device=dev)  # summed on device: no syncs
+        scored_at = -1
         for i in bar:
             idx = np.sort(order[i : i + config.batch_size])  # sorted: faster gather
             x = _to_device(preprocess(train_views[idx]), dev)
@@ -262,6 +303,11 @@ def train_autoencoder(
             sums[3] += len(x)
             if bar.disable is False and steps % 10 == 0:
                 bar.set_postfix(loss=f"{float(terms[0]):.4f}", refresh=False)
+            if score_fn is not None and config.score_every and steps % config.score_every == 0:
+                rate(math.nan)
+                scored_at = steps
+                if state["stop"]:
+                    break
             if max_steps is not None and steps >= max_steps:
                 break
         bar.close()
@@ -269,9 +315,8 @@ def train_autoencoder(
         val = _evaluate(model, val_views, config.batch_size, dev, rank, world)
         seconds = time.perf_counter() - t0
         epoch_seconds.append(seconds)
-        result.epochs_run += 1
         entry = {
-            "epoch": float(result.epochs_run),
+            "epoch": float(result.epochs_run + 1),
             "train_loss": tr_total / n,
             "photometric": tr_photo / n,
             "skip": tr_skip / n,
@@ -283,29 +328,16 @@ def train_autoencoder(
         }
         loss = entry["val_loss"] if len(val_views) else entry["train_loss"]
         if score_fn is not None:
-            model.eval()
-            entry["score"] = float(score_fn(model))
-            model.train()
-            better = best_state is None or entry["score"] > result.best_score
-        else:
-            better = best_state is None or loss < result.best_val_loss
+            if scored_at == steps:  # just scored: the epoch's loss belongs to that score
+                entry["score"] = result.scores[-1]["score"]
+                if result.best_step == steps:
+                    result.best_val_loss = loss
+            else:
+                entry["score"] = rate(loss)
+        elif best_state is None or loss < result.best_val_loss:
+            keep_best(loss, math.nan)
+        result.epochs_run += 1
         result.history.append(entry)
-        if better:
-            result.best_val_loss = loss
-            result.best_score = entry.get("score", math.nan)
-            result.best_epoch = result.epochs_run
-            best_state = {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
-            if rank == 0:
-                _save_atomic(
-                    {
-                        "model": best_state,
-                        "config": asdict(config),
-                        "epoch": result.epochs_run,
-                        "val_loss": loss,
-                        "score": result.best_score,
-                    },
-                    workdir / BEST,
-                )
         if rank == 0:
             _save_atomic(
                 {
@@ -316,10 +348,12 @@ def train_autoencoder(
                     "numpy_rng": rng.bit_generator.state,
                     "torch_rng": torch.get_rng_state(),
                     "history": result.history,
+                    "scores": result.scores,
                     "config": asdict(config),
                     "best_val_loss": result.best_val_loss,
                     "best_score": result.best_score,
                     "best_epoch": result.best_epoch,
+                    "best_step": result.best_step,
                 },
                 workdir / CHECKPOINT,
             )
@@ -332,6 +366,13 @@ def train_autoencoder(
             entry.get("score", math.nan),
             seconds,
         )
+        if state["stop"]:
+            logger.info(
+                "stopping: no better score in %d evaluations (best %.4f at step %d)",
+                config.patience,
+                result.best_score,
+                result.best_step,
+            )
     if world > 1:
         dist.barrier()
         if own_group:

@@ -149,7 +149,12 @@ def _cmd_sim_flight(args: argparse.Namespace) -> None:
         condition = "noon"
     try:
         cfg = SimConfig(
-            trajectory=TrajectoryConfig(cruise_speed_mps=args.speed, duration_s=args.duration),
+            trajectory=TrajectoryConfig(
+                cruise_speed_mps=args.speed,
+                duration_s=args.duration,
+                start_station_m=args.start_m,
+                end_station_m=args.end_m,
+            ),
             imu_preset=args.imu_noise,
             condition=condition,
             sensor_effects=not args.no_sensor_effects,
@@ -157,8 +162,8 @@ def _cmd_sim_flight(args: argparse.Namespace) -> None:
         )
     except ValueError as exc:  # the options do not make a flight
         raise InputError(f"geonav sim flight: {exc}") from None
-    print(
-        simulate_flight(
+    try:
+        out = simulate_flight(
             args.map,
             args.out,
             cfg,
@@ -166,7 +171,9 @@ def _cmd_sim_flight(args: argparse.Namespace) -> None:
             overwrite=args.overwrite,
             progress=_progress(args),
         )
-    )
+    except ValueError as exc:  # stations outside the map's path
+        raise InputError(f"geonav sim flight: {exc}") from None
+    print(out)
 
 
 def _cmd_import(args: argparse.Namespace) -> None:
@@ -248,6 +255,25 @@ def _cmd_demo(args: argparse.Namespace) -> None:
         train_views=args.train_views,
     )
     print(summary)
+
+
+def _cmd_nav(args: argparse.Namespace) -> None:
+    from factors.errors import FactorsError
+    from replay.nav_fixes import nav_fixes
+
+    try:
+        out = nav_fixes(
+            args.flight,
+            args.fixes,
+            args.out,
+            args.mode,
+            args.keyframe_dt,
+            overwrite=args.overwrite,
+            progress=_progress(args),
+        )
+    except FactorsError as exc:  # the graph could not be solved, even after recovery
+        raise GeonavError(str(exc)) from None
+    print(out)
 
 
 # -- parser -------------------------------------------------------------------------------------
@@ -446,6 +472,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="stop after this many seconds (default: the whole path)",
     )
     simf.add_argument(
+        "--start-m",
+        type=_non_negative,
+        default=0.0,
+        help="station of the start hover along the path, m (default: %(default)s)",
+    )
+    simf.add_argument(
+        "--end-m",
+        type=_non_negative,
+        default=None,
+        help="station of the end hover, m (default: the path's end)",
+    )
+    simf.add_argument(
         "--no-sensor-effects", action="store_true", help="no camera noise, blur, vignetting or JPEG"
     )
     simf.add_argument("--overwrite", action="store_true", help="replace an existing FLIGHT")
@@ -569,10 +607,40 @@ def build_parser() -> argparse.ArgumentParser:
         help="views the autoencoder is fitted on (default: %(default)s)",
     )
     demo.set_defaults(func=_cmd_demo)
+    nav = sub.add_parser(
+        "nav",
+        parents=[common],
+        help="fuse the IMU with fixes from any source (GTSAM)",
+        description="IMU preintegration + fixes (FIXES.csv: t_ns,x_m,y_m,std_x_m,std_y_m "
+        "[,yaw_rad,std_yaw_rad,z_m,std_z_m,cov_xy_m2], world ENU) + altitude in a factor graph; "
+        "writes RUN/trajectory.tum, frames.jsonl and, with ground truth, metrics.json.",
+    )
+    source = nav.add_mutually_exclusive_group(required=True)  # --fixes, or --map (to come)
+    source.add_argument(
+        "--fixes", type=Path, help="fixes CSV in the flight's world frame and clock"
+    )
+    nav.add_argument("--flight", type=Path, required=True, help="flight folder (holds mav0/)")
+    nav.add_argument("--out", type=Path, required=True, help="run folder to write")
+    nav.add_argument(
+        "--mode",
+        choices=["online", "offline"],
+        default="online",
+        help="online: fixed-lag smoother, causal; offline: batch smoothing (default: %(default)s)",
+    )
+    nav.add_argument(
+        "--keyframe-dt",
+        type=_positive("seconds"),
+        default=None,
+        help="longest time between keyframes, s (default: 0.2)",
+    )
+    nav.add_argument("--overwrite", action="store_true", help="replace an existing RUN")
+    nav.set_defaults(func=_cmd_nav)
 
     from replay.cli_eval import add_commands
+    from replay.cli_replay import add_replay_command
 
     add_commands(sub, common)
+    add_replay_command(sub, common)
     return p
 
 

@@ -35,6 +35,12 @@ def test_factors_imports_neither_torch_cv2_nor_rerun() -> None:
         "geonav.world",
         "geonav.grid",
         "geonav.path",
+        "geonav.localizer",
+        "geonav.nid",
+        "geonav.frame_records",
+        "geonav.retrieval",
+        "geonav.evaluate",
+        "geonav.map_train",
     ],
 )
 def test_online_path_does_not_import_torch_or_rerun(module: str) -> None:

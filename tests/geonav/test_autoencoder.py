@@ -278,3 +278,24 @@ def test_patience_stops_when_the_score_stops_improving(views: np.ndarray, tmp_pa
     # Without a score, patience has nothing to watch: every epoch runs.
     plain = train_autoencoder(views[:16], views[40:], replace(cfg, epochs=3), tmp_path / "p")
     assert plain.epochs_run == 3
+
+
+def test_scores_between_epochs_can_pick_mid_epoch_weights(
+    views: np.ndarray, tmp_path: Path
+) -> None:
+    # 16 views, batch 8: 2 steps per epoch; scored every step. The best is step 3 (epoch 2,
+    # mid-epoch), and two worse evaluations after it stop the run.
+    scores = iter([0.1, 0.2, 0.8, 0.3, 0.4, 0.9])
+    snapshots: list[dict[str, torch.Tensor]] = []
+
+    def score(model: Autoencoder) -> float:
+        snapshots.append({k: v.clone() for k, v in model.state_dict().items()})
+        return next(scores)
+
+    cfg = replace(TINY, epochs=5, patience=2, score_every=1)
+    r = train_autoencoder(views[:16], views[40:], cfg, tmp_path, score_fn=score)
+    assert [e["step"] for e in r.scores] == [1, 2, 3, 4, 5]
+    assert r.best_step == 3 and r.best_epoch == 2 and r.best_score == 0.8
+    assert r.epochs_run == 3  # stopped in epoch 3, after step 5
+    for k, v in r.model.state_dict().items():
+        torch.testing.assert_close(v, snapshots[2][k], rtol=0, atol=0)
