@@ -33,6 +33,8 @@ bench: $(STAMP)  ## benchmarks; each prints JSON
 	$(PY) bench/flight_io.py
 	$(PY) bench/sim_imu.py
 	$(PY) bench/localizer.py
+	$(PY) bench/backend.py
+	$(PY) bench/kitti.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .ruff_cache .mypy_cache

@@ -2,10 +2,57 @@
 
 Pose, IMU, odometry and altitude factors and the iSAM2 / batch / fixed-lag
 back ends. This package imports numpy and gtsam only.
+
+- `factors.kernel_pose`: `KernelPoseFactor` (a fix on x, y, yaw of a Pose3) and `gate`.
+- `factors.imu`: `ImuNoise` (EuRoC spec), GTSAM combined preintegration, `ImuStream`.
+- `factors.odometry`: relative-pose factors, general and planar.
+- `factors.altitude`: a prior on world z.
+- `factors.backend`: the `Backend` interface; `FixedLagBackend` (online default),
+  `Isam2Backend`, `BatchBackend`; recovery from indeterminate systems.
+- `factors.noise_models`: body-frame Pose3 covariance <-> world ENU.
 """
 
 from __future__ import annotations
 
 import logging
 
+from factors.altitude import altitude_factor
+from factors.backend import (
+    Backend,
+    BatchBackend,
+    BatchConfig,
+    FixedLagBackend,
+    FixedLagConfig,
+    Isam2Backend,
+    IsamConfig,
+    RecoveryConfig,
+)
+from factors.errors import DegenerateCovarianceError, FactorsError, IndeterminateSystemError
+from factors.imu import ImuNoise, ImuStream, preintegration_params
+from factors.kernel_pose import GateResult, KernelPoseFactor, gate
+from factors.odometry import odometry_factor, planar_odometry_factor
+
 logging.getLogger(__name__).addHandler(logging.NullHandler())
+
+__all__ = [
+    "Backend",
+    "BatchBackend",
+    "BatchConfig",
+    "DegenerateCovarianceError",
+    "FactorsError",
+    "FixedLagBackend",
+    "FixedLagConfig",
+    "GateResult",
+    "ImuNoise",
+    "ImuStream",
+    "IndeterminateSystemError",
+    "Isam2Backend",
+    "IsamConfig",
+    "KernelPoseFactor",
+    "RecoveryConfig",
+    "altitude_factor",
+    "gate",
+    "odometry_factor",
+    "planar_odometry_factor",
+    "preintegration_params",
+]

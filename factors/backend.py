@@ -1,0 +1,490 @@
+"""Back ends behind one small interface: iSAM2, batch Levenberg-Marquardt, fixed-lag smoother.
+
+Every back end takes new factors, initial values for new variables and their timestamps
+(`Backend.add`), solves on `Backend.update`, and answers `estimate` and
+`marginal_covariance`. Which one:
+
+- `FixedLagBackend` (online default): ``gtsam.IncrementalFixedLagSmoother`` keeps the
+  variables of the last `FixedLagConfig.lag_s` seconds and marginalizes older ones, so
+  the cost per update stays flat over an arbitrarily long flight. Timestamps are handed
+  to the smoother rounded down to `FixedLagConfig.marginalize_every_s`, so old variables
+  leave in batches: marginalizing every update re-eliminates the whole window each time
+  (measured: 1-8 ms, growing with the lag), batching keeps an update at ~0.3 ms. A key
+  stays in the window between lag_s and lag_s + marginalize_every_s.
+- `Isam2Backend`: full-history iSAM2 (online, every past state stays adjustable).
+- `BatchBackend`: offline smoothing; `add` accumulates, `update` runs Levenberg-Marquardt
+  over everything.
+
+Recovery. GTSAM throws a RuntimeError, "Indeterminate linear system detected while
+working near variable <key> (Symbol: x12)", when the system is rank deficient (a
+variable nothing constrains) or too poorly conditioned for Cholesky. The back ends catch
+it, name the key (`parse_indeterminate_key`, rendered with GTSAM's default key
+formatter), and recover (factors.recovery): first by a loose prior on that key at its
+current value (`RecoveryConfig`), then, if it throws again, by switching CHOLESKY to QR. An
+incremental solver is left half-updated by the exception (its Bayes tree loses the
+cliques it was re-eliminating; seen in gtsam 4.3), so it is rebuilt from its own factors,
+linearization point and timestamps. Each recovery is logged as a warning and listed in
+`recoveries`; the run goes on. Only when nothing helps is `IndeterminateSystemError`
+raised.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol, cast
+
+import gtsam
+import numpy as np
+import numpy.typing as npt
+
+from factors.recovery import (
+    Recovery,
+    RecoveryConfig,
+    is_indeterminate,
+    key_name,
+    value_type,
+)
+
+logger = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+FACTORIZATIONS = ("QR", "CHOLESKY")
+"""Factorizations the incremental back ends accept."""
+
+
+# -- configuration ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class IsamConfig:
+    """iSAM2 settings, for `Isam2Backend` and inside `FixedLagBackend`.
+
+    Defaults measured (tests/factors/test_backend.py, bench/backend.py, the simulated and
+    KITTI flights of tests/geonav/test_fuse.py): QR never threw where CHOLESKY did
+    (integration sigma 1e-4 with a 1 m start prior; GTSAM's own KITTI example) and costs
+    about the same per update at this size. A relinearization threshold of 0.5 instead of
+    GTSAM's 0.1 halves the median update of the fixed-lag smoother and cuts its p95 by
+    2-3x (noisy fixes keep moving positions and velocities by more than 0.1), for
+    position errors within 4% on the simulated flight and equal on KITTI; large rotation
+    corrections happen at start-up, which geonav.fuse solves in batch first.
+    """
+
+    factorization: str = "QR"
+    """"QR" (robust) or "CHOLESKY" (GTSAM's default)."""
+    relinearize_threshold: float = 0.5
+    """Relinearize a variable whose delta exceeds this [tangent units: rad, m, m/s]."""
+    relinearize_skip: int = 1
+    """Check for relinearization every this many updates."""
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
+    """How to recover from an indeterminate system."""
+
+    def __post_init__(self) -> None:
+        if self.factorization not in FACTORIZATIONS:
+            raise ValueError(
+                f"factorization must be one of {FACTORIZATIONS}, got {self.factorization!r}"
+            )
+        if not (math.isfinite(self.relinearize_threshold) and self.relinearize_threshold > 0):
+            raise ValueError(f"relinearize_threshold must be > 0, got {self.relinearize_threshold}")
+        if self.relinearize_skip < 1:
+            raise ValueError(f"relinearize_skip must be >= 1, got {self.relinearize_skip}")
+
+
+@dataclass(frozen=True, slots=True)
+class FixedLagConfig:
+    """Fixed-lag smoother settings."""
+
+    lag_s: float = 10.0
+    """Variables older than this (behind the newest timestamp) are marginalized [s]."""
+    marginalize_every_s: float = 1.0
+    """Timestamps are rounded down to this step, so old variables leave in batches [s];
+    0 marginalizes at every update."""
+    isam: IsamConfig = field(default_factory=IsamConfig)
+    """The smoother's iSAM2 settings."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lag_s) and self.lag_s > 0):
+            raise ValueError(f"lag_s must be > 0, got {self.lag_s!r}")
+        if not (math.isfinite(self.marginalize_every_s) and self.marginalize_every_s >= 0):
+            raise ValueError(f"marginalize_every_s must be >= 0, got {self.marginalize_every_s}")
+
+
+@dataclass(frozen=True, slots=True)
+class BatchConfig:
+    """Levenberg-Marquardt settings for `BatchBackend`."""
+
+    max_iterations: int = 100
+    """Iteration cap."""
+    relative_error_tol: float = 1e-7
+    """Stop when the error falls by less than this fraction."""
+    absolute_error_tol: float = 1e-7
+    """Stop when the error falls by less than this."""
+    factorization: str = "QR"
+    """Linear solver: "QR" (multifrontal QR) or "CHOLESKY" (multifrontal Cholesky)."""
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
+    """How to recover from an indeterminate system."""
+
+    def __post_init__(self) -> None:
+        if self.factorization not in FACTORIZATIONS:
+            raise ValueError(
+                f"factorization must be one of {FACTORIZATIONS}, got {self.factorization!r}"
+            )
+
+
+# -- the interface ---------------------------------------------------------------------------
+
+
+class Backend(Protocol):
+    """What a navigator needs from a factor-graph solver."""
+
+    def add(
+        self,
+        factors: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        timestamps: Mapping[int, float],
+    ) -> None:
+        """Queue new factors, initial values of new variables and their times [s]."""
+        ...
+
+    def update(self) -> None:
+        """Solve with everything queued."""
+        ...
+
+    def estimate(self, keys: Sequence[int] | None = None) -> gtsam.Values:
+        """The current estimate: of every variable, or at least of `keys`.
+
+        A fixed-lag smoother has only the variables in its window.
+        """
+        ...
+
+    def marginal_covariance(self, key: int) -> FloatArray:
+        """Marginal covariance of one variable in its tangent space.
+
+        For a Pose3: body frame, [rotation, translation].
+        """
+        ...
+
+
+def _isam_params(config: IsamConfig, factorization: str) -> gtsam.ISAM2Params:
+    p = gtsam.ISAM2Params()
+    p.setFactorization(factorization)
+    p.setRelinearizeThreshold(config.relinearize_threshold)
+    p.relinearizeSkip = config.relinearize_skip
+    p.findUnusedFactorSlots = True
+    return p
+
+
+def _non_null(graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
+    out = gtsam.NonlinearFactorGraph()
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if f is not None:
+            out.push_back(f)
+    return out
+
+
+def _merged(new_values: gtsam.Values, current: gtsam.Values) -> gtsam.Values:
+    """`current`, plus the keys of `new_values` it lacks."""
+    out = gtsam.Values(new_values)
+    out.insert_or_assign(current)
+    return out
+
+
+# -- iSAM2 -----------------------------------------------------------------------------------
+
+
+class Isam2Backend:
+    """Full-history iSAM2."""
+
+    def __init__(self, config: IsamConfig | None = None) -> None:
+        self.config = config or IsamConfig()
+        self._recovery = Recovery(self.config.factorization, self.config.recovery)
+        self._isam = gtsam.ISAM2(_isam_params(self.config, self._recovery.factorization))
+        self._factors = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+
+    @property
+    def recoveries(self) -> list[str]:
+        """What was done to recover from indeterminate systems, in order."""
+        return list(self._recovery.log)
+
+    @property
+    def factorization(self) -> str:
+        """The factorization in use now (CHOLESKY may have been switched to QR)."""
+        return self._recovery.factorization
+
+    @property
+    def isam(self) -> gtsam.ISAM2:
+        """The underlying solver."""
+        return self._isam
+
+    def add(
+        self,
+        factors: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        timestamps: Mapping[int, float] | None = None,
+    ) -> None:
+        """Queue factors and new values (timestamps are not needed by iSAM2)."""
+        self._factors.push_back(factors)
+        self._values.insert(values)
+
+    def update(self) -> None:
+        """One iSAM2 update with everything queued; recovers from indeterminate systems."""
+        factors, values = self._factors, self._values
+        self._factors, self._values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        try:
+            self._isam.update(factors, values)
+            return
+        except RuntimeError as exc:
+            if not is_indeterminate(exc):
+                raise
+            error = exc
+        for _ in range(self.config.recovery.max_attempts):
+            # The failed update already holds the new factors and values.
+            graph = _non_null(self._isam.getFactorsUnsafe())
+            theta = _merged(values, self._isam.getLinearizationPoint())
+            prior = self._recovery.next_step(error, theta, "iSAM2")
+            if prior is not None:
+                graph.push_back(prior)
+            self._isam = gtsam.ISAM2(_isam_params(self.config, self._recovery.factorization))
+            try:
+                self._isam.update(graph, theta)
+                return
+            except RuntimeError as exc:
+                if not is_indeterminate(exc):
+                    raise
+                error = exc
+        raise self._recovery.give_up(error, "iSAM2")
+
+    def estimate(self, keys: Sequence[int] | None = None) -> gtsam.Values:
+        """The estimate of every variable, or of `keys` only (cheaper)."""
+        if keys is None:
+            return self._isam.calculateEstimate()
+        return self._isam.calculateEstimate(list(keys))
+
+    def marginal_covariance(self, key: int) -> FloatArray:
+        """Marginal covariance of `key` in its tangent space."""
+        out: FloatArray = np.asarray(self._isam.marginalCovariance(key))
+        return out
+
+
+# -- fixed lag -------------------------------------------------------------------------------
+
+
+class FixedLagBackend:
+    """gtsam.IncrementalFixedLagSmoother over the last `FixedLagConfig.lag_s` seconds."""
+
+    def __init__(self, config: FixedLagConfig | None = None) -> None:
+        self.config = config or FixedLagConfig()
+        self._recovery = Recovery(self.config.isam.factorization, self.config.isam.recovery)
+        self._smoother = self._new_smoother()
+        self._factors = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._stamps: dict[int, float] = {}
+        self._types: dict[int, str | None] = {}
+        self._updates = 0
+
+    def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
+        params = _isam_params(self.config.isam, self._recovery.factorization)
+        return gtsam.IncrementalFixedLagSmoother(self.config.lag_s, params)
+
+    @property
+    def recoveries(self) -> list[str]:
+        """What was done to recover from indeterminate systems, in order."""
+        return list(self._recovery.log)
+
+    @property
+    def factorization(self) -> str:
+        """The factorization in use now."""
+        return self._recovery.factorization
+
+    @property
+    def smoother(self) -> gtsam.IncrementalFixedLagSmoother:
+        """The underlying smoother."""
+        return self._smoother
+
+    def _quantize(self, t_s: float) -> float:
+        q = self.config.marginalize_every_s
+        return math.floor(t_s / q) * q if q > 0 else t_s
+
+    def add(
+        self,
+        factors: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        timestamps: Mapping[int, float],
+    ) -> None:
+        """Queue factors, new values and the time [s] of each new variable.
+
+        Raises:
+            ValueError: A new variable without a timestamp.
+        """
+        missing = [key_name(k) for k in values.keys() if k not in timestamps]
+        if missing:
+            raise ValueError(f"fixed-lag smoother needs a timestamp for {', '.join(missing)}")
+        self._factors.push_back(factors)
+        self._values.insert(values)
+        self._stamps.update({int(k): self._quantize(float(t)) for k, t in timestamps.items()})
+        self._types.update({int(k): value_type(values, k) for k in values.keys()})
+
+    def update(self) -> None:
+        """One smoother update; recovers from indeterminate systems."""
+        factors, values, stamps = self._factors, self._values, self._stamps
+        self._factors, self._values, self._stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+        self._updates += 1
+        if self._updates % 1000 == 0:  # forget the types of marginalized keys
+            live = set(self._smoother.timestamps().keys()) | set(stamps)
+            self._types = {k: v for k, v in self._types.items() if k in live}
+        try:
+            self._smoother.update(factors, values, cast(Any, stamps))
+            return
+        except RuntimeError as exc:
+            if not is_indeterminate(exc):
+                raise
+            error = exc
+        for _ in range(self.config.isam.recovery.max_attempts):
+            # The failed update already holds the new factors, values and timestamps.
+            graph = _non_null(self._smoother.getFactors())
+            theta = _merged(values, self._smoother.getLinearizationPoint())
+            all_stamps = {int(k): float(t) for k, t in self._smoother.timestamps().items()}
+            all_stamps.update(stamps)
+            prior = self._recovery.next_step(error, theta, "fixed-lag smoother")
+            if prior is not None:
+                graph.push_back(prior)
+            self._smoother = self._new_smoother()
+            try:
+                self._smoother.update(graph, theta, cast(Any, all_stamps))
+                return
+            except RuntimeError as exc:
+                if not is_indeterminate(exc):
+                    raise
+                error = exc
+        raise self._recovery.give_up(error, "fixed-lag smoother")
+
+    def estimate(self, keys: Sequence[int] | None = None) -> gtsam.Values:
+        """The estimate of the variables in the window, or of `keys` only (cheaper)."""
+        if keys is None:
+            return self._smoother.calculateEstimate()
+        out = gtsam.Values()
+        for key in keys:
+            kind = self._types.get(key)
+            if kind is None:
+                return self._smoother.calculateEstimate()
+            value = getattr(self._smoother, "calculateEstimate" + kind)(key)
+            if kind == "Vector":
+                out.insert(key, np.asarray(value, dtype=np.float64))
+            else:
+                out.insert(key, value)
+        return out
+
+    def marginal_covariance(self, key: int) -> FloatArray:
+        """Marginal covariance of `key` (it must still be in the window)."""
+        out: FloatArray = np.asarray(self._smoother.marginalCovariance(key))
+        return out
+
+
+# -- batch -----------------------------------------------------------------------------------
+
+
+class BatchBackend:
+    """Offline smoothing: Levenberg-Marquardt over every factor added so far."""
+
+    def __init__(self, config: BatchConfig | None = None) -> None:
+        self.config = config or BatchConfig()
+        self._recovery = Recovery(self.config.factorization, self.config.recovery)
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._result = gtsam.Values()
+        self._marginals: gtsam.ISAM2 | None = None
+        self.iterations = 0
+        """LM iterations of the last update."""
+
+    @property
+    def recoveries(self) -> list[str]:
+        """What was done to recover from indeterminate systems, in order."""
+        return list(self._recovery.log)
+
+    @property
+    def graph(self) -> gtsam.NonlinearFactorGraph:
+        """Every factor added (and recovery priors)."""
+        return self._graph
+
+    def add(
+        self,
+        factors: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        timestamps: Mapping[int, float] | None = None,
+    ) -> None:
+        """Accumulate factors and initial values (timestamps are not needed)."""
+        self._graph.push_back(factors)
+        self._values.insert(values)
+
+    def _params(self) -> gtsam.LevenbergMarquardtParams:
+        p = gtsam.LevenbergMarquardtParams()
+        p.setMaxIterations(self.config.max_iterations)
+        p.setRelativeErrorTol(self.config.relative_error_tol)
+        p.setAbsoluteErrorTol(self.config.absolute_error_tol)
+        p.setLinearSolverType(
+            "MULTIFRONTAL_QR" if self._recovery.factorization == "QR" else "MULTIFRONTAL_CHOLESKY"
+        )
+        return p
+
+    def update(self) -> None:
+        """Optimize everything from the current values (the last result where there is one)."""
+        initial = _merged(self._values, self._result)
+        self._marginals = None
+        error: RuntimeError | None = None
+        for _ in range(self.config.recovery.max_attempts + 1):
+            try:
+                opt = gtsam.LevenbergMarquardtOptimizer(self._graph, initial, self._params())
+                self._result = opt.optimize()
+                self.iterations = opt.iterations()
+                self._values = gtsam.Values()
+                return
+            except RuntimeError as exc:
+                if not is_indeterminate(exc):
+                    raise
+                error = exc
+                prior = self._recovery.next_step(exc, initial, "batch LM")
+                if prior is not None:
+                    self._graph.push_back(prior)
+        raise self._recovery.give_up(error, "batch LM")
+
+    def estimate(self, keys: Sequence[int] | None = None) -> gtsam.Values:
+        """The last optimized values (all of them, whatever `keys` says)."""
+        return self._result
+
+    def marginal_covariance(self, key: int) -> FloatArray:
+        """Marginal covariance of `key` at the last result.
+
+        The graph is eliminated once per update, by a batch iSAM2 step at the result with
+        the configured factorization (gtsam.Marginals in Python offers Cholesky only, which
+        was seen to throw where QR does not), falling back to QR.
+        """
+        if self._marginals is None:
+            self._marginals = self._eliminate()
+        out: FloatArray = np.asarray(self._marginals.marginalCovariance(key))
+        return out
+
+    def _eliminate(self) -> gtsam.ISAM2:
+        # LM damps every variable, so a rank-deficient graph optimizes without complaint and
+        # only elimination for the marginals notices; recover here the same way. A loose
+        # prior at the optimum does not move the optimum.
+        error: RuntimeError | None = None
+        for _ in range(self.config.recovery.max_attempts + 1):
+            params = _isam_params(IsamConfig(), self._recovery.factorization)
+            params.enableRelinearization = False
+            isam = gtsam.ISAM2(params)
+            try:
+                isam.update(self._graph, self._result)
+                return isam
+            except RuntimeError as exc:
+                if not is_indeterminate(exc):
+                    raise
+                error = exc
+                prior = self._recovery.next_step(exc, self._result, "batch marginals")
+                if prior is not None:
+                    self._graph.push_back(prior)
+        raise self._recovery.give_up(error, "batch marginals")
