@@ -19,6 +19,7 @@ from pathlib import Path
 
 from geonav.appearance import CONDITIONS
 from geonav.evaluate import json_safe
+from geonav.localizer import LocalizerConfig
 from geonav.map_train import train_map
 from geonav.ortho import Orthophoto
 from geonav.path import PathPolyline
@@ -75,6 +76,9 @@ def main() -> int:
     ap.add_argument("--encoder", default="ae", choices=("ae", "pca"))
     ap.add_argument("--length-m", type=float, default=150.0)
     ap.add_argument("--nid-every", type=int, default=10, help="0: no NID run")
+    ap.add_argument(
+        "--angles", default="", help="heading rotations, deg, comma-separated (default: 11)"
+    )
     args = ap.parse_args()
     if not DATA.is_dir():
         print(json.dumps({"skipped": f"{DATA} not found"}))
@@ -82,6 +86,7 @@ def main() -> int:
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
     map_dir = turku_map(work, args.length_m, args.encoder)
+    angles = tuple(float(a) for a in args.angles.split(",")) if args.angles else ()
     runs = []
     for cond in args.conditions.split(","):
         flight = work / f"flight_{cond}"
@@ -92,8 +97,10 @@ def main() -> int:
                 seed=7,
             )
             simulate_flight(map_dir, flight, cfg, overwrite=True, progress=True)
-        run = work / f"{args.encoder}_{cond}"
-        localize_flight(map_dir, flight, run, overwrite=True, progress=True)
+        tag = f"_a{len(angles)}" if angles else ""
+        run = work / f"{args.encoder}_{cond}{tag}"
+        cfg = LocalizerConfig(heading_angles_deg=angles) if angles else None
+        localize_flight(map_dir, flight, run, config=cfg, overwrite=True, progress=True)
         runs.append(run)
     if args.nid_every and "noon" in args.conditions.split(","):
         run = work / "nid_noon"

@@ -403,3 +403,30 @@ def apply_sensor(
         out = np.asarray(cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE), dtype=np.uint8)
     logger.debug("apply_sensor %s on %s view", effects, view.shape)
     return out
+
+
+def augment_view(
+    view: npt.NDArray[np.uint8], condition: str, rng: np.random.Generator
+) -> npt.NDArray[np.uint8]:
+    """A reference view as a live camera might see it under `condition`, without shadows.
+
+    The view's grey values stand in for the scene (R = G = B), are relit with the
+    condition's tone, white balance and exposure (`relight` on flat ground), turned back to
+    grey with the renderer's luma weights, and get that condition's sensor effects. Used to
+    augment training views (a denoising objective: reconstruct the clean view) and to
+    render held-out live views for model selection.
+    """
+    if view.dtype != np.uint8 or view.ndim != 2:
+        raise ValueError(f"view must be a 2-D uint8 image, got {view.dtype} {view.shape}")
+    rgb = relight(np.repeat(view[:, :, None], 3, axis=2), condition_lighting(condition))
+    grey = rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+    out = np.clip(np.rint(grey), 0, 255).astype(np.uint8)
+    return apply_sensor(out, sensor_preset(condition), rng)
+
+
+def augment_views(views: npt.NDArray[np.uint8], rng: np.random.Generator) -> npt.NDArray[np.uint8]:
+    """`augment_view` of each view (N, H, W) under a condition drawn uniformly."""
+    names = rng.integers(0, len(CONDITIONS), len(views))
+    return np.stack(
+        [augment_view(v, CONDITIONS[int(c)], rng) for v, c in zip(views, names, strict=True)]
+    )

@@ -66,6 +66,12 @@ class AutoencoderConfig:
     patience: int | None = None
     """Stop when the model selection score (`geonav.train.train_autoencoder`'s `score_fn`)
     has not improved for this many evaluations; None trains every epoch [-]."""
+    input_norm: str = "unit"
+    """Input normalisation (`geonav.encoder.INPUT_NORMS`): ``unit`` = v / 255 as the paper;
+    ``lcn`` = local contrast normalisation, invariant to exposure and vignetting."""
+    augment: bool = False
+    """Denoising: feed each training view relit under a random lighting condition with
+    sensor effects (`geonav.appearance.augment_views`) and reconstruct the clean view."""
     score_every: int | None = None
     """Also evaluate that score every this many optimizer steps, not only at epoch ends
     [steps]; None: at epoch ends only."""
@@ -96,6 +102,8 @@ class AutoencoderConfig:
             raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay=}")
         if self.patience is not None and self.patience < 1:
             raise ValueError(f"patience must be >= 1 or None, got {self.patience=}")
+        if self.input_norm not in ("unit", "lcn"):
+            raise ValueError(f"input_norm must be unit or lcn, got {self.input_norm=}")
         if self.score_every is not None and self.score_every < 1:
             raise ValueError(f"score_every must be >= 1 or None, got {self.score_every=}")
 
@@ -115,11 +123,12 @@ PRESETS: dict[str, AutoencoderConfig] = {
     # included), so 6,300 views x 6 epochs ~ 9.8 min. Six epochs instead of twenty, so a 10x
     # larger learning rate: the small BatchNorm net is stable at 1e-3, and at 1e-4 its loss
     # falls visibly slower over the few hundred steps it gets.
-    # Model selection by held-out retrieval (see geonav.map_train): on turku the share of
-    # live views whose best match is within 0.5 m peaked early (97.5% at step 0, 98.25% at
-    # step 50, 96.75% at step 100, 92.75% after the first epoch of 176 steps, 84.7% after
-    # the second) while the loss kept falling; so score every 25 steps and stop 4 scores
-    # after the best.
+    # Model selection by held-out retrieval of live views under the six lighting conditions
+    # with sensor effects (see geonav.map_train), scored every 25 steps from the
+    # initialisation on, stopping 4 scores after the best. Local contrast normalisation:
+    # with v / 255 inputs the trained codes collapsed under the camera's vignetting (turku,
+    # 200 live views, best match within 0.5 m: 97.5% clean but 14.5% vignetted after 100
+    # steps), with LCN they do not (96.5% for both at the start).
     "cpu": AutoencoderConfig(
         channels=(8, 16, 32, 64, 128),
         code_dim=256,
@@ -128,6 +137,7 @@ PRESETS: dict[str, AutoencoderConfig] = {
         epochs=6,
         patience=4,
         score_every=25,
+        input_norm="lcn",
     ),
     # For tests only.
     "tiny": AutoencoderConfig(

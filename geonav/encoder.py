@@ -30,12 +30,40 @@ F32 = npt.NDArray[np.float32]
 U8 = npt.NDArray[np.uint8]
 
 
-def preprocess(images_u8: npt.ArrayLike) -> F32:
-    """Images as the network sees them.
+INPUT_NORMS = ("unit", "lcn")
+"""How `preprocess` maps grey values into the network: ``unit`` = v / 255; ``lcn`` = local
+contrast normalisation (`local_contrast`)."""
+LCN_SIGMA_PX = 8.0
+"""Scale of the local mean and standard deviation of `local_contrast` [px]."""
+ONNX_NORM_KEY = "geonav_input_norm"
+"""ONNX metadata key naming the input normalisation an exported encoder expects."""
+
+
+def local_contrast(x: F32, sigma_px: float = LCN_SIGMA_PX, eps: float = 0.02) -> F32:
+    """Local contrast normalisation of one image in [0, 1]: 0.5 + 0.2 (x - mu) / (sd + eps).
+
+    mu and sd are the Gaussian-weighted local mean and standard deviation at `sigma_px`;
+    the result is clipped to [0, 1]. It removes what varies slowly across the image
+    (exposure, vignetting, soft shading) and keeps edges and texture.
+    """
+    mu = cv2.GaussianBlur(x, (0, 0), sigma_px)
+    d = x - mu
+    sd = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), sigma_px))
+    return np.clip(0.5 + 0.2 * d / (sd + eps), 0.0, 1.0).astype(np.float32)
+
+
+def preprocess(images_u8: npt.ArrayLike, norm: str = "unit") -> F32:
+    """Images as the network sees them, the same in training, map building and flight.
+
+    Args:
+        images_u8: Greyscale views.
+        norm: One of `INPUT_NORMS`.
 
     Shape:
         images_u8: (B, H, W) or (H, W) uint8. Output: (B, 1, H, W) float32 in [0, 1].
     """
+    if norm not in INPUT_NORMS:
+        raise ValueError(f"norm must be one of {INPUT_NORMS}, got {norm!r}")
     x = np.asarray(images_u8)
     if x.dtype != np.uint8:
         raise ValueError(f"images must be uint8, got {x.dtype}")
@@ -43,7 +71,10 @@ def preprocess(images_u8: npt.ArrayLike) -> F32:
         x = x[None]
     if x.ndim != 3:
         raise ValueError(f"images must be (B, H, W), got shape {x.shape}")
-    return (x.astype(np.float32) * np.float32(1.0 / 255.0))[:, None]
+    unit = x.astype(np.float32) * np.float32(1.0 / 255.0)
+    if norm == "lcn":
+        unit = np.stack([local_contrast(im) for im in unit]) if len(unit) else unit
+    return unit[:, None]
 
 
 def l2_normalise(codes: npt.ArrayLike) -> F32:
@@ -119,12 +150,16 @@ class OnnxEncoder:
         self._input = inp.name
         self.input_hw = (int(inp.shape[2]), int(inp.shape[3]))
         self.code_dim = int(self._session.get_outputs()[0].shape[1])
+        meta = self._session.get_modelmeta().custom_metadata_map
+        self.input_norm = meta.get(ONNX_NORM_KEY, "unit")
+        if self.input_norm not in INPUT_NORMS:
+            raise InputError(f"{path}: unknown input normalisation {self.input_norm!r}")
         self.batch = batch
         self.path = path
 
     def encode(self, images_u8: npt.ArrayLike) -> F32:
         """Codes of greyscale views (B, H, W) uint8 -> (B, D) float32, unit L2 norm."""
-        x = preprocess(images_u8)
+        x = preprocess(images_u8, self.input_norm)
         if x.shape[2:] != self.input_hw:
             raise ValueError(f"encoder expects {self.input_hw} images, got {x.shape[2:]}")
         out = [

@@ -24,12 +24,14 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
+from geonav.appearance import CONDITIONS, apply_sensor, condition_lighting, sensor_preset
 from geonav.codestore import write_codes
 from geonav.encoder import Encoder, OnnxEncoder, PcaEncoder, fit_whitening
 from geonav.errors import InputError
 from geonav.path import PathPolyline
 from geonav.refmap import ReferenceMap
-from geonav.retrieval import HeldOutRetrieval
+from geonav.render import Renderer
+from geonav.retrieval import HeldOutRetrieval, station_ranges
 
 logger = logging.getLogger(__name__)
 
@@ -110,8 +112,9 @@ def train_map(
     max_steps: int | None = None,
     max_train_views: int | None = None,
     select: str = "retrieval",
+    calibration_views: int = 300,
 ) -> Path:
-    """Train the map's encoder and store its codes.
+    """Train the map's encoder, store its codes and calibrate the fix covariance.
 
     Args:
         map_dir: A map folder (`geonav map build`).
@@ -132,6 +135,8 @@ def train_map(
             `geonav.retrieval.HeldOutRetrieval`) or ``loss`` (the lowest validation loss).
             Reconstruction loss keeps falling while the codes' discrimination does not, so
             the default is retrieval.
+        calibration_views: Live views (held-out stations, six lighting conditions) that
+            calibrate the localizer's covariance (`geonav.calibration`); 0 skips it.
 
     Returns:
         The map folder.
@@ -141,7 +146,7 @@ def train_map(
         raise InputError(f"--select: expected retrieval or loss, got {select!r}")
     refmap = ReferenceMap.open(root)
     try:
-        return _train_map(
+        _train_map(
             refmap,
             encoder_kind,
             preset,
@@ -158,6 +163,27 @@ def train_map(
         )
     finally:
         refmap.close()
+    if calibration_views > 0 and int(os.environ.get("RANK", "0")) == 0:
+        _calibrate(root, calibration_views)
+    return root
+
+
+def _calibrate(root: Path, n: int) -> None:
+    from geonav.calibration import calibrate_fix_covariance, store_calibration
+
+    refmap = ReferenceMap.open(root)
+    try:
+        station = refmap.grid.station_m
+        _, val = split_train_val(station, 0.1, seed=0, block_stations=VAL_BLOCK_STATIONS)
+        ranges = station_ranges(station[val], refmap.grid.config.spacing_m)
+        try:
+            cal = calibrate_fix_covariance(refmap, n=n, station_ranges_m=ranges or None)
+        except ValueError as exc:  # a path too short for the window margins
+            logger.warning("no covariance calibration: %s", exc)
+            return
+    finally:
+        refmap.close()
+    store_calibration(root, cal)
 
 
 def _train_map(
@@ -218,6 +244,31 @@ def _train_map(
         return write_codes(root, enc_file, encoder_kind, codes, dtype=code_dtype, info=info)
 
 
+def _live_renderer(
+    refmap: ReferenceMap, seed: int
+) -> Callable[[npt.NDArray[np.float64]], npt.NDArray[np.uint8]]:
+    """A renderer of poses as a flight would see them.
+
+    The k-th pose is rendered under the k-th of the six lighting conditions (cyclically:
+    relit orthophoto, shadows where heights exist) with that condition's sensor effects.
+    """
+
+    def render(poses: npt.NDArray[np.float64]) -> npt.NDArray[np.uint8]:
+        rng = np.random.default_rng([seed, 2])
+        out = np.empty((len(poses), refmap.camera.height_px, refmap.camera.width_px), np.uint8)
+        for c, cond in enumerate(CONDITIONS):
+            idx = np.arange(c, len(poses), len(CONDITIONS))
+            if not len(idx):
+                continue
+            r = Renderer(refmap.ortho, refmap.camera, refmap.altitude_m, condition_lighting(cond))
+            fx = sensor_preset(cond)
+            for i in idx:
+                out[i] = apply_sensor(r.render(poses[i]), fx, rng)
+        return out
+
+    return render
+
+
 def _train_ae(
     refmap: ReferenceMap,
     views: npt.NDArray[np.uint8],
@@ -264,7 +315,7 @@ def _train_ae(
         path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
         try:
             check = HeldOutRetrieval.build(
-                refmap.grid, path, refmap.renderer.render_batch, station[val], seed=cfg.seed + 1
+                refmap.grid, path, _live_renderer(refmap, cfg.seed), station[val], seed=cfg.seed + 1
             )
         except ValueError as exc:  # a path too short for a +-4 m window: select by loss
             logger.warning("no held-out retrieval check (%s); selecting by validation loss", exc)

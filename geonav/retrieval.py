@@ -67,6 +67,24 @@ def random_live_poses(
     return np.column_stack([xy, yaw]), s
 
 
+def station_ranges(
+    stations_m: npt.ArrayLike, spacing_m: float, gap_m: float | None = None
+) -> list[tuple[float, float]]:
+    """Stations (any order, repeats allowed) as [start, end] ranges.
+
+    Each range is widened by half a grid spacing; stations closer than `gap_m` (default 1.5
+    spacings) share a range.
+    """
+    st = np.unique(np.asarray(stations_m, dtype=float))
+    if len(st) == 0:
+        return []
+    gap = 1.5 * spacing_m if gap_m is None else gap_m
+    breaks = np.flatnonzero(np.diff(st) > gap) + 1
+    return [
+        (float(b[0]) - spacing_m / 2, float(b[-1]) + spacing_m / 2) for b in np.split(st, breaks)
+    ]
+
+
 @dataclass(frozen=True)
 class RetrievalResult:
     """Best-match retrieval over a set of live views."""
@@ -161,14 +179,10 @@ class HeldOutRetrieval:
             block_m: Held-out stations closer than this merge into one range [m].
             half_width_m: Window half-width along track [m].
         """
-        st = np.unique(np.asarray(val_stations_m, dtype=float))
-        if len(st) == 0:
-            raise ValueError("no held-out stations")
         spacing = grid.config.spacing_m
-        breaks = np.flatnonzero(np.diff(st) > min(block_m, 1.5 * spacing)) + 1
-        ranges = [(float(b[0]), float(b[-1])) for b in np.split(st, breaks)]
-        # A range of one station still has width: +-half a grid spacing around it.
-        ranges = [(a - spacing / 2, b + spacing / 2) for a, b in ranges]
+        ranges = station_ranges(val_stations_m, spacing, min(block_m, 1.5 * spacing))
+        if not ranges:
+            raise ValueError("no held-out stations")
         lateral = min(4.0, grid.config.lateral_m)  # live views stay inside the grid
         poses, stations = random_live_poses(
             path, n, seed, lateral_m=lateral, station_ranges_m=ranges, margin_m=half_width_m

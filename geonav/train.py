@@ -28,8 +28,9 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from geonav.appearance import augment_views
 from geonav.autoencoder import Autoencoder, AutoencoderConfig, loss_terms
-from geonav.encoder import l2_normalise, preprocess
+from geonav.encoder import ONNX_NORM_KEY, l2_normalise, preprocess
 
 logger = logging.getLogger(__name__)
 
@@ -115,7 +116,7 @@ def _evaluate(
     mine = views[rank::world]
     with torch.no_grad():
         for i in range(0, len(mine), batch):
-            x = _to_device(preprocess(mine[i : i + batch]), device)
+            x = _to_device(preprocess(mine[i : i + batch], model.config.input_norm), device)
             for j, v in enumerate(model.loss(x)):
                 sums[j] += float(v) * len(x)
             sums[3] += len(x)
@@ -199,6 +200,7 @@ def train_autoencoder(
     model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     rng = np.random.default_rng(config.seed)
+    aug_rng = np.random.default_rng([config.seed, rank, 1])  # augmentation: its own stream
     result = TrainResult(model=model)
     best_state: dict[str, torch.Tensor] | None = None
     steps = 0
@@ -212,6 +214,8 @@ def train_autoencoder(
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         rng.bit_generator.state = ckpt["numpy_rng"]
+        if "aug_rng" in ckpt:
+            aug_rng.bit_generator.state = ckpt["aug_rng"]
         torch.set_rng_state(ckpt["torch_rng"].cpu())
         result.history = list(ckpt["history"])
         result.epochs_run = int(ckpt["epoch"])
@@ -275,6 +279,8 @@ def train_autoencoder(
         logger.info("step %d: held-out score %.4f (best %.4f)", steps, score, result.best_score)
         return score
 
+    if score_fn is not None and config.score_every and steps == 0:
+        rate(math.nan)  # the initialisation is a candidate too
     while result.epochs_run < config.epochs and (max_steps is None or steps < max_steps):
         if state["stop"]:
             break
@@ -292,9 +298,13 @@ def train_autoencoder(
         scored_at = -1
         for i in bar:
             idx = np.sort(order[i : i + config.batch_size])  # sorted: faster gather
-            x = _to_device(preprocess(train_views[idx]), dev)
+            x = _to_device(preprocess(train_views[idx], config.input_norm), dev)
+            x_in = x
+            if config.augment:
+                aug = augment_views(train_views[idx], aug_rng)
+                x_in = _to_device(preprocess(aug, config.input_norm), dev)
             optimizer.zero_grad(set_to_none=True)
-            recon, enc, dec = net(x)
+            recon, enc, dec = net(x_in)
             terms = loss_terms(x, recon, enc, dec, config.skip_weight)
             terms[0].backward()
             optimizer.step()
@@ -346,6 +356,7 @@ def train_autoencoder(
                     "epoch": result.epochs_run,
                     "steps": steps,
                     "numpy_rng": rng.bit_generator.state,
+                    "aug_rng": aug_rng.bit_generator.state,
                     "torch_rng": torch.get_rng_state(),
                     "history": result.history,
                     "scores": result.scores,
@@ -450,8 +461,19 @@ def export_onnx(
             dynamo=False,
             do_constant_folding=True,
         )
+    _set_input_norm(tmp, model.config.input_norm)
     os.replace(tmp, path)
     return path
+
+
+def _set_input_norm(path: Path, norm: str) -> None:
+    """Record the input normalisation in the ONNX file's metadata (read by OnnxEncoder)."""
+    import onnx
+
+    proto = onnx.load(str(path))
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = ONNX_NORM_KEY, norm
+    onnx.save(proto, str(path))
 
 
 def encode_torch(
@@ -466,7 +488,7 @@ def encode_torch(
     The torch twin of `geonav.encoder.OnnxEncoder.encode` (L2-normalised unless
     `normalise` is False), for parity checks and for fitting the whitening.
     """
-    x = preprocess(images_u8)
+    x = preprocess(images_u8, model.config.input_norm)
     enc = _encoder_module(model, whitening)
     with torch.no_grad():
         out = [enc(torch.from_numpy(x[i : i + batch])).numpy() for i in range(0, len(x), batch)]

@@ -12,10 +12,12 @@ def _cmd_localize(args: argparse.Namespace) -> None:
     from replay.localize_run import localize_flight
 
     try:
+        angles = tuple(float(a) for a in args.heading_angles.split(","))
         cfg = LocalizerConfig(
             window_half_m=args.window,
             reject_sigma_m=args.reject_sigma,
             heading=not args.no_heading,
+            heading_angles_deg=angles,
         )
     except ValueError as exc:
         from geonav.errors import InputError
@@ -84,6 +86,13 @@ def add_commands(sub: Any, common: argparse.ArgumentParser) -> None:
         help="reject when sigma_x or sigma_y exceeds this, m (default: %(default)s)",
     )
     loc.add_argument("--no-heading", action="store_true", help="skip the heading search")
+    loc.add_argument(
+        "--heading-angles",
+        default="-5,-4,-3,-2,-1,0,1,2,3,4,5",
+        metavar="DEG,...",
+        help="rotations of the live image tried by the heading search, deg (default: the "
+        "paper's -5..5 in 1 deg steps; -4,-2,0,2,4 halves the time)",
+    )
     loc.add_argument("--threads", type=int, default=2, help="encoder threads (default: 2)")
     loc.add_argument("--every", type=int, default=1, help="localize every n-th frame")
     loc.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")

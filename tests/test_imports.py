@@ -41,6 +41,9 @@ def test_factors_imports_neither_torch_cv2_nor_rerun() -> None:
         "geonav.retrieval",
         "geonav.evaluate",
         "geonav.map_train",
+        "geonav.calibration",
+        "geonav.visual_odometry",
+        "geonav.fuse",
     ],
 )
 def test_online_path_does_not_import_torch_or_rerun(module: str) -> None:

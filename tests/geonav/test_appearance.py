@@ -11,6 +11,8 @@ from geonav.appearance import (
     Lighting,
     SensorEffects,
     apply_sensor,
+    augment_view,
+    augment_views,
     condition_lighting,
     no_effects,
     relight,
@@ -266,3 +268,22 @@ def test_slope_steeper_than_the_sun_shadows_itself() -> None:
     mask = shadow_mask(ramp, 0.5, 0.0, 20.0)
     assert mask[:, :-1].max() < 0.01
     assert mask[:, -1].min() > 0.99  # the crest sees the sun
+
+
+def test_augment_view_matches_a_grey_scene_relit_and_sensed() -> None:
+    view = np.tile(np.linspace(20, 230, 64).astype(np.uint8), (32, 1))
+    # Without sensor effects, a grey pixel relit is what relight gives its grey RGB, in luma.
+    rgb = relight(np.repeat(view[:, :, None], 3, axis=2), condition_lighting("evening"))
+    expected = np.rint(rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32))
+    a = augment_view(view, "evening", np.random.default_rng(0))
+    b = augment_view(view, "evening", np.random.default_rng(0))
+    assert np.array_equal(a, b)  # seeded
+    # Sensor noise, blur, vignetting and JPEG around the relit values: close, not equal.
+    centre = (slice(8, 24), slice(16, 48))
+    diff = a[centre].astype(float) - expected[centre]
+    assert 0 < np.abs(diff).mean() < 8
+    # Evening is darker than noon for the same scene.
+    noon = augment_view(view, "noon", np.random.default_rng(0))
+    assert a.mean() < noon.mean()
+    batch = augment_views(np.stack([view] * 12), np.random.default_rng(1))
+    assert batch.shape == (12, 32, 64) and len({int(x.mean()) for x in batch}) > 2

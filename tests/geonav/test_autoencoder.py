@@ -285,7 +285,7 @@ def test_scores_between_epochs_can_pick_mid_epoch_weights(
 ) -> None:
     # 16 views, batch 8: 2 steps per epoch; scored every step. The best is step 3 (epoch 2,
     # mid-epoch), and two worse evaluations after it stop the run.
-    scores = iter([0.1, 0.2, 0.8, 0.3, 0.4, 0.9])
+    scores = iter([0.0, 0.1, 0.2, 0.8, 0.3, 0.4, 0.9])
     snapshots: list[dict[str, torch.Tensor]] = []
 
     def score(model: Autoencoder) -> float:
@@ -294,8 +294,25 @@ def test_scores_between_epochs_can_pick_mid_epoch_weights(
 
     cfg = replace(TINY, epochs=5, patience=2, score_every=1)
     r = train_autoencoder(views[:16], views[40:], cfg, tmp_path, score_fn=score)
-    assert [e["step"] for e in r.scores] == [1, 2, 3, 4, 5]
+    assert [e["step"] for e in r.scores] == [0, 1, 2, 3, 4, 5]  # the initialisation first
     assert r.best_step == 3 and r.best_epoch == 2 and r.best_score == 0.8
     assert r.epochs_run == 3  # stopped in epoch 3, after step 5
     for k, v in r.model.state_dict().items():
-        torch.testing.assert_close(v, snapshots[2][k], rtol=0, atol=0)
+        torch.testing.assert_close(v, snapshots[3][k], rtol=0, atol=0)
+
+
+def test_lcn_encoder_exports_its_normalisation(views: np.ndarray, tmp_path: Path) -> None:
+    cfg = replace(TINY, input_norm="lcn")
+    torch.manual_seed(2)
+    model = Autoencoder(cfg).eval()
+    enc = OnnxEncoder(export_onnx(model, tmp_path / "e.onnx"))
+    assert enc.input_norm == "lcn"
+    diff = np.abs(enc.encode(views[:5]) - encode_torch(model, views[:5]))
+    assert diff.max() <= 1e-4
+    # LCN ignores a smooth brightness ramp (vignetting, exposure): the codes barely move.
+    ramp = np.linspace(0.6, 1.0, W, dtype=np.float32)[None, None, :]
+    dimmed = np.clip(views[:5] * ramp, 0, 255).astype(np.uint8)
+    cos = np.sum(enc.encode(views[:5]) * enc.encode(dimmed), axis=1)
+    unit = OnnxEncoder(export_onnx(Autoencoder(TINY).eval(), tmp_path / "u.onnx"))
+    cos_unit = np.sum(unit.encode(views[:5]) * unit.encode(dimmed), axis=1)
+    assert unit.input_norm == "unit" and cos.min() > cos_unit.min()
