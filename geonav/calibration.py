@@ -20,11 +20,13 @@ from __future__ import annotations
 import json
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from geonav.appearance import CONDITIONS, apply_sensor, condition_lighting, sensor_preset
 from geonav.evaluate import wrap
@@ -70,6 +72,31 @@ class FixCalibration:
         }
 
 
+def live_renderer(
+    refmap: ReferenceMap, seed: int
+) -> Callable[[npt.NDArray[np.float64]], npt.NDArray[np.uint8]]:
+    """A renderer of poses as a flight would see them.
+
+    The k-th pose is rendered under the k-th of the six lighting conditions (cyclically:
+    relit orthophoto, shadows where heights exist) with that condition's sensor effects.
+    """
+
+    def render(poses: npt.NDArray[np.float64]) -> npt.NDArray[np.uint8]:
+        rng = np.random.default_rng([seed, 2])
+        out = np.empty((len(poses), refmap.camera.height_px, refmap.camera.width_px), np.uint8)
+        for c, cond in enumerate(CONDITIONS):
+            idx = np.arange(c, len(poses), len(CONDITIONS))
+            if not len(idx):
+                continue
+            r = Renderer(refmap.ortho, refmap.camera, refmap.altitude_m, condition_lighting(cond))
+            fx = sensor_preset(cond)
+            for i in idx:
+                out[i] = apply_sensor(r.render(poses[i]), fx, rng)
+        return out
+
+    return render
+
+
 def calibrate_fix_covariance(
     refmap: ReferenceMap,
     n: int = 300,
@@ -94,30 +121,23 @@ def calibrate_fix_covariance(
     poses, stations = random_live_poses(
         path, n, seed, lateral_m=lateral, station_ranges_m=station_ranges_m
     )
-    rng = np.random.default_rng(seed)
     loc = Localizer(refmap, config=config, threads=threads)
+    live = live_renderer(refmap, seed)(poses)
     d2, yaw_z2, err2 = [], [], []
     accepted = gross = 0
-    for c, cond in enumerate(CONDITIONS):
-        idx = np.arange(c, n, len(CONDITIONS))
-        if not len(idx):
+    for i in range(n):
+        fix = loc.localize(live[i], float(stations[i]))
+        if not fix.accepted:
             continue
-        r = Renderer(refmap.ortho, refmap.camera, refmap.altitude_m, condition_lighting(cond))
-        fx = sensor_preset(cond)
-        for i in idx:
-            live = apply_sensor(r.render(poses[i]), fx, rng)
-            fix = loc.localize(live, float(stations[i]))
-            if not fix.accepted:
-                continue
-            accepted += 1
-            d = fix.world_xy - poses[i, :2]
-            if math.hypot(*d) > GROSS_ERROR_M:
-                gross += 1
-                continue
-            d2.append(float(d @ np.linalg.solve(fix.cov_xy_m2, d)))
-            err2.append(float(d @ d))
-            if fix.has_heading and fix.std_yaw_rad > 0:
-                yaw_z2.append(float(wrap(fix.yaw_rad - poses[i, 2]) / fix.std_yaw_rad) ** 2)
+        accepted += 1
+        d = fix.world_xy - poses[i, :2]
+        if math.hypot(*d) > GROSS_ERROR_M:
+            gross += 1
+            continue
+        d2.append(float(d @ np.linalg.solve(fix.cov_xy_m2, d)))
+        err2.append(float(d @ d))
+        if fix.has_heading and fix.std_yaw_rad > 0:
+            yaw_z2.append(float(wrap(fix.yaw_rad - poses[i, 2]) / fix.std_yaw_rad) ** 2)
     nees = float(np.mean(d2)) if d2 else math.nan
     cal = FixCalibration(
         cov_scale=nees / 2.0 if d2 else 1.0,

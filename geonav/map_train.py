@@ -24,13 +24,12 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
-from geonav.appearance import CONDITIONS, apply_sensor, condition_lighting, sensor_preset
+from geonav.calibration import live_renderer
 from geonav.codestore import write_codes
 from geonav.encoder import Encoder, OnnxEncoder, PcaEncoder, fit_whitening
 from geonav.errors import InputError
 from geonav.path import PathPolyline
 from geonav.refmap import ReferenceMap
-from geonav.render import Renderer
 from geonav.retrieval import HeldOutRetrieval, station_ranges
 
 logger = logging.getLogger(__name__)
@@ -244,31 +243,6 @@ def _train_map(
         return write_codes(root, enc_file, encoder_kind, codes, dtype=code_dtype, info=info)
 
 
-def _live_renderer(
-    refmap: ReferenceMap, seed: int
-) -> Callable[[npt.NDArray[np.float64]], npt.NDArray[np.uint8]]:
-    """A renderer of poses as a flight would see them.
-
-    The k-th pose is rendered under the k-th of the six lighting conditions (cyclically:
-    relit orthophoto, shadows where heights exist) with that condition's sensor effects.
-    """
-
-    def render(poses: npt.NDArray[np.float64]) -> npt.NDArray[np.uint8]:
-        rng = np.random.default_rng([seed, 2])
-        out = np.empty((len(poses), refmap.camera.height_px, refmap.camera.width_px), np.uint8)
-        for c, cond in enumerate(CONDITIONS):
-            idx = np.arange(c, len(poses), len(CONDITIONS))
-            if not len(idx):
-                continue
-            r = Renderer(refmap.ortho, refmap.camera, refmap.altitude_m, condition_lighting(cond))
-            fx = sensor_preset(cond)
-            for i in idx:
-                out[i] = apply_sensor(r.render(poses[i]), fx, rng)
-        return out
-
-    return render
-
-
 def _train_ae(
     refmap: ReferenceMap,
     views: npt.NDArray[np.uint8],
@@ -315,7 +289,7 @@ def _train_ae(
         path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
         try:
             check = HeldOutRetrieval.build(
-                refmap.grid, path, _live_renderer(refmap, cfg.seed), station[val], seed=cfg.seed + 1
+                refmap.grid, path, live_renderer(refmap, cfg.seed), station[val], seed=cfg.seed + 1
             )
         except ValueError as exc:  # a path too short for a +-4 m window: select by loss
             logger.warning("no held-out retrieval check (%s); selecting by validation loss", exc)
