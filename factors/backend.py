@@ -196,15 +196,10 @@ def _merged(new_values: gtsam.Values, current: gtsam.Values) -> gtsam.Values:
 # -- iSAM2 -----------------------------------------------------------------------------------
 
 
-class Isam2Backend:
-    """Full-history iSAM2."""
+class _Recovering:
+    """What the back ends share: the recovery state and what it did."""
 
-    def __init__(self, config: IsamConfig | None = None) -> None:
-        self.config = config or IsamConfig()
-        self._recovery = Recovery(self.config.factorization, self.config.recovery)
-        self._isam = gtsam.ISAM2(_isam_params(self.config, self._recovery.factorization))
-        self._factors = gtsam.NonlinearFactorGraph()
-        self._values = gtsam.Values()
+    _recovery: Recovery
 
     @property
     def recoveries(self) -> list[str]:
@@ -215,6 +210,17 @@ class Isam2Backend:
     def factorization(self) -> str:
         """The factorization in use now (CHOLESKY may have been switched to QR)."""
         return self._recovery.factorization
+
+
+class Isam2Backend(_Recovering):
+    """Full-history iSAM2."""
+
+    def __init__(self, config: IsamConfig | None = None) -> None:
+        self.config = config or IsamConfig()
+        self._recovery = Recovery(self.config.factorization, self.config.recovery)
+        self._isam = gtsam.ISAM2(_isam_params(self.config, self._recovery.factorization))
+        self._factors = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
 
     @property
     def isam(self) -> gtsam.ISAM2:
@@ -274,7 +280,7 @@ class Isam2Backend:
 # -- fixed lag -------------------------------------------------------------------------------
 
 
-class FixedLagBackend:
+class FixedLagBackend(_Recovering):
     """gtsam.IncrementalFixedLagSmoother over the last `FixedLagConfig.lag_s` seconds."""
 
     def __init__(self, config: FixedLagConfig | None = None) -> None:
@@ -290,16 +296,6 @@ class FixedLagBackend:
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         params = _isam_params(self.config.isam, self._recovery.factorization)
         return gtsam.IncrementalFixedLagSmoother(self.config.lag_s, params)
-
-    @property
-    def recoveries(self) -> list[str]:
-        """What was done to recover from indeterminate systems, in order."""
-        return list(self._recovery.log)
-
-    @property
-    def factorization(self) -> str:
-        """The factorization in use now."""
-        return self._recovery.factorization
 
     @property
     def smoother(self) -> gtsam.IncrementalFixedLagSmoother:
@@ -388,7 +384,7 @@ class FixedLagBackend:
 # -- batch -----------------------------------------------------------------------------------
 
 
-class BatchBackend:
+class BatchBackend(_Recovering):
     """Offline smoothing: Levenberg-Marquardt over every factor added so far."""
 
     def __init__(self, config: BatchConfig | None = None) -> None:
@@ -400,11 +396,6 @@ class BatchBackend:
         self._marginals: gtsam.ISAM2 | None = None
         self.iterations = 0
         """LM iterations of the last update."""
-
-    @property
-    def recoveries(self) -> list[str]:
-        """What was done to recover from indeterminate systems, in order."""
-        return list(self._recovery.log)
 
     @property
     def graph(self) -> gtsam.NonlinearFactorGraph:
