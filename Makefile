@@ -35,6 +35,7 @@ bench: $(STAMP)  ## benchmarks; each prints JSON
 	$(PY) bench/localizer.py
 	$(PY) bench/backend.py
 	$(PY) bench/kitti.py
+	$(PY) bench/nav.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .ruff_cache .mypy_cache

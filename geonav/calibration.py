@@ -39,6 +39,9 @@ from geonav.retrieval import random_live_poses
 
 logger = logging.getLogger(__name__)
 
+DEROTATE_SIGMA_DEG = 0.3
+"""Heading error of the prediction the calibration views are turned by [deg] (the fused
+heading's RMSE on the demo and turku flights is 0.1-0.2 deg)."""
 GROSS_ERROR_M = 3.0
 """Fixes further than this from the truth do not enter the calibration [m]."""
 
@@ -62,6 +65,8 @@ class FixCalibration:
     rmse_m: float
     """Horizontal RMSE of the accepted fixes used [m]."""
     conditions: tuple[str, ...] = CONDITIONS
+    derotated: bool = False
+    """The views were turned by their predicted heading offset (as the navigator does)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (NaN -> None)."""
@@ -104,8 +109,14 @@ def calibrate_fix_covariance(
     station_ranges_m: list[tuple[float, float]] | None = None,
     config: LocalizerConfig | None = None,
     threads: int = 2,
+    derotate: bool = True,
 ) -> FixCalibration:
     """Localize `n` rendered live views and fit the covariance scales (module docstring).
+
+    With `derotate` (the default) each view is localized as the navigator does it, turned
+    by its heading's offset from the path tangent as a prediction would give it (the true
+    offset plus N(0, `DEROTATE_SIGMA_DEG`)); otherwise as ``geonav localize`` does,
+    unturned.
 
     Args:
         refmap: An opened map with codes.
@@ -115,6 +126,7 @@ def calibrate_fix_covariance(
             default the whole path.
         config: Localizer settings (default: the localizer's defaults).
         threads: Encoder threads.
+        derotate: Turn the live views by their predicted heading offset first.
     """
     path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
     lateral = min(4.0, refmap.grid.config.lateral_m)
@@ -125,8 +137,13 @@ def calibrate_fix_covariance(
     live = live_renderer(refmap, seed)(poses)
     d2, yaw_z2, err2 = [], [], []
     accepted = gross = 0
+    tangent = path.tangent_yaw_at(stations)
+    rng = np.random.default_rng(seed + 7)
+    offsets = wrap(poses[:, 2] - tangent) + np.radians(DEROTATE_SIGMA_DEG) * rng.normal(size=n)
     for i in range(n):
-        fix = loc.localize(live[i], float(stations[i]))
+        fix = loc.localize(
+            live[i], float(stations[i]), yaw_offset_rad=float(offsets[i]) if derotate else 0.0
+        )
         if not fix.accepted:
             continue
         accepted += 1
@@ -147,6 +164,7 @@ def calibrate_fix_covariance(
         gross=gross,
         views=n,
         rmse_m=float(np.sqrt(np.mean(err2))) if err2 else math.nan,
+        derotated=derotate,
     )
     logger.info(
         "calibration: %d/%d accepted, mean NEES %.3f -> covariance scale %.4f, yaw %.3f",
@@ -184,4 +202,5 @@ def stored_calibration(refmap: ReferenceMap) -> FixCalibration | None:
         views=int(d.get("views", 0)),
         rmse_m=nan if d.get("rmse_m") is None else float(d["rmse_m"]),
         conditions=tuple(d.get("conditions", CONDITIONS)),
+        derotated=bool(d.get("derotated", False)),
     )

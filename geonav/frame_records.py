@@ -46,6 +46,9 @@ class FixStatus(enum.Enum):
     """The window is empty: the predicted station lies outside the reference grid."""
     DEGENERATE_COV = "degenerate_cov"
     """Non-finite weights or a covariance that is not finite, symmetric and positive definite."""
+    REJECTED_GATE = "rejected_gate"
+    """The navigator's chi-square gate refused it against the prediction (set by displays;
+    the localizer itself never returns it)."""
 
     @property
     def accepted(self) -> bool:
@@ -129,6 +132,12 @@ class LocalizerFix:
     """Per-stage wall time [ms]."""
     method: str = "kernel"
     """Which localizer made it: ``kernel`` or ``nid``."""
+    yaw_offset_rad: float = 0.0
+    """The live image was turned by this before the comparison (the predicted heading minus
+    the path tangent), CCW [rad]; `yaw_rad` includes it."""
+    search_window: tuple[int, int] | None = None
+    """Reference indices [start, stop) of the coarse search that centred `window` on its
+    best reference (an uncertain prediction); None: no coarse search."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.status, FixStatus):
@@ -157,6 +166,8 @@ class LocalizerFix:
         set_(self, "heading_weights", hw)
         start, stop = (int(v) for v in self.window)
         set_(self, "window", (start, stop))
+        if self.search_window is not None:
+            set_(self, "search_window", (int(self.search_window[0]), int(self.search_window[1])))
         set_(self, "timings_ms", {str(k): float(v) for k, v in self.timings_ms.items()})
 
     @property
@@ -196,6 +207,8 @@ class LocalizerFix:
             "heading_angles_rad": self.heading_angles_rad,
             "heading_weights": self.heading_weights,
             "timings_ms": dict(self.timings_ms),
+            "search_window": None if self.search_window is None else list(self.search_window),
+            "yaw_offset_rad": float(self.yaw_offset_rad),
         }
         out: dict[str, Any] = {k: _jsonable(v) for k, v in d.items()}
         out["timings_ms"] = {k: _jsonable(v) for k, v in self.timings_ms.items()}
@@ -232,6 +245,10 @@ class LocalizerFix:
                 heading_weights=np.asarray(_unnull(d.get("heading_weights", [])), np.float64),
                 timings_ms={k: _unnull(v) for k, v in d.get("timings_ms", {}).items()},
                 method=str(d.get("method", "kernel")),
+                yaw_offset_rad=float(d.get("yaw_offset_rad") or 0.0),
+                search_window=None
+                if d.get("search_window") is None
+                else (int(d["search_window"][0]), int(d["search_window"][1])),
             )
         except (KeyError, TypeError, IndexError) as exc:
             raise ValueError(f"malformed localizer record: {exc!r}") from None

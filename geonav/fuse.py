@@ -82,6 +82,7 @@ from factors.noise_models import (
     yaw_gradient,
     yaw_of,
 )
+from factors.odometry import planar_odometry_factor
 from geonav.errors import GeonavError
 from geonav.records import (
     Alignment,
@@ -271,17 +272,102 @@ class _Keyframe:
     accepted: bool = False
     gate_d2: float = math.nan
     step_ms: float = math.nan
+    odometry: tuple[float, float, float, FloatArray] | None = None  # from the previous keyframe
+
+
+class GrowingFixes:
+    """A fix table that grows one row at a time (amortised O(1)), for online use.
+
+    It has the columns of `geonav.records.FixTable` as arrays over the rows so far.
+    """
+
+    _COLUMNS = (
+        "x_m",
+        "y_m",
+        "std_x_m",
+        "std_y_m",
+        "yaw_rad",
+        "std_yaw_rad",
+        "z_m",
+        "std_z_m",
+        "cov_xy_m2",
+    )
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self._n = 0
+        self._t = np.zeros(capacity, np.int64)
+        self._cols = {c: np.full(capacity, np.nan) for c in self._COLUMNS}
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getattr__(self, name: str) -> npt.NDArray[np.generic]:
+        cols = self.__dict__.get("_cols")
+        if cols is not None and name in cols:
+            out: npt.NDArray[np.generic] = cols[name][: self._n]
+            return out
+        raise AttributeError(name)
+
+    @property
+    def t_ns(self) -> I64Array:
+        """Fix times [ns]."""
+        return self._t[: self._n]
+
+    def append(
+        self,
+        t_ns: int,
+        world_xy: npt.ArrayLike,
+        cov_xy_m2: npt.ArrayLike,
+        yaw_rad: float = math.nan,
+        std_yaw_rad: float = math.nan,
+        z_m: float = math.nan,
+        std_z_m: float = math.nan,
+    ) -> int:
+        """Add a fix; returns its row."""
+        if self._n == len(self._t):
+            cap = 2 * len(self._t)
+            self._t = np.resize(self._t, cap)
+            for c in self._COLUMNS:
+                grown = np.full(cap, np.nan)
+                grown[: self._n] = self._cols[c][: self._n]
+                self._cols[c] = grown
+        i = self._n
+        xy = np.asarray(world_xy, dtype=np.float64).reshape(2)
+        cov = np.asarray(cov_xy_m2, dtype=np.float64).reshape(2, 2)
+        self._t[i] = int(t_ns)
+        row = {
+            "x_m": xy[0],
+            "y_m": xy[1],
+            "std_x_m": math.sqrt(cov[0, 0]),
+            "std_y_m": math.sqrt(cov[1, 1]),
+            "yaw_rad": yaw_rad,
+            "std_yaw_rad": std_yaw_rad,
+            "cov_xy_m2": 0.5 * (cov[0, 1] + cov[1, 0]),
+            "z_m": z_m,
+            "std_z_m": std_z_m,
+        }
+        for c, v in row.items():
+            self._cols[c][i] = v
+        self._n += 1
+        return i
+
+    def cov_xy(self, i: int) -> FloatArray:
+        """Covariance of fix i's x, y (2, 2) [m^2]."""
+        c = float(self._cols["cov_xy_m2"][i])
+        sx, sy = float(self._cols["std_x_m"][i]), float(self._cols["std_y_m"][i])
+        return np.array([[sx * sx, c], [c, sy * sy]])
 
 
 class _Fuser:
     def __init__(
         self,
         imu: ImuBlock,
-        fixes: FixTable,
+        fixes: FixTable | GrowingFixes,
         altitude: AltitudeBlock | None,
         imu_noise: ImuNoise,
         cfg: FuseConfig,
         body_T_imu: gtsam.Pose3 | None,
+        keep_graph: bool = True,
     ) -> None:
         self.cfg = cfg
         self.fixes = fixes
@@ -290,6 +376,7 @@ class _Fuser:
         self.stream = ImuStream(imu.t_ns, imu.gyro_radps, imu.accel_mps2)
         self.body_R_imu = np.eye(3) if body_T_imu is None else body_T_imu.rotation().matrix()
         self.params = preintegration_params(self.noise, body_T_imu, cfg.gravity_mps2)
+        self.keep_graph = keep_graph
         self.graph = gtsam.NonlinearFactorGraph()  # every factor, for offline smoothing
         self.backend: FixedLagBackend | Isam2Backend = (
             FixedLagBackend(cfg.fixed_lag)
@@ -300,6 +387,11 @@ class _Fuser:
         self.rejections = 0
         self.last_accepted_ns = 0
         self.batch_recoveries: list[str] = []
+        # incremental state (`begin`, `push`)
+        self.alignment: Alignment | None = None
+        self.pending: list[_Keyframe] = []  # buffered until the start-up solution
+        self.last: _Keyframe | None = None  # the newest solved keyframe
+        self.n_keyframes = 0
 
     # -- factors ---------------------------------------------------------------------------
 
@@ -335,6 +427,13 @@ class _Fuser:
         g = gtsam.NonlinearFactorGraph()
         if kf.pim is not None:
             g.add(combined_imu_factor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), kf.pim))
+        if kf.odometry is not None and k > 0:
+            dx, dy, dyaw, cov3 = kf.odometry
+            g.add(
+                planar_odometry_factor(
+                    X(k - 1), X(k), dx, dy, dyaw, cov3, loss="huber", loss_k=self.cfg.fix_loss_k
+                )
+            )
         if kf.fix >= 0 and with_fix:
             for factor in self._fix_factor(kf.fix, robust).built_in(X(k), ref):
                 g.add(factor)
@@ -547,7 +646,8 @@ class _Fuser:
             fk = gtsam.NonlinearFactorGraph(factors[k])
             if k == 0:
                 fk.push_back(priors)
-            self.graph.push_back(fk)
+            if self.keep_graph:
+                self.graph.push_back(fk)
             self.backend.add(fk, values, self._stamps(k, kf.t_ns))
             self.backend.update()
             kf.step_ms = (time.perf_counter() - t_start) * 1e3
@@ -578,6 +678,7 @@ class _Fuser:
         cov[0:2, 0:2] += (r @ pre[3:6, 3:6] @ r.T)[0:2, 0:2]
         g = yaw_gradient(pose.rotation())
         cov[2, 2] += float(g @ pre[0:3, 0:3] @ g)
+        cov = 0.5 * (cov + cov.T)  # GTSAM's marginals are symmetric to rounding only
         return cov[:n, :n]
 
     def _step(self, k: int, prev: _Keyframe, kf: _Keyframe) -> None:
@@ -615,12 +716,146 @@ class _Fuser:
         if with_fix:
             self.last_accepted_ns = kf.t_ns
         g = self._factors(k, kf, pred.attitude(), with_fix, robust)
-        self.graph.push_back(g)
+        if self.keep_graph:
+            self.graph.push_back(g)
         self.backend.add(g, self._values(k, pred, prev.bias), self._stamps(k, kf.t_ns))
         self.backend.update()
         self._record(k, kf)
 
     # -- the run ---------------------------------------------------------------------------
+
+    def begin(self, t0_ns: int) -> None:
+        """Start at the first keyframe (the first fix): roll, pitch and statics from gravity."""
+        stream, acfg = self.stream, self.cfg.alignment
+        self.t0_ns = int(t0_ns)
+        w_end = min(self.t0_ns + round(acfg.gravity_window_s * 1e9), stream.t1_ns)
+        if w_end <= self.t0_ns:
+            raise AlignmentError("the IMU ends at the first fix; nothing to integrate")
+        acc, gyr, acc_std = stream.stats(self.t0_ns, w_end)
+        f_body = self.body_R_imu @ acc
+        self._rp = attitude_from_gravity(f_body)
+        self._static = (
+            acc_std < acfg.static_accel_std_mps2
+            and float(np.linalg.norm(gyr)) < acfg.static_gyro_radps
+        )
+        self._gyro_bias = gyr.copy() if self._static else np.zeros(3)
+        logger.info(
+            "start at %d ns: roll %.2f deg, pitch %.2f deg from gravity, %s",
+            self.t0_ns,
+            math.degrees(self._rp.roll()),
+            math.degrees(self._rp.pitch()),
+            "static" if self._static else "moving",
+        )
+        self._bias0 = gtsam.imuBias.ConstantBias(np.zeros(3), self._gyro_bias)
+        self._cum_pim = self._new_pim(self._bias0)
+        self._nav0 = gtsam.NavState(gtsam.Pose3(self._rp, np.zeros(3)), np.zeros(3))
+        self._cum = [self._nav0]
+
+    @property
+    def started(self) -> bool:
+        """True once the start-up solution exists (every later keyframe is solved at once)."""
+        return self.alignment is not None
+
+    def preintegrate(self, t_ns: int) -> gtsam.PreintegratedCombinedMeasurements | None:
+        """The IMU from the newest keyframe to `t_ns` (None before the first keyframe)."""
+        prev = self.last if self.started else (self.pending[-1] if self.pending else None)
+        if prev is None:
+            return None
+        bias = prev.bias if prev.bias is not None else self._bias0
+        pim = self._new_pim(bias)
+        self.stream.integrate(pim, prev.t_ns, t_ns)
+        return pim
+
+    def predict(
+        self, t_ns: int
+    ) -> tuple[gtsam.NavState, FloatArray, gtsam.PreintegratedCombinedMeasurements] | None:
+        """The IMU prediction at `t_ns` from the newest solved keyframe.
+
+        Returns:
+            The state, its (x, y, yaw) covariance (world, 3x3) and the preintegration
+            (give it to `push`); None before the start-up solution.
+        """
+        if not self.started:
+            return None
+        prev = self.last
+        assert prev is not None and prev.state is not None and prev.bias is not None  # noqa: S101
+        pim = self.preintegrate(t_ns)
+        assert pim is not None  # noqa: S101
+        pred = pim.predict(prev.state, prev.bias)
+        cov = self._predicted_cov(prev, _Keyframe(t_ns, -1, pim), 3)
+        return pred, cov, pim
+
+    def push(
+        self,
+        t_ns: int,
+        row: int,
+        pim: gtsam.PreintegratedCombinedMeasurements | None = None,
+        odometry: tuple[float, float, float, FloatArray] | None = None,
+        force: bool = False,
+    ) -> list[_Keyframe]:
+        """Add the keyframe at `t_ns` with fix `row` (-1: none).
+
+        Args:
+            t_ns: Keyframe time, after the previous one's [ns].
+            row: The fix's row in the fix table, or -1.
+            pim: The IMU since the previous keyframe (from `predict`), or None to integrate.
+            odometry: Planar motion (dx, dy, dyaw, 3x3 cov) from the previous keyframe, in
+                its body frame, or None.
+            force: Before start-up: align now with what there is (the last keyframe).
+
+        Returns:
+            The keyframes solved by this call, in time order: this one once running; the
+            whole buffer when the start-up solution is found; none while buffering.
+        """
+        t_start = time.perf_counter()
+        if self.n_keyframes == 0:
+            if row < 0:
+                raise ValueError("the first keyframe must have a fix")
+            self.begin(t_ns)
+        elif pim is None:
+            pim = self.preintegrate(t_ns)
+        kf = _Keyframe(int(t_ns), int(row), pim if self.n_keyframes else None)
+        kf.odometry = odometry if self.n_keyframes else None
+        k = self.n_keyframes
+        self.n_keyframes += 1
+        if not self.started:
+            self.pending.append(kf)
+            if k > 0:
+                self.stream.integrate(self._cum_pim, self.pending[-2].t_ns, kf.t_ns)
+                self._cum.append(self._cum_pim.predict(self._nav0, self._bias0))
+            if row >= 0 or force:
+                self.alignment = self._align(
+                    self.pending, self._cum, self._static, self._rp, self._gyro_bias, force
+                )
+            if self.alignment is not None:
+                self.alignment = self._start(self.pending, self.alignment)
+                out, self.pending = self.pending, []
+                self.last = out[-1]
+                return out
+            kf.step_ms = (time.perf_counter() - t_start) * 1e3
+            return []
+        assert self.last is not None  # noqa: S101
+        self._step(k, self.last, kf)
+        kf.step_ms = (time.perf_counter() - t_start) * 1e3
+        self.last = kf
+        return [kf]
+
+    def force_start(self) -> list[_Keyframe]:
+        """Before start-up: align with the buffered keyframes now (the end of a flight).
+
+        Raises:
+            AlignmentError: The buffered fixes do not give a heading.
+        """
+        if self.started or not self.pending:
+            return []
+        self.alignment = self._align(
+            self.pending, self._cum, self._static, self._rp, self._gyro_bias, True
+        )
+        assert self.alignment is not None  # noqa: S101
+        self.alignment = self._start(self.pending, self.alignment)
+        out, self.pending = self.pending, []
+        self.last = out[-1]
+        return out
 
     def run(self, progress: bool) -> tuple[list[_Keyframe], Alignment, int]:
         stream, cfg = self.stream, self.cfg
@@ -632,64 +867,16 @@ class _Fuser:
             logger.warning("%d fixes lie outside the IMU's time span and are not used", dropped)
         if not len(times):
             raise AlignmentError("no fix lies within the IMU's time span")
-        self.t0_ns = int(times[0])
-        acfg = cfg.alignment
-        w_end = min(self.t0_ns + round(acfg.gravity_window_s * 1e9), stream.t1_ns)
-        if w_end <= self.t0_ns:
-            raise AlignmentError("the IMU ends at the first fix; nothing to integrate")
-        acc, gyr, acc_std = stream.stats(self.t0_ns, w_end)
-        f_body = self.body_R_imu @ acc
-        rp = attitude_from_gravity(f_body)
-        static = (
-            acc_std < acfg.static_accel_std_mps2
-            and float(np.linalg.norm(gyr)) < acfg.static_gyro_radps
-        )
-        gyro_bias = gyr.copy() if static else np.zeros(3)
-        logger.info(
-            "start at %d ns: roll %.2f deg, pitch %.2f deg from gravity, %s",
-            self.t0_ns,
-            math.degrees(rp.roll()),
-            math.degrees(rp.pitch()),
-            "static" if static else "moving",
-        )
-        bias0 = gtsam.imuBias.ConstantBias(np.zeros(3), gyro_bias)
         kfs: list[_Keyframe] = []
-        cum_pim = self._new_pim(bias0)
-        cum = [gtsam.NavState(gtsam.Pose3(rp, np.zeros(3)), np.zeros(3))]
-        nav0 = cum[0]
-        alignment: Alignment | None = None
         bar = tqdm(total=len(times), desc="fuse", unit="kf", disable=not progress, leave=False)
         for k in range(len(times)):
-            t_ns, row = int(times[k]), int(rows[k])
-            t_start = time.perf_counter()
-            pim = None
-            if k > 0:
-                prev = kfs[-1]
-                bias = prev.bias if prev.bias is not None else bias0
-                pim = self._new_pim(bias)
-                stream.integrate(pim, prev.t_ns, t_ns)
-            kf = _Keyframe(t_ns, row, pim)
-            kfs.append(kf)
-            if alignment is None:
-                if k > 0:
-                    stream.integrate(cum_pim, kfs[-2].t_ns, t_ns)
-                    cum.append(cum_pim.predict(nav0, bias0))
-                last = k == len(times) - 1
-                if row >= 0 or last:
-                    alignment = self._align(kfs, cum, static, rp, gyro_bias, force=last)
-                if alignment is not None:
-                    alignment = self._start(kfs, alignment)
-                    bar.update(len(kfs))
-                    continue
-                kf.step_ms = (time.perf_counter() - t_start) * 1e3
-                continue
-            self._step(k, kfs[-2], kf)
-            kf.step_ms = (time.perf_counter() - t_start) * 1e3
-            bar.update(1)
+            done = self.push(int(times[k]), int(rows[k]), force=k == len(times) - 1)
+            kfs.extend(done)
+            bar.update(len(done))
         bar.close()
-        if alignment is None:
+        if self.alignment is None:
             raise AlignmentError("could not find the initial heading")
-        return kfs, alignment, dropped
+        return kfs, self.alignment, dropped
 
     def smooth(self, kfs: list[_Keyframe]) -> float:
         """Offline: batch LM over every factor from the online states; replaces the states."""

@@ -490,18 +490,43 @@ class Localizer:
         self._angles_deg = angles
         self._angles_rad = np.radians(angles)
         self._nonzero = angles != 0.0
+        self.last_weights: FloatArray = np.zeros(0)
+        """Kernel weights over the window of the last call (for displays)."""
 
-    def localize(self, live_u8: npt.ArrayLike, station_m: float, t_ns: int = 0) -> LocalizerFix:
+    def localize(
+        self,
+        live_u8: npt.ArrayLike,
+        station_m: float,
+        t_ns: int = 0,
+        search_half_m: float | None = None,
+        yaw_offset_rad: float = 0.0,
+    ) -> LocalizerFix:
         """Localize a live image in the window around a predicted station.
+
+        With `search_half_m` wider than the window, the search has two stages on the one
+        encoding of the live image: the best reference within +-search_half_m of the
+        station (a coarse search, for an uncertain prediction), then the usual
+        +-`LocalizerConfig.window_half_m` window around that reference's station.
 
         Args:
             live_u8: The live image, uint8 (H, W) at the map camera's size.
             station_m: Predicted along-track station [m].
             t_ns: Frame time [ns].
+            search_half_m: Half length of the coarse search [m]; None or not wider than
+                the window: no coarse stage.
+            yaw_offset_rad: The predicted heading minus the path tangent, CCW [rad]: the
+                live image is first turned by it to look as the references do (their
+                heading is the tangent), and the heading found includes it. Kernel
+                weights fall fast with a heading difference (a few degrees cost accuracy,
+                a turn's tens lose the fix), so a navigator that knows its heading gives it.
         """
         t0 = time.perf_counter_ns()
-        window = self.refmap.window(station_m, self.config.window_half_m)
-        return self._run(live_u8, window, t_ns, float(station_m), t0)
+        half = self.config.window_half_m
+        coarse = None
+        if search_half_m is not None and search_half_m > half:
+            coarse = self.refmap.window(station_m, search_half_m)
+        window = self.refmap.window(station_m, half)
+        return self._run(live_u8, window, t_ns, float(station_m), t0, coarse, yaw_offset_rad)
 
     def localize_window(
         self,
@@ -527,12 +552,25 @@ class Localizer:
         return float(self.path.tangent_yaw_at(station)[0])
 
     def _run(
-        self, live_u8: npt.ArrayLike, window: slice, t_ns: int, station_m: float, t0: int
+        self,
+        live_u8: npt.ArrayLike,
+        window: slice,
+        t_ns: int,
+        station_m: float,
+        t0: int,
+        coarse: slice | None = None,
+        yaw_offset_rad: float = 0.0,
     ) -> LocalizerFix:
         cfg = self.config
         live = np.asarray(live_u8)
         if live.dtype != np.uint8 or live.shape != self._hw:
             raise ValueError(f"live image must be uint8 {self._hw}, got {live.dtype} {live.shape}")
+        offset = float(yaw_offset_rad) if math.isfinite(yaw_offset_rad) else 0.0
+        if offset != 0.0:  # turning the image CCW by the offset undoes a CCW yaw offset
+            live = rotate_images(live, np.array([math.degrees(offset)]), cfg.heading_border)[0]
+        if coarse is not None and coarse.stop <= coarse.start:
+            window = coarse  # nothing to search: OFF_MAP below
+            coarse = None
         start, stop, step = window.indices(len(self.refmap))
         if step != 1:
             raise ValueError(f"window must be a contiguous slice, got {window}")
@@ -548,6 +586,7 @@ class Localizer:
             "window": (start, stop),
             "station_m": station_m,
             "timings_ms": tm,
+            "yaw_offset_rad": offset,
         }
         if stop == start:
             tm["total"] = _ms(t0, time.perf_counter_ns())
@@ -579,9 +618,20 @@ class Localizer:
             y = self.encoder.encode(live[None])[0]
             tm["encode"] = _ms(ta, time.perf_counter_ns())
         ta = time.perf_counter_ns()
+        if coarse is not None:  # the best reference of the wide search centres the window
+            c0, c1, _ = coarse.indices(len(self.refmap))
+            wc = kernel_weights(self.refmap.codes(slice(c0, c1)), y)
+            best = c0 + int(np.argmax(np.where(np.isfinite(wc), wc, -np.inf)))
+            station_best = float(self.refmap.grid.station_m[best])
+            start, stop, _ = self.refmap.window(station_best, cfg.window_half_m).indices(
+                len(self.refmap)
+            )
+            base["window"] = (start, stop)
+            base["search_window"] = (c0, c1)
         Y = self.refmap.codes(slice(start, stop))
         tb = time.perf_counter_ns()
         w = kernel_weights(Y, y)
+        self.last_weights = w
         grid = self.refmap.grid
         kf = localize_weights(
             w, grid.world_xyyaw[start:stop], cfg, ref_station_m=grid.station_m[start:stop]
@@ -605,7 +655,7 @@ class Localizer:
                 rot_codes[self._nonzero] = enc
             ta = time.perf_counter_ns()
             hf = heading_from_codes(
-                rot_codes, self._angles_rad, Y[kf.best], beta, cfg.heading_estimator
+                rot_codes, self._angles_rad, Y[kf.best], beta + offset, cfg.heading_estimator
             )
             tm["heading"] = _ms(ta, time.perf_counter_ns())
 

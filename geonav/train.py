@@ -34,6 +34,9 @@ from geonav.encoder import ONNX_NORM_KEY, l2_normalise, preprocess
 
 logger = logging.getLogger(__name__)
 
+PERFECT_SCORE = 1.0
+"""A held-out score (a hit rate) at or above this cannot be beaten: training stops there."""
+
 U8 = npt.NDArray[np.uint8]
 BoolArray = npt.NDArray[np.bool_]
 CHECKPOINT = "checkpoint.pt"
@@ -276,6 +279,8 @@ def train_autoencoder(
             state["since_best"] += 1
         if config.patience is not None and state["since_best"] >= config.patience:
             state["stop"] = True
+        if result.best_score >= PERFECT_SCORE:  # nothing can beat it (hit rates are <= 1)
+            state["stop"] = True
         logger.info("step %d: held-out score %.4f (best %.4f)", steps, score, result.best_score)
         return score
 
@@ -379,7 +384,7 @@ def train_autoencoder(
         )
         if state["stop"]:
             logger.info(
-                "stopping: no better score in %d evaluations (best %.4f at step %d)",
+                "stopping: a perfect score or none better in %d evaluations (best %.4f at step %d)",
                 config.patience,
                 result.best_score,
                 result.best_step,

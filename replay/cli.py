@@ -253,27 +253,10 @@ def _cmd_demo(args: argparse.Namespace) -> None:
         progress=_progress(args),
         train_epochs=args.epochs,
         train_views=args.train_views,
+        train_steps=args.train_steps,
+        path_m=args.path_m,
     )
     print(summary)
-
-
-def _cmd_nav(args: argparse.Namespace) -> None:
-    from factors.errors import FactorsError
-    from replay.nav_fixes import nav_fixes
-
-    try:
-        out = nav_fixes(
-            args.flight,
-            args.fixes,
-            args.out,
-            args.mode,
-            args.keyframe_dt,
-            overwrite=args.overwrite,
-            progress=_progress(args),
-        )
-    except FactorsError as exc:  # the graph could not be solved, even after recovery
-        raise GeonavError(str(exc)) from None
-    print(out)
 
 
 # -- parser -------------------------------------------------------------------------------------
@@ -606,35 +589,22 @@ def build_parser() -> argparse.ArgumentParser:
         default=6000,
         help="views the autoencoder is fitted on (default: %(default)s)",
     )
+    demo.add_argument(
+        "--path-m",
+        type=_positive("metres"),
+        default=330.0,
+        help="length of the planned path the map covers, m (default: %(default)s)",
+    )
+    demo.add_argument(
+        "--train-steps",
+        type=int,
+        default=25,
+        help="most autoencoder steps; the held-out score picks the best (default: %(default)s)",
+    )
     demo.set_defaults(func=_cmd_demo)
-    nav = sub.add_parser(
-        "nav",
-        parents=[common],
-        help="fuse the IMU with fixes from any source (GTSAM)",
-        description="IMU preintegration + fixes (FIXES.csv: t_ns,x_m,y_m,std_x_m,std_y_m "
-        "[,yaw_rad,std_yaw_rad,z_m,std_z_m,cov_xy_m2], world ENU) + altitude in a factor graph; "
-        "writes RUN/trajectory.tum, frames.jsonl and, with ground truth, metrics.json.",
-    )
-    source = nav.add_mutually_exclusive_group(required=True)  # --fixes, or --map (to come)
-    source.add_argument(
-        "--fixes", type=Path, help="fixes CSV in the flight's world frame and clock"
-    )
-    nav.add_argument("--flight", type=Path, required=True, help="flight folder (holds mav0/)")
-    nav.add_argument("--out", type=Path, required=True, help="run folder to write")
-    nav.add_argument(
-        "--mode",
-        choices=["online", "offline"],
-        default="online",
-        help="online: fixed-lag smoother, causal; offline: batch smoothing (default: %(default)s)",
-    )
-    nav.add_argument(
-        "--keyframe-dt",
-        type=_positive("seconds"),
-        default=None,
-        help="longest time between keyframes, s (default: 0.2)",
-    )
-    nav.add_argument("--overwrite", action="store_true", help="replace an existing RUN")
-    nav.set_defaults(func=_cmd_nav)
+    from replay.cli_nav import add_nav_command
+
+    add_nav_command(sub, common)
 
     from replay.cli_eval import add_commands
     from replay.cli_replay import add_replay_command

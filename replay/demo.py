@@ -1,12 +1,14 @@
 """`geonav demo`: the pipeline end to end on the embedded procedural world.
 
-So far: world -> reference map -> the `cpu` autoencoder trained on its views (a
-quick run: a subset of the views, two epochs) and the codes of every view ->
-views of a few reference poses as reference (the orthophoto as it is), as live
-views under each of the paper's six lighting conditions with sensor effects,
-and from another date of the same place, saved as one contact sheet ->
-simulated flights along the path under noon and evening light (EuRoC layout),
-with their ground truth as TUM files.
+world -> reference map (the first 330 m of its planned path) -> the `cpu` autoencoder
+trained on its views (a quick run: a subset of the views, at most 25 steps, model
+selection on held-out live views, covariance calibration) and the codes of every view ->
+a contact sheet of reference views, live views under the paper's six lighting conditions
+with sensor effects and from another date -> simulated flights along the map's path
+under noon and evening light (EuRoC layout) -> for each flight: the localizer alone
+(windows on the truth, as the paper), navigation online (fixed-lag smoother, with a Rerun
+recording) and offline (the same pass smoothed in batch) -> reports and the headline
+table (``DIR/headline.md``).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from geonav.render import Renderer
 from geonav.world import write_world
 from replay.flight_log import Flight
 from replay.sim import SimConfig, simulate_flight
+from replay.sim_trajectory import TrajectoryConfig
 from replay.tum import write_tum
 
 logger = logging.getLogger(__name__)
@@ -43,6 +46,8 @@ class DemoResult:
     seconds: dict[str, float] = field(default_factory=dict)
     num_references: int = 0
     path_length_m: float = 0.0
+    headline: str = ""
+    rows: list[dict[str, object]] = field(default_factory=list)
 
     def __str__(self) -> str:
         lines = [f"geonav demo: {self.out_dir}"]
@@ -52,6 +57,9 @@ class DemoResult:
             f"({self.num_references / max(self.path_length_m, 1e-9):.1f} per metre)"
         )
         lines += [f"  {name:<14} {s:6.1f} s" for name, s in self.seconds.items()]
+        lines.append(f"  {'total':<14} {sum(self.seconds.values()):6.1f} s")
+        if self.headline:
+            lines += ["", self.headline]
         return "\n".join(lines)
 
 
@@ -88,6 +96,9 @@ def run_demo(
     flight_conditions: tuple[str, ...] = ("noon", "evening"),
     train_epochs: int = 2,
     train_views: int = 6000,
+    train_steps: int = 25,
+    path_m: float = 330.0,
+    flight_m: tuple[float, float] = (15.0, 315.0),
     progress: bool = False,
 ) -> DemoResult:
     """Run the demo pipeline into `out_dir` (created; existing demo outputs are replaced)."""
@@ -102,7 +113,8 @@ def run_demo(
     result.files.update(orthophoto=world.ortho, other_date=other.ortho, path=world.path)
 
     t0 = time.perf_counter()
-    map_dir = build_map(world.ortho, world.path, out / "map", overwrite=True, progress=progress)
+    map_path = _first_metres(world.ortho, world.path, path_m, out / "world" / "map_path.csv")
+    map_dir = build_map(world.ortho, map_path, out / "map", overwrite=True, progress=progress)
     result.seconds["map build"] = time.perf_counter() - t0
     result.files["map"] = map_dir
 
@@ -115,6 +127,7 @@ def run_demo(
         workdir=out / "map.train",
         progress=progress,
         max_train_views=train_views,
+        max_steps=train_steps,
     )
     result.seconds["map train"] = time.perf_counter() - t0
 
@@ -158,9 +171,19 @@ def run_demo(
     result.files["contact_sheet"] = write_png(out / "contact_sheet.png", sheet)
     result.seconds["views"] = time.perf_counter() - t0
 
+    from replay.localize_run import localize_flight
+    from replay.nav_run import nav_flight
+    from replay.report import evaluate_runs
+
+    loc_runs = []
     for condition in flight_conditions:
         t0 = time.perf_counter()
-        cfg = SimConfig(condition=condition, seed=seed)
+        length = result.path_length_m
+        traj = TrajectoryConfig(
+            start_station_m=min(flight_m[0], 0.1 * length),
+            end_station_m=min(flight_m[1], length - min(flight_m[0], 0.1 * length)),
+        )
+        cfg = SimConfig(trajectory=traj, condition=condition, seed=seed)
         flight = simulate_flight(
             map_dir, out / "flights" / condition, cfg, overwrite=True, progress=progress
         )
@@ -175,4 +198,87 @@ def run_demo(
             )
         result.files[f"flight_{condition}"] = flight
         result.seconds[f"sim {condition}"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        runs = out / "runs"
+        loc = localize_flight(
+            map_dir, flight, runs / f"localize_{condition}", overwrite=True, progress=progress
+        )
+        loc_runs.append(loc)
+        result.seconds[f"localize {condition}"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        online = runs / f"nav_{condition}_online"
+        offline = runs / f"nav_{condition}_offline"
+        nav_flight(
+            map_dir,
+            flight,
+            online,
+            mode="online",
+            rrd=online / "replay.rrd",
+            offline_out=offline,
+            overwrite=True,
+            progress=progress,
+        )
+        result.files[f"nav {condition}"] = online
+        result.files[f"rrd {condition}"] = online / "replay.rrd"
+        result.seconds[f"nav {condition}"] = time.perf_counter() - t0
+        result.rows.append(_row(condition, loc, online, offline))
+    t0 = time.perf_counter()
+    evaluate_runs(loc_runs, out / "runs")
+    result.files["report"] = out / "runs" / "report.md"
+    result.headline = headline_table(result.rows)
+    (out / "headline.md").write_text(result.headline + "\n")
+    result.files["headline"] = out / "headline.md"
+    result.seconds["eval"] = time.perf_counter() - t0
     return result
+
+
+def _first_metres(ortho: Path, path: Path, length_m: float, out: Path) -> Path:
+    """The first `length_m` of a planned path, as a CSV in the orthophoto's CRS."""
+    from geonav.path import PathPolyline
+    from geonav.waypoints import read_waypoints
+
+    with Orthophoto.open(ortho) as o:
+        line = PathPolyline.from_waypoints(read_waypoints(path), o.world)
+        length = min(length_m, line.length_m)
+        vertices = np.concatenate([line.station_m[line.station_m < length], [length]])
+        crs_xy = o.world.crs_from_world(line.point_at(vertices))
+    out.write_text("x,y\n" + "".join(f"{x!r},{y!r}\n" for x, y in crs_xy.tolist()))
+    return out
+
+
+def _row(condition: str, loc: Path, online: Path, offline: Path) -> dict[str, object]:
+    import json
+
+    def m(p: Path) -> dict[str, object]:
+        out: dict[str, object] = json.loads((p / "metrics.json").read_text())
+        return out
+
+    return {"condition": condition, "localize": m(loc), "online": m(online), "offline": m(offline)}
+
+
+def _num(v: object, digits: int = 2) -> str:
+    return "-" if not isinstance(v, (int, float)) else f"{v:.{digits}f}"
+
+
+def headline_table(rows: list[dict[str, object]]) -> str:
+    """The demo's headline: localizer alone, online and offline navigation, per flight."""
+    lines = [
+        "| flight | localizer success % | localizer RMSE m | localizer yaw deg | "
+        "online RMSE m | online yaw deg | online NEES | offline RMSE m | offline yaw deg | "
+        "frames with pose % | online ms/frame |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        loc, on, off = (r[k] for k in ("localize", "online", "offline"))
+        assert isinstance(loc, dict) and isinstance(on, dict) and isinstance(off, dict)  # noqa: S101
+        pose = 100.0 * float(on["frames_with_pose"]) / max(1, int(on["frames"]))
+        lines.append(
+            f"| {r['condition']} | {_num(100 * float(loc['localizer_success_rate']), 1)} | "
+            f"{_num(loc.get('localizer_rmse_horizontal_m'))} | "
+            f"{_num(loc.get('localizer_rmse_yaw_deg'))} | {_num(on.get('rmse_horizontal_m'))} | "
+            f"{_num(on.get('rmse_yaw_deg'))} | {_num(on.get('nees_mean'))} | "
+            f"{_num(off.get('rmse_horizontal_m'))} | {_num(off.get('rmse_yaw_deg'))} | "
+            f"{_num(pose, 1)} | {_num(on.get('per_frame_ms_median'), 1)} |"
+        )
+    return "\n".join(lines)

@@ -25,6 +25,7 @@ from geonav.errors import InputError
 from geonav.evaluate import chi2_band_95, error_metrics, json_safe, timing_metrics, truth_at
 from geonav.files import atomic_file
 from geonav.frame_records import LocalizerFix, read_fixes_jsonl
+from geonav.navigator import NavFrame
 from replay.flight_log import Flight
 
 logger = logging.getLogger(__name__)
@@ -132,6 +133,9 @@ def evaluate_run(
         The metrics.
     """
     run = Path(run_dir)
+    info = _run_info(run)
+    if info.get("kind") == "nav" and info.get("source") == "map":
+        return evaluate_nav_run(run, info, flight_dir, plots)
     info, fixes = _read_run(run)
     flight = Flight.open(flight_dir if flight_dir is not None else info["flight"], tolerant=True)
     m = localizer_metrics(fixes, flight)
@@ -148,6 +152,115 @@ def evaluate_run(
         with atomic_file(run / REPORT) as tmp:
             tmp.write_text(report_markdown([(run.name, m)], images=["track.png", "errors.png"]))
     return m
+
+
+def _run_info(run: Path) -> dict[str, Any]:
+    f = run / "run.json"
+    if not f.is_file():
+        raise InputError(f"{f}: missing (expected a run folder from geonav localize or nav)")
+    try:
+        info: dict[str, Any] = json.loads(f.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{f}: not JSON ({exc})") from None
+    return info
+
+
+def read_nav_frames(path: Path | str) -> list[NavFrame]:
+    """The frames.jsonl of a ``geonav nav --map`` run."""
+    path = Path(path)
+    out = []
+    with path.open() as fh:
+        for n, line in enumerate(fh, start=1):
+            if not line.strip():
+                continue
+            try:
+                out.append(NavFrame.from_json(json.loads(line)))
+            except (ValueError, json.JSONDecodeError) as exc:
+                raise InputError(f"{path}:{n}: {exc}") from None
+    return out
+
+
+def evaluate_nav_run(
+    run: Path, info: dict[str, Any], flight_dir: Path | str | None, plots: bool
+) -> dict[str, Any]:
+    """metrics.json and report.md of a ``geonav nav --map`` run."""
+    from geonav.navigator import Faults
+    from replay.nav_run import nav_run_metrics
+
+    frames_file = run / "frames.jsonl"
+    if not frames_file.is_file():
+        raise InputError(f"{frames_file}: missing (expected a run folder from geonav nav)")
+    frames = read_nav_frames(frames_file)
+    flight = Flight.open(flight_dir if flight_dir is not None else info["flight"], tolerant=True)
+    gt = flight.read_ground_truth()
+    if gt is None:
+        raise InputError(f"{flight.root}: no ground truth to evaluate against")
+    faults = Faults(**{k: v for k, v in (info.get("faults") or {}).items()})
+    m = nav_run_metrics(frames, gt, float(info.get("fix_cov_scale", 1.0)), faults, info["mode"])
+    m["condition"] = condition_of(flight)
+    m["smoothing_s"] = info.get("smoothing_s", 0.0)
+    with atomic_file(run / METRICS) as tmp:
+        tmp.write_text(json.dumps(json_safe(m), indent=2, allow_nan=False) + "\n")
+    if plots:
+        with atomic_file(run / REPORT) as tmp:
+            tmp.write_text(nav_report_markdown([(run.name, m)]))
+    return m
+
+
+def nav_report_markdown(rows: list[tuple[str, dict[str, Any]]]) -> str:
+    """Fused navigation beside the localizer alone and the paper's Table I."""
+    out = [
+        "# Navigation report",
+        "",
+        "Fused: every frame with a pose (RMSE horizontal, along / cross track, yaw, mean NEES "
+        "of the 2-D position with its 95% band). Localizer: the fixes the graph used, with "
+        'the covariance it used. Paper: Table I, "Ours A" (localizer alone).',
+        "",
+        "| run | mode | condition | frames | with pose | fused horiz m | along m | cross m | "
+        "yaw deg | NEES (band) | worst m | fixes used % | localizer horiz m | localizer yaw "
+        "deg | ms/frame median (p95) | paper long m | paper lat m | paper heading deg |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, m in rows:
+        p = PAPER_TABLE_I.get(m.get("condition", ""), (math.nan,) * 4)
+        band = m.get("nees_band_95") or [math.nan, math.nan]
+        out.append(
+            f"| {name} | {m.get('mode', '')} | {m.get('condition', '') or '-'} | {m['frames']} | "
+            f"{m['frames_with_pose']} | {_f(m.get('rmse_horizontal_m'))} | "
+            f"{_f(m.get('rmse_along_m'))} | {_f(m.get('rmse_cross_m'))} | "
+            f"{_f(m.get('rmse_yaw_deg'))} | {_f(m.get('nees_mean'))} ({_f(band[0])}-"
+            f"{_f(band[1])}) | {_f(m.get('max_horizontal_error_m'))} | "
+            f"{_f(100 * m['localizer_success_rate'], 1)} | "
+            f"{_f(m.get('localizer_rmse_horizontal_m'))} | {_f(m.get('localizer_rmse_yaw_deg'))} | "
+            f"{_f(m.get('per_frame_ms_median'), 1)} ({_f(m.get('per_frame_ms_p95'), 1)}) | "
+            f"{_f(p[1])} | {_f(p[2])} | {_f(p[3])} |"
+        )
+    for name, m in rows:
+        faults = m.get("faults") or {}
+        parts = []
+        if "blackout" in faults:
+            b = faults["blackout"]
+            parts.append(
+                f"blackout of {b['frames']} frames: worst error {_f(b['max_error_m'])} m, "
+                f"first fix {b['frames_to_first_fix']} frames after it, back under 1 m for "
+                f"10 frames after {b['frames_to_recover']} frames"
+            )
+        if "wrong_fixes" in faults:
+            w = faults["wrong_fixes"]
+            parts.append(
+                f"{w['injected']} wrong fixes injected, {w['localizer_ok']} of them accepted by "
+                f"the localizer, {w['used']} used by the graph"
+            )
+        st = faults.get("start") or {}
+        if st:
+            parts.append(
+                f"start: first used fix at frame {st.get('frames_to_first_fix')}, under 1 m for "
+                f"10 frames from frame {st.get('frames_to_recover')}"
+            )
+        if m.get("frames_without_image"):
+            parts.append(f"{m['frames_without_image']} frames without a readable image (IMU only)")
+        out += ["", f"{name}: " + "; ".join(parts) + "."]
+    return "\n".join(out) + "\n"
 
 
 def condition_of(flight: Flight) -> str:

@@ -304,6 +304,48 @@ class RerunRecorder:
         if truth is not None:  # also on the frame timeline, which the IMU-rate columns lack
             rec.log(P.TRUTH_POSE, rr.Points3D(_xyz(truth, Z_TRUTH), radii=-4.0))
 
+        self._log_fused(fused_world_T_body, fused_cov_xy_m2, truth)
+        self._log_fix(fix, truth)
+        times = dict(fix.timings_ms) if fix is not None else {}
+        times.update(timings_ms)
+        for stage, ms in times.items():
+            if math.isfinite(ms):
+                rec.log(P.timing_path(stage), rr.Scalars(float(ms)))
+
+        due = self._last_image_ns is None or (
+            t_ns - self._last_image_ns >= 0.95 * self.image_period_ns
+        )
+        if due:
+            logged = self._log_images(live_u8, best_ref_u8, fix)
+            logged |= self._log_window(
+                fix, window_xy, window_weights, window_lateral_index, window_station_m
+            )
+            if logged:
+                self._last_image_ns = int(t_ns)
+
+    def log_fused(
+        self,
+        frame_index: int,
+        t_ns: int,
+        fused_world_T_body: npt.ArrayLike,
+        fused_cov_xy_m2: npt.ArrayLike | None,
+        truth_xy: npt.ArrayLike | None = None,
+    ) -> None:
+        """Log only the fused pose of a frame (an offline pass after `log_frame` without one)."""
+        if self._closed:
+            raise ValueError("RerunRecorder is closed")
+        self.rec.set_time(P.TIMELINE_FRAME, sequence=int(frame_index))
+        self.rec.set_time(P.TIMELINE_TIME, timestamp=np.datetime64(int(t_ns), "ns"))
+        truth = None if truth_xy is None else np.asarray(truth_xy, dtype=np.float64).reshape(2)
+        self._log_fused(fused_world_T_body, fused_cov_xy_m2, truth)
+
+    def _log_fused(
+        self,
+        fused_world_T_body: npt.ArrayLike | None,
+        fused_cov_xy_m2: npt.ArrayLike | None,
+        truth: FloatArray | None,
+    ) -> None:
+        rec = self.rec
         if fused_world_T_body is not None:
             T = np.asarray(fused_world_T_body, dtype=np.float64).reshape(4, 4)
             xy = T[:2, 3]
@@ -335,24 +377,6 @@ class RerunRecorder:
                     ),
                 )
                 rec.log(P.FUSED_SIGMA3, rr.Scalars(sigma3(cov)))
-
-        self._log_fix(fix, truth)
-        times = dict(fix.timings_ms) if fix is not None else {}
-        times.update(timings_ms)
-        for stage, ms in times.items():
-            if math.isfinite(ms):
-                rec.log(P.timing_path(stage), rr.Scalars(float(ms)))
-
-        due = self._last_image_ns is None or (
-            t_ns - self._last_image_ns >= 0.95 * self.image_period_ns
-        )
-        if due:
-            logged = self._log_images(live_u8, best_ref_u8, fix)
-            logged |= self._log_window(
-                fix, window_xy, window_weights, window_lateral_index, window_station_m
-            )
-            if logged:
-                self._last_image_ns = int(t_ns)
 
     def _log_fix(self, fix: LocalizerFix | None, truth: FloatArray | None) -> None:
         rec = self.rec

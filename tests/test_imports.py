@@ -44,6 +44,7 @@ def test_factors_imports_neither_torch_cv2_nor_rerun() -> None:
         "geonav.calibration",
         "geonav.visual_odometry",
         "geonav.fuse",
+        "geonav.navigator",
     ],
 )
 def test_online_path_does_not_import_torch_or_rerun(module: str) -> None:
@@ -70,3 +71,5 @@ def test_geonav_never_imports_replay_and_cli_loads() -> None:
     assert "replay" not in mods
     mods = _modules_after("import replay.cli; replay.cli.build_parser()")
     assert "torch" not in mods  # --help must not pay for torch
+    mods = _modules_after("import replay.nav_run")  # flying runs without torch
+    assert "torch" not in mods

@@ -275,6 +275,12 @@ def test_patience_stops_when_the_score_stops_improving(views: np.ndarray, tmp_pa
     )
     # Best at epoch 2; epochs 3 and 4 do not beat it: stop there, never seeing 0.9.
     assert result.epochs_run == 4 and result.best_epoch == 2 and result.best_score == 0.7
+    # A perfect score cannot be beaten: the run stops at once.
+    perfect = iter([0.5, 1.0, 0.7, 0.8])
+    r = train_autoencoder(
+        views[:16], views[40:], cfg, tmp_path / "perfect", score_fn=lambda m: next(perfect)
+    )
+    assert r.epochs_run == 2 and r.best_epoch == 2 and r.best_score == 1.0
     # Without a score, patience has nothing to watch: every epoch runs.
     plain = train_autoencoder(views[:16], views[40:], replace(cfg, epochs=3), tmp_path / "p")
     assert plain.epochs_run == 3

@@ -286,6 +286,28 @@ def test_localizer_end_to_end(refmap: ReferenceMap) -> None:
     assert np.allclose(off.world_xy, fix.world_xy)
 
 
+def test_a_coarse_search_finds_a_view_far_from_the_prediction(refmap: ReferenceMap) -> None:
+    loc = Localizer(refmap)
+    path = PathPolyline.from_world_xy(refmap.manifest["path"]["world_xy"])
+    s_true = 22.25
+    c, t = path.point_at([s_true])[0], float(path.tangent_yaw_at([s_true])[0])
+    live = refmap.renderer.render(np.array([c[0], c[1], t]))
+    # Predicted 14 m short: the +-4 m window does not hold the truth...
+    near = loc.localize(live, station_m=8.0)
+    assert near.search_window is None
+    assert not (near.accepted and np.linalg.norm(near.world_xy - c) < SPACING)
+    # ... a +-16 m coarse search does, and centres the fine window on the best reference.
+    fix = loc.localize(live, station_m=8.0, search_half_m=16.0)
+    assert fix.status is FixStatus.OK and np.linalg.norm(fix.world_xy - c) < SPACING
+    assert fix.search_window == (refmap.window(8.0, 16.0).start, refmap.window(8.0, 16.0).stop)
+    lo, hi = fix.window
+    st = refmap.grid.station_m[lo:hi]
+    assert st.min() <= s_true <= st.max() and st.max() - st.min() <= 8.0 + 1e-9
+    assert len(loc.last_weights) == hi - lo
+    # The record keeps the search window through JSON.
+    assert LocalizerFix.from_json(fix.to_json()).search_window == fix.search_window
+
+
 def test_off_map_and_nan_codes(refmap: ReferenceMap) -> None:
     loc = Localizer(refmap)
     live = refmap.view(10)

@@ -175,6 +175,10 @@ def test_demo_writes_a_contact_sheet(tmp_path: Path) -> None:
         "1",
         "--train-views",
         "200",
+        "--train-steps",
+        "2",
+        "--path-m",
+        "60",
     )
     assert res.returncode == 0, res.stderr
     sheet = cv2.imread(str(tmp_path / "demo" / "contact_sheet.png"), cv2.IMREAD_UNCHANGED)
@@ -184,3 +188,12 @@ def test_demo_writes_a_contact_sheet(tmp_path: Path) -> None:
     assert manifest["encoder"]["kind"] == "ae" and manifest["codes"]["dtype"] == "float16"
     assert (tmp_path / "demo" / "flights" / "evening" / "mav0" / "cam0" / "data.csv").is_file()
     assert (tmp_path / "demo" / "flights" / "noon_groundtruth.tum").is_file()
+    # The localizer alone, online and offline navigation, the recording and the headline.
+    runs = tmp_path / "demo" / "runs"
+    for run in ("localize_noon", "nav_noon_online", "nav_evening_offline"):
+        assert (runs / run / "metrics.json").is_file(), run
+    assert (runs / "nav_noon_online" / "replay.rrd").stat().st_size > 0
+    assert (runs / "report.md").is_file()
+    headline = (tmp_path / "demo" / "headline.md").read_text()
+    assert headline.count("\n") == 4 and "| noon |" in headline and "| evening |" in headline
+    assert "| evening |" in res.stdout

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from geonav.evaluate import METRIC_KEYS
 from geonav.frame_records import read_fixes_jsonl
 from geonav.grid import GridConfig
 from geonav.map_train import train_map
@@ -23,24 +24,6 @@ from replay.sim import SimConfig, simulate_flight
 from replay.sim_trajectory import TrajectoryConfig
 
 GEONAV = [sys.executable, "-m", "replay.cli"]
-METRIC_KEYS = (
-    "frames",
-    "frames_with_pose",
-    "localizer_success_rate",
-    "rmse_east_m",
-    "rmse_north_m",
-    "rmse_along_m",
-    "rmse_cross_m",
-    "rmse_horizontal_m",
-    "rmse_yaw_deg",
-    "max_horizontal_error_m",
-    "per_frame_ms_median",
-    "per_frame_ms_p95",
-    "nees_mean",
-    "localizer_rmse_along_m",
-    "localizer_rmse_cross_m",
-    "localizer_rmse_yaw_deg",
-)
 
 
 @pytest.fixture(scope="module")

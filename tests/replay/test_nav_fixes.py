@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from geonav.evaluate import METRIC_KEYS
 from replay.flight_format import AltitudeInfo, FlightMeta, FlightWriter, ImuInfo
 from replay.nav_fixes import nav_fixes
 from replay.sim import quat_wxyz_from_R
@@ -95,22 +96,7 @@ def test_nav_fixes_writes_the_run_folder(flight: tuple[Path, Path, float], tmp_p
     assert np.allclose(frames[10]["world_quat_wxyz_body"], quat[10])
     assert {"cov_enu_m2", "yaw_sigma_rad", "fix_accepted", "velocity_world_mps"} <= set(frames[0])
     m = json.loads((run / "metrics.json").read_text())
-    for key in (
-        "frames",
-        "frames_with_pose",
-        "rmse_east_m",
-        "rmse_north_m",
-        "rmse_along_m",
-        "rmse_cross_m",
-        "rmse_horizontal_m",
-        "rmse_yaw_deg",
-        "max_horizontal_error_m",
-        "per_frame_ms_median",
-        "per_frame_ms_p95",
-        "nees_mean",
-        "localizer_success_rate",
-        "localizer_rmse_horizontal_m",
-    ):
+    for key in METRIC_KEYS:
         assert key in m, key
     assert m["frames"] == m["frames_with_pose"] == len(frames)
     # The IMU is mounted upside down (T_BS): the fused estimate still beats the fixes.

@@ -1,0 +1,233 @@
+"""Benchmark of the online navigator: time per frame and memory over a one-hour flight.
+
+Two parts, one JSON object:
+
+- ``step``: `geonav.navigator.Navigator.step` over a logged flight (default: the turku noon
+  flight of bench/turku_localize.py, or any ``--map`` / ``--flight``), online (fixed-lag),
+  per frame: median and p95 of the whole step and of its stages (predict, localize,
+  visual odometry, update), beside the bare encoder call on the same batch the localizer
+  encodes (the floor).
+- ``hour``: a simulated one-hour flight, laps of a closed path (the procedural world's,
+  built here with PCA codes unless ``--hour-map`` is given), IMU at 200 Hz (ADIS16448),
+  the camera at ``--hour-camera-hz`` (1 Hz by default, to keep the run short; the graph
+  gets a keyframe every 0.2 s either way), images rendered in memory under noon light.
+  Resident memory (RSS) is sampled every simulated minute; the report gives it at 5, 30
+  and 60 minutes and the slope after the first five.
+
+Usage::
+
+    .venv/bin/python bench/nav.py                       # both parts
+    .venv/bin/python bench/nav.py --skip-hour           # per-frame time only
+    .venv/bin/python bench/nav.py --hour-s 600          # a shorter "hour"
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from factors.imu import ImuNoise  # noqa: E402
+from geonav.appearance import apply_sensor, condition_lighting, sensor_preset  # noqa: E402
+from geonav.localizer import LocalizerConfig, rotate_images  # noqa: E402
+from geonav.navigator import Navigator, NavigatorConfig  # noqa: E402
+from geonav.path import PathPolyline  # noqa: E402
+from geonav.records import ImuBlock  # noqa: E402
+from geonav.refmap import ReferenceMap  # noqa: E402
+from geonav.render import Renderer  # noqa: E402
+from replay.flight_log import Flight  # noqa: E402
+from replay.nav_run import imu_noise_of  # noqa: E402
+from replay.sim_trajectory import IMU_PRESETS, Trajectory, TrajectoryConfig, simulate_imu  # noqa: E402
+
+ANGLES = (-4.0, -2.0, 0.0, 2.0, 4.0)
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return math.nan
+
+
+def _stats(ms: list[float]) -> dict[str, float]:
+    a = np.asarray(ms, dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95))}
+
+
+def bench_step(map_dir: Path, flight_dir: Path, threads: int, vo: bool) -> dict[str, object]:
+    flight = Flight.open(flight_dir)
+    refmap = ReferenceMap.open(map_dir)
+    cfg = NavigatorConfig(localizer=LocalizerConfig(heading_angles_deg=ANGLES), visual_odometry=vo)
+    nav = Navigator(
+        refmap, flight.read_imu(), imu_noise_of(flight), flight.read_altitude(), cfg,
+        flight.imu_info.body_T_imu, threads=threads,
+    )  # fmt: skip
+    frames = []
+    floor = []
+    for i in range(len(flight.camera_t_ns)):
+        fr = flight.frame(i)
+        frames += nav.step(fr.t_ns, fr.image_gray_u8, i)
+        if i % 4 == 0 and fr.image_gray_u8 is not None:  # the bare encoder call, same batch
+            img = fr.image_gray_u8
+            batch = np.concatenate([img[None], rotate_images(img, np.array([-4.0, -2, 2, 4]))])
+            t0 = time.perf_counter()
+            nav.localizer.encoder.encode(batch)
+            floor.append((time.perf_counter() - t0) * 1e3)
+    frames += nav.finish()
+    steady = frames[20:]  # after the start-up
+    out: dict[str, object] = {
+        "map": str(map_dir),
+        "flight": str(flight_dir),
+        "frames": len(frames),
+        "visual_odometry": vo,
+        "threads": threads,
+        "step_ms": _stats([f.timings_ms.get("total", math.nan) for f in steady]),
+        "stages_ms_median": {
+            k: float(np.nanmedian([f.timings_ms.get(k, math.nan) for f in steady]))
+            for k in ("predict", "localize", "vo", "update")
+        },
+        "encoder_floor_ms": _stats(floor),
+    }
+    med = out["step_ms"]["median"]  # type: ignore[index]
+    out["step_over_encoder_floor"] = med / out["encoder_floor_ms"]["median"]  # type: ignore[index]
+    refmap.close()
+    return out
+
+
+def _hour_map(work: Path) -> Path:
+    from geonav.map_train import train_map
+    from geonav.refmap import build_map
+    from geonav.world import write_world
+
+    files = write_world(work / "world.tif", size_m=(600.0, 400.0), seed=0)
+    m = build_map(files.ortho, files.path, work / "map")
+    train_map(m, encoder_kind="pca", calibration_views=150)
+    return m
+
+
+def bench_hour(
+    map_dir: Path | None, hour_s: float, camera_hz: float, threads: int
+) -> dict[str, object]:
+    work = Path(tempfile.mkdtemp(prefix="geonav-nav-bench-"))
+    t_build = time.perf_counter()
+    map_dir = map_dir or _hour_map(work)
+    build_s = time.perf_counter() - t_build
+    refmap = ReferenceMap.open(map_dir)
+    loop = np.asarray(refmap.manifest["path"]["world_xy"], dtype=np.float64)
+    if np.hypot(*(loop[0] - loop[-1])) > 1.0:
+        raise SystemExit(f"{map_dir}: the hour needs a closed path (laps)")
+    length = PathPolyline.from_world_xy(loop).length_m
+    laps = math.ceil(hour_s * 5.0 / length) + 1
+    many = np.concatenate([loop] + [loop[1:]] * (laps - 1))
+    traj = Trajectory.along(
+        PathPolyline.from_world_xy(many),
+        TrajectoryConfig(cruise_speed_mps=5.0, duration_s=hour_s, altitude_m=refmap.altitude_m),
+    )
+    spec = IMU_PRESETS["adis16448"]
+    imu = simulate_imu(traj, rate_hz=200.0, spec=spec, seed=0)
+    block = ImuBlock(imu.t_ns, imu.gyro_radps, imu.accel_mps2)
+    noise = ImuNoise(
+        gyro_noise_density_radps_rthz=spec.gyroscope_noise_density,
+        gyro_random_walk_radps2_rthz=spec.gyroscope_random_walk,
+        accel_noise_density_mps2_rthz=spec.accelerometer_noise_density,
+        accel_random_walk_mps3_rthz=spec.accelerometer_random_walk,
+    )
+    cfg = NavigatorConfig(localizer=LocalizerConfig(heading_angles_deg=ANGLES))
+    nav = Navigator(refmap, block, noise, None, cfg, threads=threads)
+    renderer = Renderer(
+        refmap.ortho, refmap.camera, refmap.altitude_m, lighting=condition_lighting("noon")
+    )
+    effects = sensor_preset("noon")
+    rng = np.random.default_rng(1)
+    cam_t = np.arange(0.0, traj.t1_s, 1.0 / camera_hz)
+    pos, yaw = traj.world_t_body(cam_t), traj.yaw(cam_t)
+    rss: list[tuple[float, float]] = []
+    step_ms: list[float] = []
+    errors: list[float] = []
+    next_sample = 0.0
+    t0 = time.perf_counter()
+    for i, t in enumerate(cam_t):
+        view = renderer.render((pos[i, 0], pos[i, 1], yaw[i]), altitude_m=float(pos[i, 2]))
+        done = nav.step(round(t * 1e9), apply_sensor(view, effects, rng), i)
+        for f in done:
+            step_ms.append(f.timings_ms.get("total", math.nan))
+            if f.world_T_body is not None:
+                k = round(f.t_ns * 1e-9 * camera_hz)
+                errors.append(
+                    float(np.hypot(*(f.world_T_body[:2, 3] - pos[min(k, len(pos) - 1), :2])))
+                )
+        if t >= next_sample:
+            rss.append((t / 60.0, _rss_mb()))
+            next_sample += 60.0
+    wall = time.perf_counter() - t0
+    rss.append((cam_t[-1] / 60.0, _rss_mb()))
+    minutes = np.array([m for m, _ in rss])
+    mb = np.array([r for _, r in rss])
+    late = minutes >= 5.0
+    slope = float(np.polyfit(minutes[late], mb[late], 1)[0]) if late.sum() >= 2 else math.nan
+    refmap.close()
+
+    def at(m: float) -> float:
+        return float(mb[np.argmin(np.abs(minutes - m))])
+
+    return {
+        "simulated_s": float(traj.t1_s),
+        "camera_hz": camera_hz,
+        "frames": len(cam_t),
+        "keyframes": nav.fuser.n_keyframes,
+        "laps": float(traj.t1_s * 5.0 / length),
+        "map": str(map_dir),
+        "map_build_s": build_s,
+        "wall_s": wall,
+        "rss_mb": {
+            "5_min": at(5.0),
+            "30_min": at(30.0),
+            "60_min": at(60.0),
+            "max": float(mb.max()),
+        },
+        "rss_slope_mb_per_hour_after_5_min": slope * 60.0,
+        "step_ms": _stats(step_ms),
+        "fused_error_m": _stats(errors) if errors else None,
+        "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--map", type=Path, default=ROOT / "bench_out/turku/map_ae")
+    p.add_argument("--flight", type=Path, default=ROOT / "bench_out/turku/flight_noon")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--vo", action="store_true", help="also time the step with visual odometry")
+    p.add_argument("--skip-step", action="store_true")
+    p.add_argument("--skip-hour", action="store_true")
+    p.add_argument("--hour-map", type=Path, default=None, help="a map with a closed path")
+    p.add_argument("--hour-s", type=float, default=3600.0)
+    p.add_argument("--hour-camera-hz", type=float, default=1.0)
+    a = p.parse_args()
+    out: dict[str, object] = {}
+    if not a.skip_step:
+        if not (a.map.is_dir() and a.flight.is_dir()):
+            out["step"] = {"skipped": f"{a.map} or {a.flight} missing: run turku_localize.py"}
+        else:
+            out["step"] = bench_step(a.map, a.flight, a.threads, False)
+            if a.vo:
+                out["step_with_vo"] = bench_step(a.map, a.flight, a.threads, True)
+    if not a.skip_hour:
+        out["hour"] = bench_hour(a.hour_map, a.hour_s, a.hour_camera_hz, a.threads)
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,706 @@
+"""The navigator: the graph's prediction drives the kernel localizer, frame by frame.
+
+Per camera frame (`Navigator.step`):
+
+1. preintegrate the IMU since the last keyframe and predict the state and its (x, y, yaw)
+   covariance (`geonav.fuse`'s fuser, the same factors as ``geonav nav --fixes``);
+2. choose the reference window from the prediction: the paper's +-4 m along track around
+   the predicted station while the prediction is good; when `search_sigmas` along-track
+   sigmas reach past the window, a coarse search over +-(search_sigmas sigma + 4 m)
+   first finds the best reference, and the +-4 m window is centred on it (after a
+   blackout, a bad start, a run of rejected fixes);
+3. localize (`geonav.localizer.Localizer`): a fix with the paper's weight covariance times
+   the map's calibrated scale (`geonav.calibration`), or a status that says why not;
+4. gate the fix against the prediction (chi-square) and add the kernel pose factor, the
+   CombinedImuFactor, the visual odometry between this frame and the last and the
+   altitude factor; update the online back end (fixed-lag smoother); read the estimate.
+
+Every frame gets a pose once the start-up has found one: with no fix (rejected, no image,
+blackout) the keyframe has its IMU factor and the estimate coasts on the prediction.
+
+Start-up. Without a start pose the first frames are searched over the whole map; with one
+(`StartPose`), over +-(3 sigma + 4 m) of its station, widening with the time since the start
+at `max_speed_mps` and falling back to the whole map after `start_search_frames` frames
+without a fix. A fix becomes a start-up fix only if the next one agrees with it (within
+what `max_speed_mps` allows): one wrong fix cannot seed the graph. The graph then starts as
+``geonav nav --fixes`` does (roll and pitch from gravity, yaw from the fixes' headings,
+the buffered keyframes solved together), and those first frames are reported with the
+start-up solution.
+
+Offline (`Navigator(keep_graph=True)` + `smooth`), the online pass makes the windows and
+the gate decisions, then every factor is smoothed at once by batch Levenberg-Marquardt.
+
+Faults (`Faults`) are injected here, for testing recovery: a camera blackout (frames whose
+image is dropped) and wrong fixes (the frame localized in a window far from the
+prediction, so that the localizer returns a confident fix somewhere else).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+import numpy.typing as npt
+
+from factors.imu import ImuNoise
+from factors.noise_models import position_cov_enu, xyyaw_cov_enu
+from geonav.calibration import stored_calibration
+from geonav.errors import GeonavError
+from geonav.frame_records import FixStatus, LocalizerFix
+from geonav.fuse import FuseConfig, GrowingFixes, _Fuser, _Keyframe
+from geonav.localizer import Localizer, LocalizerConfig
+from geonav.path import PathPolyline
+from geonav.records import AltitudeBlock, ImuBlock
+from geonav.refmap import ReferenceMap
+from geonav.visual_odometry import VoConfig, estimate_motion
+
+logger = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+NAV_RECORD_VERSION = 1
+"""Version of `NavFrame.to_json`."""
+
+
+@dataclass(frozen=True, slots=True)
+class StartPose:
+    """A given initial position (and its uncertainty) to search for the first fix around."""
+
+    world_xy: tuple[float, float]
+    """Position in the world frame [m]."""
+    sigma_m: float = 10.0
+    """Standard deviation of each coordinate [m]."""
+
+    def __post_init__(self) -> None:
+        if not all(math.isfinite(v) for v in self.world_xy):
+            raise ValueError(f"start position must be finite, got {self.world_xy}")
+        if not (math.isfinite(self.sigma_m) and self.sigma_m > 0):
+            raise ValueError(f"start sigma must be > 0, got {self.sigma_m}")
+
+
+@dataclass(frozen=True, slots=True)
+class Faults:
+    """Faults to inject (for testing recovery); the default injects none."""
+
+    blackout_start_s: float | None = None
+    """Camera blackout from this long after the first frame [s]; None: none."""
+    blackout_s: float = 30.0
+    """Length of the blackout [s]."""
+    wrong_fix_fraction: float = 0.0
+    """Fraction of the frames localized in a far-away window instead [-]."""
+    wrong_fix_offset_m: float = 40.0
+    """The far window is at least this far along the path from the prediction [m]."""
+    seed: int = 0
+    """Seed of the choice of wrong-fix frames."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.wrong_fix_fraction < 1.0:
+            raise ValueError(f"wrong_fix_fraction must be in [0, 1), got {self.wrong_fix_fraction}")
+        if self.blackout_start_s is not None and not (
+            self.blackout_start_s >= 0 and self.blackout_s > 0
+        ):
+            raise ValueError("blackout start must be >= 0 s and its length > 0 s")
+        if not self.wrong_fix_offset_m > 0:
+            raise ValueError(f"wrong_fix_offset_m must be > 0, got {self.wrong_fix_offset_m}")
+
+    @property
+    def any(self) -> bool:
+        """Whether anything is injected."""
+        return self.blackout_start_s is not None or self.wrong_fix_fraction > 0
+
+
+@dataclass(frozen=True, slots=True)
+class NavigatorConfig:
+    """Settings of the navigator."""
+
+    fuse: FuseConfig = field(default_factory=FuseConfig)
+    """The graph: back end, gate, robust loss, altitude, start-up."""
+    localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
+    """The kernel localizer (its window_half_m is the fine window)."""
+    cov_scale: float | None = None
+    """Scale of the fixes' position covariance; None: the map's calibration (1 without)."""
+    yaw_var_scale: float | None = None
+    """Scale of the fixes' heading variance; None: the map's calibration (1 without)."""
+    min_std_m: float = 0.05
+    """Floor on a fix's position sigma after scaling [m]."""
+    min_std_yaw_rad: float = math.radians(0.2)
+    """Floor on a fix's heading sigma after scaling [rad]."""
+    search_sigmas: float = 3.0
+    """Search the reference window out to this many predicted along-track sigmas [-]."""
+    max_search_half_m: float = 150.0
+    """Longest half length of the coarse search [m]."""
+    max_speed_mps: float = 25.0
+    """Fastest the vehicle moves: start-up consistency and search growth [m/s]."""
+    fix_correlation_m: float = 0.3
+    """Distance over which consecutive fixes' errors stay correlated, as exp(-d / this)
+    [m]. Measured: the lag-one correlation of fix errors 0.5 m apart is 0.1-0.4 (demo
+    and turku flights, east and north), i.e. 0.2-0.55 m. The graph treats factors as
+    independent, so a fix's covariance is multiplied by coth(ds / (2 * this)), ds = the
+    distance travelled since the previous used fix: the sum of the correlations it
+    shares with its predecessors. Hovering, that grows without bound (the same image,
+    the same error)."""
+    fix_inflation_max: float = 50.0
+    """Largest such factor [-]."""
+    fix_z_sigma_m: float = 3.0
+    """Without an altitude stream, each fix also says z = the map's altitude with this sigma
+    [m] (the references were rendered from there): otherwise z is unobserved, and its
+    growing variance leaks into the horizontal covariance through roll and pitch."""
+    derotate: bool = True
+    """Turn the live image by the predicted heading's offset from the path tangent before
+    localizing (the references look along the tangent; in turns the two differ)."""
+    derotate_max_sigma_rad: float = math.radians(3.0)
+    """... only while the predicted heading's sigma is below this [rad] ..."""
+    derotate_max_rad: float = math.radians(45.0)
+    """... and the offset is at most this [rad]."""
+    start_search_frames: int = 20
+    """With a start pose: frames without a fix before the whole map is searched [-]."""
+    visual_odometry: bool = False
+    """Add a visual-odometry factor between consecutive frames with images (off by
+    default: its covariance is overconfident, see the README's measurements)."""
+    vo: VoConfig = field(default_factory=VoConfig)
+    """Visual odometry settings."""
+    vo_cov_scale: float = 4.0
+    """Scale of the visual odometry covariance [-] (consecutive estimates share pixels;
+    the factor is under a Huber loss as well)."""
+
+    def __post_init__(self) -> None:
+        for name in ("search_sigmas", "max_search_half_m", "max_speed_mps", "vo_cov_scale"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v}")
+        for name in ("cov_scale", "yaw_var_scale"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0 or None, got {v}")
+
+
+@dataclass(slots=True)
+class NavFrame:
+    """One camera frame's navigation record."""
+
+    frame_index: int
+    """Index of the frame in the flight's camera stream."""
+    t_ns: int
+    """Frame time [ns]."""
+    fix: LocalizerFix | None = None
+    """The localizer's result (any status); None: not localized (no image)."""
+    fix_used: bool = False
+    """The fix became a factor (OK, and passed the gate or the start-up check)."""
+    gate_d2: float = math.nan
+    """Squared Mahalanobis distance of the fix to the prediction (NaN: not gated)."""
+    fix_inflation: tuple[float, float] = (math.nan, math.nan)
+    """Factors (along, cross track) on the fix's variances for its correlation with the
+    previous used fix."""
+    image: str = "ok"
+    """``ok``, ``blackout`` (injected) or why the image was unreadable."""
+    fault: str = ""
+    """``wrong_fix`` where a wrong fix was injected."""
+    search: str = ""
+    """How the window was chosen: ``prediction``, ``coarse``, ``start``, ``map``."""
+    predicted_xy: FloatArray | None = None
+    """The IMU prediction the window came from (world) [m]; None before start-up."""
+    predicted_sigma_along_m: float = math.nan
+    """Its along-track sigma [m]."""
+    search_half_m: float = math.nan
+    """Half length of the searched stretch of path [m]."""
+    vo_ok: bool | None = None
+    """Visual odometry to the previous frame: True used, False failed, None not tried."""
+    world_T_body: FloatArray | None = None
+    """Fused pose (4, 4); None: no pose yet."""
+    velocity_world_mps: FloatArray | None = None
+    """Fused velocity (3,) [m/s]."""
+    cov_enu_m2: FloatArray | None = None
+    """Fused position covariance, world ENU (3, 3) [m^2]."""
+    yaw_sigma_rad: float = math.nan
+    """Fused yaw sigma [rad]."""
+    bias_accel_mps2: FloatArray | None = None
+    """Accelerometer bias estimate (3,) [m/s^2]."""
+    bias_gyro_radps: FloatArray | None = None
+    """Gyro bias estimate (3,) [rad/s]."""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    """Per-stage wall time of the online step: predict, localize, vo, update, total [ms]."""
+
+    @property
+    def has_pose(self) -> bool:
+        """True when the frame has a fused pose."""
+        return self.world_T_body is not None
+
+    def set_state(self, kf: _Keyframe) -> None:
+        """Copy a solved keyframe's state and covariance."""
+        assert kf.state is not None and kf.bias is not None and kf.cov_pose is not None  # noqa: S101
+        pose = kf.state.pose()
+        self.world_T_body = pose.matrix()
+        self.velocity_world_mps = np.asarray(kf.state.velocity(), dtype=np.float64)
+        self.cov_enu_m2 = position_cov_enu(pose, kf.cov_pose)
+        self.yaw_sigma_rad = math.sqrt(max(0.0, float(xyyaw_cov_enu(pose, kf.cov_pose)[2, 2])))
+        self.bias_accel_mps2 = np.asarray(kf.bias.accelerometer(), dtype=np.float64)
+        self.bias_gyro_radps = np.asarray(kf.bias.gyroscope(), dtype=np.float64)
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-ready dict (non-finite numbers are left for `json_safe`)."""
+
+        def arr(a: FloatArray | None) -> Any:
+            return None if a is None else np.asarray(a).tolist()
+
+        T = self.world_T_body
+        return {
+            "version": NAV_RECORD_VERSION,
+            "frame_index": self.frame_index,
+            "t_ns": self.t_ns,
+            "has_pose": self.has_pose,
+            "world_t_body": None if T is None else T[:3, 3].tolist(),
+            "yaw_rad": None if T is None else math.atan2(T[1, 0], T[0, 0]),
+            "world_T_body": arr(T),
+            "velocity_world_mps": arr(self.velocity_world_mps),
+            "cov_enu_m2": arr(self.cov_enu_m2),
+            "yaw_sigma_rad": self.yaw_sigma_rad,
+            "bias_accel_mps2": arr(self.bias_accel_mps2),
+            "bias_gyro_radps": arr(self.bias_gyro_radps),
+            "image": self.image,
+            "fault": self.fault,
+            "search": self.search,
+            "predicted_xy_m": arr(self.predicted_xy),
+            "predicted_sigma_along_m": self.predicted_sigma_along_m,
+            "search_half_m": self.search_half_m,
+            "fix_used": self.fix_used,
+            "gate_d2": self.gate_d2,
+            "fix_inflation": list(self.fix_inflation),
+            "vo_ok": self.vo_ok,
+            "timings_ms": dict(self.timings_ms),
+            "fix": None if self.fix is None else self.fix.to_json(),
+        }
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> NavFrame:
+        """Inverse of `to_json` (after `json_safe`: None for NaN)."""
+
+        def arr(v: Any) -> FloatArray | None:
+            return None if v is None else np.asarray(v, dtype=np.float64)
+
+        def num(v: Any) -> float:
+            return math.nan if v is None else float(v)
+
+        version = int(d.get("version", NAV_RECORD_VERSION))
+        if version > NAV_RECORD_VERSION:
+            raise ValueError(f"nav record version {version} is newer than {NAV_RECORD_VERSION}")
+        try:
+            return cls(
+                frame_index=int(d["frame_index"]),
+                t_ns=int(d["t_ns"]),
+                fix=None if d.get("fix") is None else LocalizerFix.from_json(d["fix"]),
+                fix_used=bool(d["fix_used"]),
+                gate_d2=num(d.get("gate_d2")),
+                fix_inflation=tuple(num(v) for v in (d.get("fix_inflation") or [None, None])),  # type: ignore[arg-type]
+                image=str(d.get("image", "ok")),
+                fault=str(d.get("fault", "")),
+                search=str(d.get("search", "")),
+                predicted_xy=arr(d.get("predicted_xy_m")),
+                predicted_sigma_along_m=num(d.get("predicted_sigma_along_m")),
+                search_half_m=num(d.get("search_half_m")),
+                vo_ok=d.get("vo_ok"),
+                world_T_body=arr(d.get("world_T_body")),
+                velocity_world_mps=arr(d.get("velocity_world_mps")),
+                cov_enu_m2=arr(d.get("cov_enu_m2")),
+                yaw_sigma_rad=num(d.get("yaw_sigma_rad")),
+                bias_accel_mps2=arr(d.get("bias_accel_mps2")),
+                bias_gyro_radps=arr(d.get("bias_gyro_radps")),
+                timings_ms={k: num(v) for k, v in d.get("timings_ms", {}).items()},
+            )
+        except (KeyError, TypeError, IndexError) as exc:
+            raise ValueError(f"malformed nav record: {exc!r}") from None
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+class Navigator:
+    """Navigates a flight frame by frame against a reference map.
+
+    Args:
+        refmap: An opened map with codes (`geonav map train`).
+        imu: The flight's IMU samples (IMU frame).
+        imu_noise: The IMU's noise model.
+        altitude: Altitude (world z) stream, or None.
+        config: Settings.
+        body_T_imu: IMU pose in the body frame (EuRoC T_BS), or None for identity.
+        start: A given start position, or None to search the whole map.
+        faults: Faults to inject.
+        keep_graph: Keep every factor for `smooth` (offline); False keeps memory bounded.
+        threads: onnxruntime threads of the map's encoder.
+        localizer: Use this localizer instead of the map's own.
+    """
+
+    def __init__(
+        self,
+        refmap: ReferenceMap,
+        imu: ImuBlock,
+        imu_noise: ImuNoise,
+        altitude: AltitudeBlock | None = None,
+        config: NavigatorConfig | None = None,
+        body_T_imu: npt.ArrayLike | None = None,
+        start: StartPose | None = None,
+        faults: Faults | None = None,
+        keep_graph: bool = False,
+        threads: int = 1,
+        localizer: Localizer | None = None,
+    ) -> None:
+        cfg = config or NavigatorConfig()
+        self.config = cfg
+        self.refmap = refmap
+        self.start = start
+        self.faults = faults or Faults()
+        self.localizer = localizer or Localizer(refmap, config=cfg.localizer, threads=threads)
+        path_xy = refmap.manifest.get("path", {}).get("world_xy")
+        if path_xy is None:
+            raise GeonavError(f"{refmap.root}: the map has no path (manifest 'path.world_xy')")
+        self.path = PathPolyline.from_world_xy(np.asarray(path_xy, dtype=np.float64))
+        stations = refmap.grid.station_m
+        self._s_lo, self._s_hi = float(stations[0]), float(stations[-1])
+        cal = stored_calibration(refmap)
+        self.cov_scale = cfg.cov_scale or (cal.cov_scale if cal is not None else 1.0)
+        yaw_cal = cal.yaw_var_scale if cal is not None else math.nan
+        self.yaw_var_scale = cfg.yaw_var_scale or (yaw_cal if math.isfinite(yaw_cal) else 1.0)
+        extrinsic = None
+        if body_T_imu is not None:
+            extrinsic = gtsam.Pose3(np.asarray(body_T_imu, dtype=np.float64).reshape(4, 4))
+        if altitude is not None and not len(altitude.t_ns):
+            altitude = None
+        self._fix_z = (math.nan, math.nan)
+        if altitude is None:
+            self._fix_z = (float(refmap.altitude_m), cfg.fix_z_sigma_m)
+        self.fixes = GrowingFixes()
+        self.fuser = _Fuser(imu, self.fixes, altitude, imu_noise, cfg.fuse, extrinsic, keep_graph)
+        self.keep_graph = keep_graph
+        self._keyframes: list[_Keyframe] = []  # all solved keyframes (offline only)
+        self._waiting: dict[int, NavFrame] = {}  # pushed, not solved yet (start-up)
+        self._held: tuple[NavFrame, int] | None = None  # candidate first fix and its row
+        self._prev_image: tuple[int, npt.NDArray[np.uint8]] | None = None
+        self._first_t_ns: int | None = None
+        self._misses = 0  # frames without a usable fix since start / last fix
+        self._rng = np.random.default_rng(self.faults.seed)
+        self._last_pushed_ns: int | None = None
+        self._last_fix: LocalizerFix | None = None  # the newest fix given to the graph
+        self._last_used_ns: int | None = None  # time of the newest fix the graph took
+        self.frames_seen = 0
+
+    # -- windows ----------------------------------------------------------------------------
+
+    def _window(
+        self, t_ns: int, pred: Any | None
+    ) -> tuple[float, float, str, FloatArray | None, float, float]:
+        """(station, search half length, how, predicted xy, along sigma, yaw offset)."""
+        cfg = self.config
+        half = cfg.localizer.window_half_m
+        whole = 0.5 * (self._s_hi - self._s_lo) + half
+        middle = 0.5 * (self._s_lo + self._s_hi)
+        if pred is not None:
+            state, cov, _ = pred
+            xy = np.asarray(state.pose().translation(), dtype=np.float64)[:2]
+            station = float(self.path.project(xy[None])[0][0])
+            tangent = float(self.path.tangent_yaw_at(station)[0])
+            u = np.array([math.cos(tangent), math.sin(tangent)])
+            sigma = math.sqrt(max(0.0, float(u @ cov[0:2, 0:2] @ u)))
+            reach = cfg.search_sigmas * sigma
+            offset = 0.0
+            if cfg.derotate and math.sqrt(max(0.0, float(cov[2, 2]))) < cfg.derotate_max_sigma_rad:
+                rot = state.pose().rotation().matrix()
+                yaw = math.atan2(rot[1, 0], rot[0, 0])
+                offset = math.remainder(yaw - tangent, 2 * math.pi)
+                offset = offset if abs(offset) <= cfg.derotate_max_rad else 0.0
+            if reach + 1.0 <= half:
+                return station, half, "prediction", xy, sigma, offset
+            return station, min(cfg.max_search_half_m, reach + half), "coarse", xy, sigma, offset
+        if self.start is not None and self._misses < cfg.start_search_frames:
+            xy = np.asarray(self.start.world_xy, dtype=np.float64)
+            station = float(self.path.project(xy[None])[0][0])
+            dt = 0.0 if self._first_t_ns is None else (t_ns - self._first_t_ns) * 1e-9
+            reach = 3.0 * self.start.sigma_m + cfg.max_speed_mps * dt
+            return station, min(cfg.max_search_half_m, reach + half), "start", None, math.nan, 0.0
+        return middle, whole, "map", None, math.nan, 0.0
+
+    def _far_station(self, station: float) -> float:
+        off = self.faults.wrong_fix_offset_m
+        sign = 1.0 if self._rng.random() < 0.5 else -1.0
+        for s in (station + sign * off, station - sign * off):
+            if self._s_lo <= s <= self._s_hi:
+                return s
+        return self._s_lo if station - self._s_lo > self._s_hi - station else self._s_hi
+
+    # -- fixes --------------------------------------------------------------------------------
+
+    def _inflation(self, t_ns: int, pred: Any | None, tangent_rad: float) -> FloatArray:
+        """Factors (along, cross track) on a fix's variances.
+
+        For its correlation with the previous used fix: coth(ds / 2 d_c) for the distance
+        ds travelled along and across the path since then (`NavigatorConfig.fix_correlation_m`).
+        """
+        cfg = self.config
+        if pred is None or self._last_used_ns is None or not math.isfinite(tangent_rad):
+            return np.ones(2)
+        v = np.asarray(pred[0].velocity(), dtype=np.float64)[:2]
+        dt = (t_ns - self._last_used_ns) * 1e-9
+        ds = np.full(2, float(np.hypot(*v)) * dt)  # the same for both axes (measured: a
+        # cross-track factor from lateral motion alone discards too much, see the README)
+        x = ds / (2.0 * cfg.fix_correlation_m)
+        with np.errstate(divide="ignore"):
+            k = np.where(x > 0, 1.0 / np.tanh(np.maximum(x, 1e-12)), np.inf)
+        return np.minimum(k, cfg.fix_inflation_max)
+
+    def _scaled(
+        self, fix: LocalizerFix, inflation: FloatArray | None = None
+    ) -> tuple[FloatArray, float, float] | None:
+        """The fix's covariance as the graph takes it, or None if it cannot be used."""
+        cfg = self.config
+        cov = self.cov_scale * np.asarray(fix.cov_xy_m2, dtype=np.float64)
+        k = np.ones(2) if inflation is None else np.asarray(inflation, dtype=np.float64)
+        if np.any(k != 1.0) and math.isfinite(fix.tangent_yaw_rad):
+            c, s_ = math.cos(fix.tangent_yaw_rad), math.sin(fix.tangent_yaw_rad)
+            R = np.array([[c, s_], [-s_, c]])  # world -> (along, cross)
+            S = np.diag(np.sqrt(k))
+            cov = R.T @ S @ (R @ cov @ R.T) @ S @ R
+        cov = 0.5 * (cov + cov.T)
+        w, v = np.linalg.eigh(cov)
+        if not np.all(np.isfinite(w)):
+            return None
+        cov = (v * np.maximum(w, cfg.min_std_m**2)) @ v.T
+        yaw, std_yaw = float(fix.yaw_rad), float(fix.std_yaw_rad)
+        if math.isfinite(yaw) and math.isfinite(std_yaw):
+            std_yaw = max(
+                cfg.min_std_yaw_rad,
+                std_yaw * math.sqrt(float(k[0]) * self.yaw_var_scale),
+            )
+        else:
+            yaw, std_yaw = math.nan, math.nan
+        return cov, yaw, std_yaw
+
+    def _consistent(self, a: LocalizerFix, b: LocalizerFix) -> bool:
+        """Could the vehicle have been at fix a and then at fix b?"""
+        dt = abs(b.t_ns - a.t_ns) * 1e-9
+        sa = float(np.sqrt(np.max(np.diag(a.cov_xy_m2)) * self.cov_scale))
+        sb = float(np.sqrt(np.max(np.diag(b.cov_xy_m2)) * self.cov_scale))
+        d = float(np.hypot(*(a.world_xy - b.world_xy)))
+        return d <= self.config.max_speed_mps * dt + 3.0 * (sa + sb) + 1.0
+
+    # -- the step -------------------------------------------------------------------------------
+
+    def step(
+        self, t_ns: int, image_u8: npt.NDArray[np.uint8] | None, frame_index: int, why: str = ""
+    ) -> list[NavFrame]:
+        """Navigate one camera frame.
+
+        Args:
+            t_ns: Frame time, after the previous frame's [ns].
+            image_u8: The greyscale image at the map camera's size, or None (unreadable).
+            frame_index: The frame's index in the flight.
+            why: Why the image is None (recorded).
+
+        Returns:
+            The frames whose pose became known with this step, in time order: usually this
+            one; at start-up, the buffered ones with the start-up solution; frames that come
+            before the first fix are returned without a pose.
+        """
+        t_start = time.perf_counter()
+        tm: dict[str, float] = {}
+        t_ns = int(t_ns)
+        if self._last_pushed_ns is not None and t_ns <= self._last_pushed_ns:
+            raise ValueError(f"frame times must increase: {t_ns} after {self._last_pushed_ns}")
+        if self._first_t_ns is None:
+            self._first_t_ns = t_ns
+        self.frames_seen += 1
+        nf = NavFrame(frame_index=int(frame_index), t_ns=t_ns)
+        faults = self.faults
+        if image_u8 is None:
+            nf.image = why or "unreadable"
+        elif faults.blackout_start_s is not None:
+            rel = (t_ns - self._first_t_ns) * 1e-9
+            if faults.blackout_start_s <= rel < faults.blackout_start_s + faults.blackout_s:
+                nf.image, image_u8 = "blackout", None
+        out: list[NavFrame] = []
+        if self.fuser.started:
+            out += self._bridge(t_ns)
+
+        # 1. predict
+        ta = time.perf_counter()
+        pred = self.fuser.predict(t_ns) if self.fuser.started else None
+        tm["predict"] = _ms(ta)
+
+        # 2. window, 3. localize
+        station, search_half, how, pred_xy, sigma_along, yaw_offset = self._window(t_ns, pred)
+        nf.search, nf.predicted_xy, nf.predicted_sigma_along_m = how, pred_xy, sigma_along
+        nf.search_half_m = search_half
+        ta = time.perf_counter()
+        if image_u8 is not None:
+            if faults.wrong_fix_fraction > 0 and self._rng.random() < faults.wrong_fix_fraction:
+                nf.fault = "wrong_fix"
+                nf.fix = self.localizer.localize(image_u8, self._far_station(station), t_ns)
+            else:
+                nf.fix = self.localizer.localize(image_u8, station, t_ns, search_half, yaw_offset)
+        tm["localize"] = _ms(ta)
+        scaled = None
+        if nf.fix is not None and nf.fix.status is FixStatus.OK:
+            k = self._inflation(t_ns, pred, nf.fix.tangent_yaw_rad)
+            nf.fix_inflation = (float(k[0]), float(k[1]))
+            scaled = self._scaled(nf.fix, k)
+
+        # visual odometry to the previous frame, when that frame is the previous keyframe
+        ta = time.perf_counter()
+        odometry = None
+        if (
+            self.config.visual_odometry
+            and image_u8 is not None
+            and self._prev_image is not None
+            and self._prev_image[0] == self._last_pushed_ns
+        ):
+            alt = self.refmap.altitude_m
+            if pred is not None:
+                alt = float(np.clip(pred[0].pose().z(), 5.0, 500.0))
+            res = estimate_motion(
+                self._prev_image[1], image_u8, alt, self.refmap.camera, self.config.vo
+            )
+            nf.vo_ok = res.ok
+            if res.ok:
+                cov3 = self.config.vo_cov_scale * np.asarray(res.cov3)
+                odometry = (res.dx_m, res.dy_m, res.dyaw_rad, cov3)
+        self._prev_image = None if image_u8 is None else (t_ns, image_u8)
+        tm["vo"] = _ms(ta)
+
+        # 4. factors and update
+        ta = time.perf_counter()
+        out += self._push(nf, scaled, pred, odometry)
+        tm["update"] = _ms(ta)
+        tm["total"] = _ms(t_start)
+        nf.timings_ms = tm
+        if nf.fix_used:
+            self._misses = 0
+            self._last_used_ns = t_ns
+        else:
+            self._misses += 1
+        return sorted(out, key=lambda f: f.t_ns)
+
+    def _bridge(self, t_ns: int) -> list[NavFrame]:
+        """IMU-only keyframes across a gap between frames longer than the keyframe step."""
+        dt_ns = round(self.config.fuse.keyframe_dt_s * 1e9)
+        assert self._last_pushed_ns is not None  # noqa: S101
+        while t_ns - self._last_pushed_ns > 1.5 * dt_ns:
+            t = self._last_pushed_ns + dt_ns
+            self._store(self.fuser.push(t, -1))
+            self._last_pushed_ns = t
+        return []
+
+    def _store(self, kfs: list[_Keyframe]) -> list[NavFrame]:
+        done = []
+        for kf in kfs:
+            if self.keep_graph:
+                self._keyframes.append(kf)
+            nf = self._waiting.pop(kf.t_ns, None)
+            if nf is None:
+                continue
+            nf.set_state(kf)
+            if kf.fix >= 0:
+                nf.fix_used = kf.accepted
+                nf.gate_d2 = kf.gate_d2
+            done.append(nf)
+        return done
+
+    def _add_fix(self, fix: LocalizerFix, scaled: tuple[FloatArray, float, float]) -> int:
+        cov, yaw, std_yaw = scaled
+        return self.fixes.append(fix.t_ns, fix.world_xy, cov, yaw, std_yaw, *self._fix_z)
+
+    def _push(
+        self,
+        nf: NavFrame,
+        scaled: tuple[FloatArray, float, float] | None,
+        pred: Any | None,
+        odometry: tuple[float, float, float, FloatArray] | None,
+    ) -> list[NavFrame]:
+        fuser = self.fuser
+        if fuser.n_keyframes == 0:  # no first fix yet: it must be confirmed by the next one
+            out: list[NavFrame] = []
+            held = self._held
+            if scaled is None:
+                if held is not None:
+                    out.append(held[0])
+                out.append(nf)
+                self._held = None
+                return out
+            assert nf.fix is not None  # noqa: S101
+            if (
+                held is not None
+                and held[0].fix is not None
+                and self._consistent(held[0].fix, nf.fix)
+            ):
+                first = held[0]
+                row0 = self._add_fix(first.fix, self._scaled(first.fix))  # type: ignore[arg-type]
+                self._waiting[first.t_ns] = first
+                out += self._store(fuser.push(first.t_ns, row0))
+                row = self._add_fix(nf.fix, scaled)
+                self._waiting[nf.t_ns] = nf
+                out += self._store(fuser.push(nf.t_ns, row))
+                self._last_fix = nf.fix
+                self._held = None
+                self._last_pushed_ns = nf.t_ns
+                return out
+            if held is not None:
+                out.append(held[0])
+            self._held = (nf, -1)
+            return out
+        row = -1
+        if scaled is not None:
+            assert nf.fix is not None  # noqa: S101
+            if fuser.started:
+                row = self._add_fix(nf.fix, scaled)
+            else:  # buffering for start-up: no gate yet; agree with the last buffered fix
+                last = self._last_fix
+                if last is None or self._consistent(last, nf.fix):
+                    row = self._add_fix(nf.fix, scaled)
+        if row >= 0 and nf.fix is not None:
+            self._last_fix = nf.fix
+        self._waiting[nf.t_ns] = nf
+        done = self._store(
+            fuser.push(nf.t_ns, row, pred[2] if pred is not None else None, odometry)
+        )
+        self._last_pushed_ns = nf.t_ns
+        return done
+
+    def finish(self) -> list[NavFrame]:
+        """End of the flight: solve the frames still waiting for the start-up.
+
+        They get the start-up solution of what there is, or are returned without a pose.
+        """
+        out: list[NavFrame] = []
+        if self._held is not None:
+            out.append(self._held[0])
+            self._held = None
+        if self._waiting and not self.fuser.started and self.fuser.pending:
+            try:
+                out += self._store(self.fuser.force_start())
+            except GeonavError as exc:
+                logger.warning("no start-up solution at the end of the flight: %s", exc)
+        out += list(self._waiting.values())
+        self._waiting.clear()
+        return sorted(out, key=lambda f: f.t_ns)
+
+    def smooth(self) -> dict[int, _Keyframe]:
+        """Offline: smooth every factor at once; the smoothed keyframes by time.
+
+        Raises:
+            RuntimeError: The navigator was not made with ``keep_graph=True``.
+        """
+        if not self.keep_graph:
+            raise RuntimeError("smooth() needs Navigator(keep_graph=True)")
+        if not self._keyframes:
+            return {}
+        self.fuser.smooth(self._keyframes)
+        return {kf.t_ns: kf for kf in self._keyframes}
+
+    @property
+    def recoveries(self) -> list[str]:
+        """Recoveries from indeterminate systems (online and offline)."""
+        return list(self.fuser.backend.recoveries) + list(self.fuser.batch_recoveries)
