@@ -478,7 +478,7 @@ def nav_run_metrics(
         truth = truth_at(gt, t)
         T = np.array([f.world_T_body for f in have])
         yaw = np.arctan2(T[:, 1, 0], T[:, 0, 0])
-        cov = np.array([f.cov_enu_m2[:2, :2] for f in have])
+        cov = np.array([f.cov_enu_m2[:2, :2] for f in have])  # type: ignore[index]
         out.update(_without_count(error_metrics(truth, T[:, :2, 3], yaw, cov)))
         lo, hi = chi2_band_95(2, len(have))
         out["nees_band_95"] = [lo, hi]
