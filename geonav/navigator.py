@@ -380,7 +380,7 @@ class Navigator:
         self.keep_graph = keep_graph
         self._keyframes: list[_Keyframe] = []  # all solved keyframes (offline only)
         self._waiting: dict[int, NavFrame] = {}  # pushed, not solved yet (start-up)
-        self._held: tuple[NavFrame, int] | None = None  # candidate first fix and its row
+        self._held: NavFrame | None = None  # the candidate first fix's frame
         self._prev_image: tuple[int, npt.NDArray[np.uint8]] | None = None
         self._first_t_ns: int | None = None
         self._misses = 0  # frames without a usable fix since start / last fix
@@ -388,7 +388,6 @@ class Navigator:
         self._last_pushed_ns: int | None = None
         self._last_fix: LocalizerFix | None = None  # the newest fix given to the graph
         self._last_used_ns: int | None = None  # time of the newest fix the graph took
-        self.frames_seen = 0
 
     # -- windows ----------------------------------------------------------------------------
 
@@ -513,7 +512,6 @@ class Navigator:
             raise ValueError(f"frame times must increase: {t_ns} after {self._last_pushed_ns}")
         if self._first_t_ns is None:
             self._first_t_ns = t_ns
-        self.frames_seen += 1
         nf = NavFrame(frame_index=int(frame_index), t_ns=t_ns)
         faults = self.faults
         if image_u8 is None:
@@ -524,7 +522,7 @@ class Navigator:
                 nf.image, image_u8 = "blackout", None
         out: list[NavFrame] = []
         if self.fuser.started:
-            out += self._bridge(t_ns)
+            self._bridge(t_ns)
 
         # 1. predict
         ta = time.perf_counter()
@@ -584,7 +582,7 @@ class Navigator:
             self._misses += 1
         return sorted(out, key=lambda f: f.t_ns)
 
-    def _bridge(self, t_ns: int) -> list[NavFrame]:
+    def _bridge(self, t_ns: int) -> None:
         """IMU-only keyframes across a gap between frames longer than the keyframe step."""
         dt_ns = round(self.config.fuse.keyframe_dt_s * 1e9)
         assert self._last_pushed_ns is not None  # noqa: S101
@@ -592,7 +590,6 @@ class Navigator:
             t = self._last_pushed_ns + dt_ns
             self._store(self.fuser.push(t, -1))
             self._last_pushed_ns = t
-        return []
 
     def _store(self, kfs: list[_Keyframe]) -> list[NavFrame]:
         done = []
@@ -626,17 +623,13 @@ class Navigator:
             held = self._held
             if scaled is None:
                 if held is not None:
-                    out.append(held[0])
+                    out.append(held)
                 out.append(nf)
                 self._held = None
                 return out
             assert nf.fix is not None  # noqa: S101
-            if (
-                held is not None
-                and held[0].fix is not None
-                and self._consistent(held[0].fix, nf.fix)
-            ):
-                first = held[0]
+            if held is not None and held.fix is not None and self._consistent(held.fix, nf.fix):
+                first = held
                 row0 = self._add_fix(first.fix, self._scaled(first.fix))  # type: ignore[arg-type]
                 self._waiting[first.t_ns] = first
                 out += self._store(fuser.push(first.t_ns, row0))
@@ -648,8 +641,8 @@ class Navigator:
                 self._last_pushed_ns = nf.t_ns
                 return out
             if held is not None:
-                out.append(held[0])
-            self._held = (nf, -1)
+                out.append(held)
+            self._held = nf
             return out
         row = -1
         if scaled is not None:
@@ -676,7 +669,7 @@ class Navigator:
         """
         out: list[NavFrame] = []
         if self._held is not None:
-            out.append(self._held[0])
+            out.append(self._held)
             self._held = None
         if self._waiting and not self.fuser.started and self.fuser.pending:
             try:
