@@ -37,6 +37,8 @@ _SAMPLE_STEP_S = 0.25  # spacing of the spline's interpolation points [s]
 _WOBBLE_PERIODS_S = (20.0, 80.0)  # range of the wobble sinusoids' periods at cruise speed
 _TAPER_S = 6.0  # wander fades in/out over this many seconds of cruise distance
 _CUT_MARGIN_M = 0.25  # a turn may cut the corner by at most lateral_wander_m + this
+_WANDER_TURN_DEG = 15.0  # the wander fades out around turns of at least this much; a real
+# path (turku's) bends by a few degrees every few metres, where it would never wander
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(24)
 
 
@@ -303,8 +305,9 @@ class Trajectory:
         ends = _smoothstep((sig_t - sig_a) / taper) * _smoothstep((sig_b - sig_t) / taper)
         span = np.linspace(sig_a, sig_b, 4001)
         lat_env = ends.copy()
-        for i in turns:
-            lat_env *= 1 - rounded.bump(sig_t, i, taper)
+        for i in turns:  # wander fades out around real turns, not around small bends
+            if abs(float(rounded.delta[i])) >= math.radians(_WANDER_TURN_DEG):
+                lat_env *= 1 - rounded.bump(sig_t, i, taper)
         walk = [_wobble(rng, sig_t, span, wavelength) for _ in range(3)]
         lateral = cfg.lateral_wander_m * lat_env * walk[0]
         xy, tangent_yaw = rounded.evaluate(sig_t)
