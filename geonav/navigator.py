@@ -194,9 +194,8 @@ class NavFrame:
     """The fix became a factor (OK, and passed the gate or the start-up check)."""
     gate_d2: float = math.nan
     """Squared Mahalanobis distance of the fix to the prediction (NaN: not gated)."""
-    fix_inflation: tuple[float, float] = (math.nan, math.nan)
-    """Factors (along, cross track) on the fix's variances for its correlation with the
-    previous used fix."""
+    fix_inflation: float = math.nan
+    """Factor on the fix's covariance for its correlation with the previous used fix."""
     image: str = "ok"
     """``ok``, ``blackout`` (injected) or why the image was unreadable."""
     fault: str = ""
@@ -270,7 +269,7 @@ class NavFrame:
             "search_half_m": self.search_half_m,
             "fix_used": self.fix_used,
             "gate_d2": self.gate_d2,
-            "fix_inflation": list(self.fix_inflation),
+            "fix_inflation": self.fix_inflation,
             "vo_ok": self.vo_ok,
             "timings_ms": dict(self.timings_ms),
             "fix": None if self.fix is None else self.fix.to_json(),
@@ -296,7 +295,7 @@ class NavFrame:
                 fix=None if d.get("fix") is None else LocalizerFix.from_json(d["fix"]),
                 fix_used=bool(d["fix_used"]),
                 gate_d2=num(d.get("gate_d2")),
-                fix_inflation=tuple(num(v) for v in (d.get("fix_inflation") or [None, None])),  # type: ignore[arg-type]
+                fix_inflation=num(d.get("fix_inflation")),
                 image=str(d.get("image", "ok")),
                 fault=str(d.get("fault", "")),
                 search=str(d.get("search", "")),
@@ -434,36 +433,27 @@ class Navigator:
 
     # -- fixes --------------------------------------------------------------------------------
 
-    def _inflation(self, t_ns: int, pred: Any | None, tangent_rad: float) -> FloatArray:
-        """Factors (along, cross track) on a fix's variances.
+    def _inflation(self, t_ns: int, pred: Any | None) -> float:
+        """Factor on a fix's covariance for its correlation with the previous used fix.
 
-        For its correlation with the previous used fix: coth(ds / 2 d_c) for the distance
-        ds travelled along and across the path since then (`NavigatorConfig.fix_correlation_m`).
+        coth(ds / 2 d_c), ds the distance travelled since then (`fix_correlation_m`).
         """
         cfg = self.config
-        if pred is None or self._last_used_ns is None or not math.isfinite(tangent_rad):
-            return np.ones(2)
+        if pred is None or self._last_used_ns is None:
+            return 1.0
         v = np.asarray(pred[0].velocity(), dtype=np.float64)[:2]
-        dt = (t_ns - self._last_used_ns) * 1e-9
-        ds = np.full(2, float(np.hypot(*v)) * dt)  # the same for both axes (measured: a
-        # cross-track factor from lateral motion alone discards too much, see the README)
+        ds = float(np.hypot(*v)) * (t_ns - self._last_used_ns) * 1e-9
         x = ds / (2.0 * cfg.fix_correlation_m)
-        with np.errstate(divide="ignore"):
-            k = np.where(x > 0, 1.0 / np.tanh(np.maximum(x, 1e-12)), np.inf)
-        return np.minimum(k, cfg.fix_inflation_max)
+        if x * cfg.fix_inflation_max <= 1.0:  # coth(x) > 1 / x >= the cap
+            return cfg.fix_inflation_max
+        return min(cfg.fix_inflation_max, 1.0 / math.tanh(x))
 
     def _scaled(
-        self, fix: LocalizerFix, inflation: FloatArray | None = None
+        self, fix: LocalizerFix, inflation: float = 1.0
     ) -> tuple[FloatArray, float, float] | None:
         """The fix's covariance as the graph takes it, or None if it cannot be used."""
         cfg = self.config
-        cov = self.cov_scale * np.asarray(fix.cov_xy_m2, dtype=np.float64)
-        k = np.ones(2) if inflation is None else np.asarray(inflation, dtype=np.float64)
-        if np.any(k != 1.0) and math.isfinite(fix.tangent_yaw_rad):
-            c, s_ = math.cos(fix.tangent_yaw_rad), math.sin(fix.tangent_yaw_rad)
-            R = np.array([[c, s_], [-s_, c]])  # world -> (along, cross)
-            S = np.diag(np.sqrt(k))
-            cov = R.T @ S @ (R @ cov @ R.T) @ S @ R
+        cov = inflation * self.cov_scale * np.asarray(fix.cov_xy_m2, dtype=np.float64)
         cov = 0.5 * (cov + cov.T)
         w, v = np.linalg.eigh(cov)
         if not np.all(np.isfinite(w)):
@@ -473,7 +463,7 @@ class Navigator:
         if math.isfinite(yaw) and math.isfinite(std_yaw):
             std_yaw = max(
                 cfg.min_std_yaw_rad,
-                std_yaw * math.sqrt(float(k[0]) * self.yaw_var_scale),
+                std_yaw * math.sqrt(inflation * self.yaw_var_scale),
             )
         else:
             yaw, std_yaw = math.nan, math.nan
@@ -543,9 +533,8 @@ class Navigator:
         tm["localize"] = _ms(ta)
         scaled = None
         if nf.fix is not None and nf.fix.status is FixStatus.OK:
-            k = self._inflation(t_ns, pred, nf.fix.tangent_yaw_rad)
-            nf.fix_inflation = (float(k[0]), float(k[1]))
-            scaled = self._scaled(nf.fix, k)
+            nf.fix_inflation = self._inflation(t_ns, pred)
+            scaled = self._scaled(nf.fix, nf.fix_inflation)
 
         # visual odometry to the previous frame, when that frame is the previous keyframe
         ta = time.perf_counter()
