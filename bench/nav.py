@@ -46,7 +46,6 @@ from geonav.records import ImuBlock  # noqa: E402
 from geonav.refmap import ReferenceMap  # noqa: E402
 from geonav.render import Renderer  # noqa: E402
 from replay.flight_log import Flight  # noqa: E402
-from replay.nav_run import imu_noise_of  # noqa: E402
 from replay.sim_trajectory import IMU_PRESETS, Trajectory, TrajectoryConfig, simulate_imu  # noqa: E402
 
 ANGLES = (-4.0, -2.0, 0.0, 2.0, 4.0)
@@ -71,7 +70,7 @@ def bench_step(map_dir: Path, flight_dir: Path, threads: int, vo: bool) -> dict[
     refmap = ReferenceMap.open(map_dir)
     cfg = NavigatorConfig(localizer=LocalizerConfig(heading_angles_deg=ANGLES), visual_odometry=vo)
     nav = Navigator(
-        refmap, flight.read_imu(), imu_noise_of(flight), flight.read_altitude(), cfg,
+        refmap, flight.read_imu(), flight.imu_noise(), flight.read_altitude(), cfg,
         flight.imu_info.body_T_imu, threads=threads,
     )  # fmt: skip
     frames = []

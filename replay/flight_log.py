@@ -30,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 import yaml
 
+from factors.imu import ImuNoise
 from geonav.records import AltitudeBlock, CameraFrame, GroundTruth, ImuBlock
 from replay.flight_format import (
     BARO,
@@ -402,6 +403,18 @@ class Flight:
             np.concatenate([b.t_ns for b in blocks]),
             np.concatenate([b.gyro_radps for b in blocks]),
             np.concatenate([b.accel_mps2 for b in blocks]),
+        )
+
+    def imu_noise(self) -> ImuNoise:
+        """The IMU noise model of ``imu0/sensor.yaml`` (EuRoC's keys)."""
+        info = self.imu_info
+        return ImuNoise.from_euroc(
+            {
+                "gyroscope_noise_density": info.gyroscope_noise_density,
+                "gyroscope_random_walk": info.gyroscope_random_walk,
+                "accelerometer_noise_density": info.accelerometer_noise_density,
+                "accelerometer_random_walk": info.accelerometer_random_walk,
+            }
         )
 
     def read_altitude(self) -> AltitudeBlock | None:

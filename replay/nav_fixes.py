@@ -24,7 +24,6 @@ from typing import Any
 
 import numpy as np
 
-from factors.imu import ImuNoise
 from geonav.errors import InputError
 from geonav.evaluate import error_metrics, json_safe, timing_metrics, truth_at
 from geonav.files import atomic_dir
@@ -77,14 +76,7 @@ def nav_fixes(
     imu = flight.read_imu()
     altitude = flight.read_altitude()
     info = flight.imu_info
-    noise = ImuNoise.from_euroc(
-        {
-            "gyroscope_noise_density": info.gyroscope_noise_density,
-            "gyroscope_random_walk": info.gyroscope_random_walk,
-            "accelerometer_noise_density": info.accelerometer_noise_density,
-            "accelerometer_random_walk": info.accelerometer_random_walk,
-        }
-    )
+    noise = flight.imu_noise()
     cfg = config or FuseConfig()
     alt_sigma = cfg.altitude_sigma_m
     if flight.altitude_info is not None:

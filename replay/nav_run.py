@@ -33,7 +33,6 @@ import numpy.typing as npt
 from tqdm import tqdm
 
 from factors.errors import FactorsError
-from factors.imu import ImuNoise
 from geonav.errors import GeonavError, InputError
 from geonav.evaluate import chi2_band_95, error_metrics, json_safe, timing_metrics, truth_at
 from geonav.files import atomic_dir
@@ -53,19 +52,6 @@ RECOVERED_FRAMES = 10
 """... for this many frames in a row."""
 START_OFFSET_SIGMA_M = 5.0
 """The sigma claimed for an offset start (`nav_flight(start_offset_m=...)`) [m]."""
-
-
-def imu_noise_of(flight: Flight) -> ImuNoise:
-    """The IMU noise model of a flight's ``imu0/sensor.yaml``."""
-    info = flight.imu_info
-    return ImuNoise.from_euroc(
-        {
-            "gyroscope_noise_density": info.gyroscope_noise_density,
-            "gyroscope_random_walk": info.gyroscope_random_walk,
-            "accelerometer_noise_density": info.accelerometer_noise_density,
-            "accelerometer_random_walk": info.accelerometer_random_walk,
-        }
-    )
 
 
 def nav_flight(
@@ -184,7 +170,7 @@ def _run(
     nav = Navigator(
         refmap,
         imu,
-        imu_noise_of(flight),
+        flight.imu_noise(),
         flight.read_altitude(),
         cfg,
         flight.imu_info.body_T_imu,
