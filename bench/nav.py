@@ -128,11 +128,11 @@ def bench_hour(
     if np.hypot(*(loop[0] - loop[-1])) > 1.0:
         raise SystemExit(f"{map_dir}: the hour needs a closed path (laps)")
     length = PathPolyline.from_world_xy(loop).length_m
-    laps = math.ceil(hour_s * 5.0 / length) + 1
+    laps = math.ceil(hour_s * TrajectoryConfig.cruise_speed_mps / length) + 1
     many = np.concatenate([loop] + [loop[1:]] * (laps - 1))
     traj = Trajectory.along(
         PathPolyline.from_world_xy(many),
-        TrajectoryConfig(cruise_speed_mps=5.0, duration_s=hour_s, altitude_m=refmap.altitude_m),
+        TrajectoryConfig(duration_s=hour_s, altitude_m=refmap.altitude_m),
     )
     spec = IMU_PRESETS["adis16448"]
     imu = simulate_imu(traj, rate_hz=200.0, spec=spec, seed=0)

@@ -50,7 +50,7 @@ import numpy.typing as npt
 
 from factors.imu import ImuNoise
 from factors.noise_models import position_cov_enu, xyyaw_cov_enu
-from geonav.calibration import stored_calibration
+from geonav.calibration import step_kappa, stored_calibration
 from geonav.errors import GeonavError
 from geonav.frame_records import FixStatus, LocalizerFix
 from geonav.fuse import FuseConfig, GrowingFixes, _Fuser, _Keyframe
@@ -66,6 +66,9 @@ FloatArray = npt.NDArray[np.float64]
 
 NAV_RECORD_VERSION = 1
 """Version of `NavFrame.to_json`."""
+FIX_CORRELATION_M = 0.3
+"""Fix error correlation length for maps calibrated without sequences [m] (the lag-one
+correlation of fix errors half a metre apart is 0.1-0.4 on the demo and turku flights)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,14 +140,14 @@ class NavigatorConfig:
     """Longest half length of the coarse search [m]."""
     max_speed_mps: float = 25.0
     """Fastest the vehicle moves: start-up consistency and search growth [m/s]."""
-    fix_correlation_m: float = 0.3
-    """Distance over which consecutive fixes' errors stay correlated, as exp(-d / this)
-    [m]. Measured: the lag-one correlation of fix errors 0.5 m apart is 0.1-0.4 (demo
-    and turku flights, east and north), i.e. 0.2-0.55 m. The graph treats factors as
-    independent, so a fix's covariance is multiplied by coth(ds / (2 * this)), ds = the
-    distance travelled since the previous used fix: the sum of the correlations it
-    shares with its predecessors. Hovering, that grows without bound (the same image,
-    the same error)."""
+    fix_decorrelation_per_m: tuple[float, float] | None = None
+    """(a, c): consecutive fixes' errors correlate as exp(-(a |da| + c |dc|)), da and dc
+    the motion along and across the path between them [1/m]; None: the map's calibration
+    (`geonav.calibration`, measured on rendered sequences), else 1 / `FIX_CORRELATION_M`
+    both. The graph treats factors as independent, so a fix's covariance is multiplied
+    by coth(x / 2), x = a |da| + c |dc| since the previous used fix: the sum of the
+    correlations it shares with its predecessors. Flying straight at a constant offset
+    from the path, or hovering, that grows (the same grid phase, a similar error)."""
     fix_inflation_max: float = 50.0
     """Largest such factor [-]."""
     fix_z_sigma_m: float = 3.0
@@ -366,6 +369,12 @@ class Navigator:
         self.cov_scale = cfg.cov_scale or (cal.cov_scale if cal is not None else 1.0)
         yaw_cal = cal.yaw_var_scale if cal is not None else math.nan
         self.yaw_var_scale = cfg.yaw_var_scale or (yaw_cal if math.isfinite(yaw_cal) else 1.0)
+        rates = (math.nan, math.nan)
+        if cal is not None:
+            rates = (cal.decorrelation_along_per_m, cal.decorrelation_cross_per_m)
+        if not all(math.isfinite(r) for r in rates):
+            rates = (1.0 / FIX_CORRELATION_M, 1.0 / FIX_CORRELATION_M)
+        self.fix_decorrelation_per_m = cfg.fix_decorrelation_per_m or rates
         extrinsic = None
         if body_T_imu is not None:
             extrinsic = gtsam.Pose3(np.asarray(body_T_imu, dtype=np.float64).reshape(4, 4))
@@ -436,17 +445,20 @@ class Navigator:
     def _inflation(self, t_ns: int, pred: Any | None) -> float:
         """Factor on a fix's covariance for its correlation with the previous used fix.
 
-        coth(ds / 2 d_c), ds the distance travelled since then (`fix_correlation_m`).
+        coth(x / 2), x = a |da| + c |dc| for the motion since then along and across the
+        path at the predicted station (`fix_decorrelation_per_m`).
         """
         cfg = self.config
         if pred is None or self._last_used_ns is None:
             return 1.0
         v = np.asarray(pred[0].velocity(), dtype=np.float64)[:2]
-        ds = float(np.hypot(*v)) * (t_ns - self._last_used_ns) * 1e-9
-        x = ds / (2.0 * cfg.fix_correlation_m)
-        if x * cfg.fix_inflation_max <= 1.0:  # coth(x) > 1 / x >= the cap
-            return cfg.fix_inflation_max
-        return min(cfg.fix_inflation_max, 1.0 / math.tanh(x))
+        xy = np.asarray(pred[0].pose().translation(), dtype=np.float64)[:2]
+        station, _ = self.path.project(xy)
+        tangent = float(self.path.tangent_yaw_at(station)[0])
+        dt = (t_ns - self._last_used_ns) * 1e-9
+        da = dt * (math.cos(tangent) * v[0] + math.sin(tangent) * v[1])
+        dc = dt * (-math.sin(tangent) * v[0] + math.cos(tangent) * v[1])
+        return min(cfg.fix_inflation_max, step_kappa(da, dc, *self.fix_decorrelation_per_m))
 
     def _scaled(
         self, fix: LocalizerFix, inflation: float = 1.0

@@ -150,7 +150,7 @@ def _cmd_sim_flight(args: argparse.Namespace) -> None:
     try:
         cfg = SimConfig(
             trajectory=TrajectoryConfig(
-                cruise_speed_mps=args.speed,
+                **({} if args.speed is None else {"cruise_speed_mps": args.speed}),
                 duration_s=args.duration,
                 start_station_m=args.start_m,
                 end_station_m=args.end_m,
@@ -445,8 +445,9 @@ def build_parser() -> argparse.ArgumentParser:
     simf.add_argument(
         "--speed",
         type=_positive("speed in m/s"),
-        default=5.0,
-        help="cruise speed, m/s (default: %(default)s)",
+        default=None,
+        help="cruise speed, m/s (default: the simulator's, 4.6: not a whole number of grid "
+        "steps per frame)",
     )
     simf.add_argument(
         "--duration",

@@ -63,8 +63,12 @@ _SMOOTHSTEP_PEAK_SLOPE = 35.0 / 16.0
 class TrajectoryConfig:
     """How the simulated vehicle flies along the path."""
 
-    cruise_speed_mps: float = 5.0
-    """Ground speed on straight parts [m/s]."""
+    cruise_speed_mps: float = 4.6
+    """Ground speed on straight parts [m/s]. The default is deliberately not a whole
+    number of 0.5 m grid steps per 10 Hz frame: at 5 m/s every frame of the cruise would
+    land on the same along-track phase of the reference grid (on turku, 89% of the frames
+    within 0.1 m of a reference station), and the fixes would be more accurate than on any
+    real flight."""
     accel_time_s: float = 6.0
     """Duration of the smooth speed ramp from hover to cruise, and back at the end [s]."""
     hover_s: float = 3.0
@@ -298,23 +302,29 @@ class Trajectory:
         sig_b = float(np.interp(end_station, rounded.station0, rounded.sigma0))
         turns = [int(i) for i in np.flatnonzero(rounded.delta != 0)]
         t, sig_t, sig_b = _schedule(rounded, cfg, turns, sig_a, sig_b)
-        # Wander (lateral), altitude and yaw wobble: functions of sigma, zero at both ends.
+        # Wander (lateral), altitude and yaw wobble: functions of sigma, fading out at both ends.
         rng = np.random.default_rng(cfg.seed)
         wavelength = np.asarray(_WOBBLE_PERIODS_S) * cruise
         taper = _TAPER_S * cruise
-        ends = _smoothstep((sig_t - sig_a) / taper) * _smoothstep((sig_b - sig_t) / taper)
+        start = _smoothstep((sig_t - sig_a) / taper)
+        end = _smoothstep((sig_b - sig_t) / taper)
+        ends = start * end
         span = np.linspace(sig_a, sig_b, 4001)
         lat_env = ends.copy()
         for i in turns:  # wander fades out around real turns, not around small bends
             if abs(float(rounded.delta[i])) >= math.radians(_WANDER_TURN_DEG):
                 lat_env *= 1 - rounded.bump(sig_t, i, taper)
         walk = [_wobble(rng, sig_t, span, wavelength) for _ in range(3)]
-        lateral = cfg.lateral_wander_m * lat_env * walk[0]
+        # Hovering, the vehicle holds a seeded offset from the path (lateral and yaw), as a
+        # real one would: not exactly on a reference pose. Weights sum to <= 1: |lat| <= L.
+        hover_lat, hover_yaw = rng.uniform(-0.5, 0.5, 2), rng.uniform(-1.0, 1.0, 2)
+        hold = np.stack([1 - start, start * (1 - end)])
+        lateral = cfg.lateral_wander_m * (lat_env * walk[0] + hover_lat @ hold)
         xy, tangent_yaw = rounded.evaluate(sig_t)
         xy = xy + lateral[:, None] * np.stack([-np.sin(tangent_yaw), np.cos(tangent_yaw)], 1)
         z = cfg.altitude_m + cfg.altitude_wobble_m * ends * walk[1]
         yaw = tangent_yaw if cfg.heading_deg is None else 0 * t + math.radians(cfg.heading_deg)
-        yaw = yaw + math.radians(cfg.yaw_wobble_deg) * ends * walk[2]
+        yaw = yaw + math.radians(cfg.yaw_wobble_deg) * (ends * walk[2] + hover_yaw @ hold)
         still = [(1, np.zeros(4)), (2, np.zeros(4))]
         spline = make_interp_spline(t, np.column_stack([xy, z, yaw]), k=5, bc_type=(still, still))
         logger.debug(

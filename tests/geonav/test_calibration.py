@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from geonav.calibration import calibrate_fix_covariance, stored_calibration
+from geonav.calibration import (
+    calibrate_fix_covariance,
+    fit_decorrelation,
+    step_kappa,
+    stored_calibration,
+)
 from geonav.grid import GridConfig
 from geonav.map_train import train_map
 from geonav.refmap import ReferenceMap, build_map
@@ -43,3 +49,39 @@ def test_calibration_is_stored_and_makes_the_nees_right(pca_map: Path) -> None:
     manifest = json.loads((pca_map / "manifest.json").read_text())
     assert manifest["calibration"]["cov_scale"] == pytest.approx(cal.cov_scale)
     assert np.isfinite(manifest["calibration"]["rmse_m"])
+
+
+def test_stored_calibration_has_the_correlation_model(pca_map: Path) -> None:
+    m = ReferenceMap.open(pca_map)
+    try:
+        cal = stored_calibration(m)
+    finally:
+        m.close()
+    assert cal is not None and cal.sequence_views == 60
+    assert len(cal.sequence_kappa) == 3 and all(np.isfinite(cal.sequence_kappa))
+    # The constant-offset set moves 0 sideways, the fast one the most.
+    assert cal.sequence_cross_step_m[0] < 1e-9 < cal.sequence_cross_step_m[1]
+    assert cal.sequence_cross_step_m[1] < cal.sequence_cross_step_m[2]
+    assert cal.decorrelation_along_per_m >= 0 and cal.decorrelation_cross_per_m >= 0
+
+
+def test_decorrelation_fit_recovers_the_rates_of_an_exponential_model() -> None:
+    """kappa = coth(x / 2) is the sum of the correlations of an AR(1) sequence with
+    rho = exp(-x) per step; from simulated sequences, the fit finds the rates again."""
+    rng = np.random.default_rng(0)
+    a_true, c_true, step = 1.5, 12.0, 0.465
+    kappas, cross = [], []
+    for dc in (0.0, 0.02, 0.08):
+        rho = math.exp(-(a_true * step + c_true * dc))
+        e = np.zeros(200_000)
+        w = rng.normal(size=len(e)) * math.sqrt(1 - rho**2)
+        for i in range(1, len(e)):
+            e[i] = rho * e[i - 1] + w[i]
+        r = [float(np.mean(e[:-k] * e[k:]) / np.mean(e * e)) for k in range(1, 40)]
+        kappas.append(1 + 2 * sum(r))
+        cross.append(dc)
+    a, c = fit_decorrelation(kappas, step, cross)
+    assert a == pytest.approx(a_true, rel=0.1)
+    assert c == pytest.approx(c_true, rel=0.1)
+    assert step_kappa(step, 0.02, a, c) == pytest.approx(kappas[1], rel=0.1)
+    assert step_kappa(0.0, 0.0, a, c) == math.inf  # hovering: the same error again

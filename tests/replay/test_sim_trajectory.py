@@ -36,7 +36,7 @@ def path() -> PathPolyline:
 @pytest.fixture(scope="module")
 def flight(path: PathPolyline) -> Trajectory:
     """Two minutes along a path with a 90 deg and a 76 deg corner, both flown through."""
-    return Trajectory.along(path, TrajectoryConfig(duration_s=120.0))
+    return Trajectory.along(path, TrajectoryConfig(cruise_speed_mps=5.0, duration_s=120.0))
 
 
 def wrap(angle: np.ndarray) -> np.ndarray:
@@ -212,8 +212,13 @@ def test_starts_and_ends_at_rest_on_the_path(path: PathPolyline, flight: Traject
         assert np.abs(flight.accel_world(t_end)).max() < 1e-6
         assert np.abs(flight.omega_body(t_end)).max() < 1e-6
     p0 = flight.world_t_body(0.0)[0]
-    assert np.allclose(p0, [*path.point_at(cfg.start_station_m)[0], cfg.altitude_m], atol=1e-9)
-    assert flight.yaw(0.0)[0] == pytest.approx(path.tangent_yaw_at(0.0)[0], abs=1e-9)
+    station, lateral = path.project(p0[:2])
+    assert station[0] == pytest.approx(cfg.start_station_m, abs=1e-6)
+    # It hovers beside the path (seeded), not on a reference pose, and within the grid.
+    assert 0.05 < abs(lateral[0]) <= 0.5 * cfg.lateral_wander_m
+    assert p0[2] == pytest.approx(cfg.altitude_m, abs=1e-9)
+    yaw_off = abs(flight.yaw(0.0)[0] - path.tangent_yaw_at(0.0)[0])
+    assert 1e-3 < math.degrees(yaw_off) <= cfg.yaw_wobble_deg
     hover = np.linspace(0.0, cfg.hover_s, 301)
     assert np.linalg.norm(flight.velocity_world(hover), axis=1).max() < 1e-4
     assert flight.t1_s == pytest.approx(120.0)
@@ -255,6 +260,21 @@ def test_stays_near_the_path_and_flies_plausibly(path: PathPolyline, flight: Tra
     yaw_err = np.degrees(np.abs(wrap(flight.yaw(t) - path.tangent_yaw_at(station))))
     assert yaw_err[away].max() <= cfg.yaw_wobble_deg + 0.05
     assert yaw_err.max() > 45.0  # and turns with it through the corners
+
+
+def test_default_cruise_does_not_lock_frames_to_the_grid(path: PathPolyline) -> None:
+    """At the default speed, 10 Hz frames sweep every along-track phase of a 0.5 m grid
+    (at 5 m/s each frame of the cruise would sit on the same phase)."""
+    for speed, locked in ((None, False), (5.0, True)):
+        cfg = TrajectoryConfig(**({} if speed is None else {"cruise_speed_mps": speed}))
+        traj = Trajectory.along(PathPolyline.from_world_xy([[0.0, 0.0], [400.0, 0.0]]), cfg)
+        t = np.arange(traj.t0_s, traj.t1_s, 0.1)
+        x = traj.world_t_body(t)[:, 0]
+        cruise = np.abs(np.gradient(x, t) - cfg.cruise_speed_mps) < 0.01
+        assert cruise.sum() > 300
+        phase = np.mod(x[cruise] - x[cruise][0], 0.5)
+        spread = np.minimum(phase, 0.5 - phase).std()
+        assert (spread < 0.01) == locked, (speed, spread)
 
 
 def test_tangent_heading_tracks_the_velocity_through_turns(path: PathPolyline) -> None:
