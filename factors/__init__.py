@@ -4,6 +4,7 @@ Pose, IMU, odometry and altitude factors and the iSAM2 / batch / fixed-lag
 back ends. This package imports numpy and gtsam only.
 
 - `factors.kernel_pose`: `KernelPoseFactor` (a fix on x, y, yaw of a Pose3) and `gate`.
+- `factors.fix_error`: fixes whose correlated error is a Gauss-Markov state.
 - `factors.imu`: `ImuNoise` (EuRoC spec), GTSAM combined preintegration, `ImuStream`.
 - `factors.odometry`: relative-pose factors, general and planar.
 - `factors.altitude`: a prior on world z.
@@ -28,6 +29,7 @@ from factors.backend import (
     RecoveryConfig,
 )
 from factors.errors import DegenerateCovarianceError, FactorsError, IndeterminateSystemError
+from factors.fix_error import error_chain, error_prior, fix_with_error
 from factors.imu import ImuNoise, ImuStream, preintegration_params
 from factors.kernel_pose import GateResult, KernelPoseFactor, gate
 from factors.odometry import odometry_factor, planar_odometry_factor
@@ -51,6 +53,9 @@ __all__ = [
     "KernelPoseFactor",
     "RecoveryConfig",
     "altitude_factor",
+    "error_chain",
+    "error_prior",
+    "fix_with_error",
     "gate",
     "odometry_factor",
     "planar_odometry_factor",

@@ -18,16 +18,17 @@ Consecutive fixes of a flight are not independent: views a few decimetres apart 
 nearly the same image at nearly the same phase of the reference grid, and their errors
 are alike, the more so the less the view moves sideways (the grid's lateral phase is
 what the error depends on most). So the calibration also renders sequences as a flight
-sees them (consecutive views `SEQUENCE_STEP` grid spacings apart, the window on the
-truth, six conditions) at three rates of sideways motion (`SEQUENCE_WANDERS_M`: none,
-slow, fast), measures for each the sum of the correlations of the fixes' errors out to
-`SEQUENCE_MAX_LAG_M`, kappa = 1 + 2 sum_k rho_k, and fits the model
+sees them (consecutive views a fraction of a grid spacing apart, the window on the
+truth, six conditions) in three sets (`SEQUENCE_SETS`: no, slow and fast sideways
+motion), measures for each the lag-one correlation rho_1
+of the fixes' errors and their sum of correlations out to `SEQUENCE_MAX_LAG_M`,
+kappa = 1 + 2 sum_k rho_k, and fits the model (`fit_error_model`)
 
-    rho(one step) = exp(-x),  x = a |da| + c |dc|,   kappa = coth(x / 2),
+    error = white + coloured,  var(coloured) = beta var(error),
+    corr(coloured, one step) = exp(-x),  x = a |da| + c |dc|,
 
-da, dc the step along and across the path, a and c >= 0 the decorrelation rates, by
-least squares on x = 2 atanh(1 / kappa).
-The navigator discounts each fix by the kappa of its own step since the previous one.
+da, dc the step along and across the path. The navigator carries the coloured part as
+a state in the graph (`factors.fix_error`) with rho = exp(-x) to the previous used fix.
 """
 
 from __future__ import annotations
@@ -54,18 +55,25 @@ from geonav.retrieval import random_live_poses
 
 logger = logging.getLogger(__name__)
 
+FloatArray = npt.NDArray[np.float64]
+
 DEROTATE_SIGMA_DEG = 0.3
 """Heading error of the prediction the calibration views are turned by [deg] (the fused
 heading's RMSE on the demo and turku flights is 0.1-0.2 deg)."""
 GROSS_ERROR_M = 3.0
 """Fixes further than this from the truth do not enter the calibration [m]."""
-SEQUENCE_STEP = 0.93
-"""Distance between consecutive sequence views, in grid spacings [-] (not a whole number,
-so that the views sweep every phase of the grid as a flight does)."""
+SEQUENCE_SETS = ((0.93, math.inf), (0.93, 200.0), (0.93, 40.0))
+"""The sequence sets: (distance between consecutive views in grid spacings, wavelength
+of the lateral wander in m; inf: a constant offset). The step is not a whole number of
+spacings, so the views sweep the grid's phases as a flight does. (A fourth set at 0.41
+spacings, to tell the along-track rate at another step, left each set too few views to
+fit: on turku the online NEES went from 1.9-2.1 to 3.1-3.5.)"""
 SEQUENCE_MAX_LAG_M = 4.0
 """Sum the sequences' error correlations out to this distance [m]."""
-SEQUENCE_WANDERS_M = (math.inf, 200.0, 40.0)
-"""Wavelengths of the three sequence sets' lateral wander [m] (inf: a constant offset)."""
+TURN_MAX_DEG = 45.0
+"""The turn views are headed up to this far off the path tangent [deg]."""
+BETA_MAX = 0.95
+"""Largest correlated fraction of the fix error fitted (some of it is always white) [-]."""
 SEQUENCE_X_MAX = 6.0
 """x for uncorrelated errors (kappa <= 1) in the fit [-] (coth(3) = 1.005)."""
 
@@ -91,17 +99,24 @@ class FixCalibration:
     conditions: tuple[str, ...] = CONDITIONS
     derotated: bool = False
     """The views were turned by their predicted heading offset (as the navigator does)."""
+    turn_scale_rad: float = math.nan
+    """o of the fix covariance's growth with the de-rotation angle: the covariance is
+    multiplied by 1 + (offset / o)^2 (inf: no growth; NaN: not measured) [rad]."""
     decorrelation_along_per_m: float = math.nan
     """a of the fix error correlation model (module docstring) [1/m]; NaN: not measured
     (a map calibrated before sequences were)."""
     decorrelation_cross_per_m: float = math.nan
     """c of the same model [1/m]."""
+    coloured_fraction: float = math.nan
+    """beta of the same model: the correlated part of the fix error variance [-]."""
+    sequence_rho1: tuple[float, ...] = ()
+    """Lag-one error correlation of each sequence set [-]."""
     sequence_kappa: tuple[float, ...] = ()
-    """kappa of each sequence set (`SEQUENCE_WANDERS_M`) [-]."""
+    """kappa of each sequence set (`SEQUENCE_SETS`) [-]."""
     sequence_cross_step_m: tuple[float, ...] = ()
     """Mean sideways step of each sequence set [m]."""
-    sequence_step_m: float = math.nan
-    """Distance between consecutive sequence views along the path [m]."""
+    sequence_step_m: tuple[float, ...] = ()
+    """Distance between consecutive views of each set along the path [m]."""
     sequence_views: int = 0
     """Sequence views rendered [-]."""
 
@@ -154,6 +169,7 @@ def calibrate_fix_covariance(
     threads: int = 2,
     derotate: bool = True,
     sequence_views: int | None = None,
+    turn_views: int | None = None,
 ) -> FixCalibration:
     """Localize `n` rendered live views and fit the covariance scales (module docstring).
 
@@ -174,6 +190,8 @@ def calibrate_fix_covariance(
         sequence_views: Views of the correlation sequences (default `n`; 0: none). They
             run over the whole path (the correlation is the kernel's and the grid's, not
             a matter of which stations trained the encoder).
+        turn_views: Views headed up to `TURN_MAX_DEG` off the tangent, as in a turn, that
+            measure how the error grows with the de-rotation (default `n` // 2; 0: none).
     """
     path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
     lateral = min(4.0, refmap.grid.config.lateral_m)
@@ -203,18 +221,27 @@ def calibrate_fix_covariance(
         if fix.has_heading and fix.std_yaw_rad > 0:
             yaw_z2.append(float(wrap(fix.yaw_rad - poses[i, 2]) / fix.std_yaw_rad) ** 2)
     nees = float(np.mean(d2)) if d2 else math.nan
+    n_turn = n // 2 if turn_views is None else turn_views
+    turn_scale = math.nan
+    if derotate and n_turn > 0 and d2:
+        turn_scale = _turn_scale(
+            refmap, loc, path, n_turn, seed, lateral, station_ranges_m, nees / 2.0
+        )
     m = n if sequence_views is None else sequence_views
-    step = SEQUENCE_STEP * refmap.grid.config.spacing_m
-    kappas, cross_steps = [], []
-    if m >= 2 * len(CONDITIONS) * len(SEQUENCE_WANDERS_M):
-        for j, wavelength in enumerate(SEQUENCE_WANDERS_M):
-            k, dc = _sequence_kappa(
-                refmap, loc, path, m // len(SEQUENCE_WANDERS_M), seed + j, lateral, step,
+    kappas, rho1, cross_steps, steps, lags = [], [], [], [], []
+    if m >= 2 * len(CONDITIONS) * len(SEQUENCE_SETS):
+        for j, (frac, wavelength) in enumerate(SEQUENCE_SETS):
+            step = frac * refmap.grid.config.spacing_m
+            k, r1, dc, n_lags = _sequence_kappa(
+                refmap, loc, path, m // len(SEQUENCE_SETS), seed + j, lateral, step,
                 wavelength,
             )  # fmt: skip
             kappas.append(k)
+            rho1.append(r1)
             cross_steps.append(dc)
-    rate_a, rate_c = fit_decorrelation(kappas, step, cross_steps)
+            steps.append(step)
+            lags.append(n_lags)
+    beta, rate_a, rate_c = fit_error_model(rho1, kappas, steps, cross_steps, lags)
     cal = FixCalibration(
         cov_scale=nees / 2.0 if d2 else 1.0,
         yaw_var_scale=float(np.mean(yaw_z2)) if yaw_z2 else math.nan,
@@ -224,62 +251,147 @@ def calibrate_fix_covariance(
         views=n,
         rmse_m=float(np.sqrt(np.mean(err2))) if err2 else math.nan,
         derotated=derotate,
+        turn_scale_rad=turn_scale,
         decorrelation_along_per_m=rate_a,
         decorrelation_cross_per_m=rate_c,
+        coloured_fraction=beta,
+        sequence_rho1=tuple(rho1),
         sequence_kappa=tuple(kappas),
         sequence_cross_step_m=tuple(cross_steps),
-        sequence_step_m=step if kappas else math.nan,
+        sequence_step_m=tuple(steps),
         sequence_views=m if kappas else 0,
     )
     logger.info(
         "calibration: %d/%d accepted, mean NEES %.3f -> covariance scale %.4f, yaw %.3f; "
-        "sequences: kappa %s -> decorrelation %.2f /m along, %.1f /m across",
+        "sequences: rho_1 %s, kappa %s -> beta %.2f, decorrelation %.2f /m along, "
+        "%.1f /m across",
         accepted,
         n,
         nees,
         cal.cov_scale,
         cal.yaw_var_scale,
+        ", ".join(f"{r:.2f}" for r in rho1),
         ", ".join(f"{k:.2f}" for k in kappas),
+        beta,
         rate_a,
         rate_c,
     )
     return cal
 
 
-def fit_decorrelation(
-    kappas: list[float], step_m: float, cross_steps_m: list[float]
-) -> tuple[float, float]:
-    """(a, c) [1/m] of the model in the module docstring from the sets' kappas.
+def turn_factor(offset_rad: float, turn_scale_rad: float) -> float:
+    """1 + (offset / o)^2: the fix covariance's growth with the de-rotation angle."""
+    if not math.isfinite(turn_scale_rad) or turn_scale_rad <= 0:
+        return 1.0
+    return 1.0 + (offset_rad / turn_scale_rad) ** 2
 
-    Least squares on x_j = a step + c dc_j with a, c >= 0; (NaN, NaN) without sets.
+
+def _turn_scale(
+    refmap: ReferenceMap,
+    loc: Localizer,
+    path: PathPolyline,
+    n: int,
+    seed: int,
+    lateral_m: float,
+    station_ranges_m: list[tuple[float, float]] | None,
+    cov_scale: float,
+) -> float:
+    """The scale o of `turn_factor`, from views headed up to `TURN_MAX_DEG` off the tangent.
+
+    Each view's NEES with the scaled covariance, halved, is its factor g_i; least squares
+    on g_i - 1 = offset_i^2 / o^2 (inf when the error does not grow).
     """
-    ok = [j for j, k in enumerate(kappas) if math.isfinite(k) and math.isfinite(cross_steps_m[j])]
+    poses, stations = random_live_poses(
+        path, n, seed + 5, lateral_m=lateral_m, yaw_sigma_deg=0.0,
+        station_ranges_m=station_ranges_m,
+    )  # fmt: skip
+    rng = np.random.default_rng([seed, 5])
+    off_true = np.radians(rng.uniform(-TURN_MAX_DEG, TURN_MAX_DEG, n))
+    poses[:, 2] += off_true
+    live = live_renderer(refmap, seed + 5)(poses)
+    offsets = off_true + np.radians(DEROTATE_SIGMA_DEG) * rng.normal(size=n)
+    g, o2 = [], []
+    for i in range(n):
+        fix = loc.localize(live[i], float(stations[i]), yaw_offset_rad=float(offsets[i]))
+        d = fix.world_xy - poses[i, :2]
+        if not fix.accepted or math.hypot(*d) > GROSS_ERROR_M:
+            continue
+        g.append(float(d @ np.linalg.solve(cov_scale * fix.cov_xy_m2, d)) / 2.0)
+        o2.append(float(offsets[i]) ** 2)
+    if len(g) < 3:
+        return math.nan
+    x, y = np.asarray(o2), np.asarray(g) - 1.0
+    inv = float(np.sum(x * y) / np.sum(x * x))
+    return math.inf if inv <= 0 else 1.0 / math.sqrt(inv)
+
+
+def fit_error_model(
+    rho1: list[float],
+    kappas: list[float],
+    steps_m: list[float],
+    cross_steps_m: list[float],
+    lags: list[int],
+) -> tuple[float, float, float]:
+    """(beta, a [1/m], c [1/m]) of the fix error model from the sequence sets.
+
+    The error is white plus a Gauss-Markov part of fraction beta of the variance, whose
+    correlation over one step is exp(-x_j), x_j = a step_j + c dc_j; so a set's lag-one
+    correlation is beta exp(-x_j) and its kappa (summed over `lags[j]` lags, as measured)
+    1 + 2 beta sum_k exp(-k x_j). For each beta on a grid, (a, c) >= 0 come from the
+    lag-one correlations by least squares on x_j; the beta whose kappas fit best wins.
+    (NaN, NaN, NaN) without sets.
+    """
+    ok = [
+        j
+        for j in range(len(kappas))
+        if math.isfinite(kappas[j]) and math.isfinite(rho1[j]) and math.isfinite(cross_steps_m[j])
+    ]
     if not ok:
-        return math.nan, math.nan
-    x = np.array([
-        SEQUENCE_X_MAX if kappas[j] <= 1.0 / math.tanh(SEQUENCE_X_MAX / 2)
-        else 2.0 * math.atanh(1.0 / kappas[j])
-        for j in ok
-    ])  # fmt: skip
-    a = np.column_stack([np.full(len(ok), step_m), np.asarray(cross_steps_m)[ok]])
-    best: tuple[float, npt.NDArray[np.float64]] | None = None
-    for cols in ([0, 1], [0], [1]):  # non-negative least squares on two unknowns
-        sol, *_ = np.linalg.lstsq(a[:, cols], x, rcond=None)
+        return math.nan, math.nan, math.nan
+    r1 = np.asarray(rho1, dtype=np.float64)[ok]
+    kap = np.asarray(kappas, dtype=np.float64)[ok]
+    design = np.column_stack([np.asarray(steps_m)[ok], np.asarray(cross_steps_m)[ok]])
+    n_lags = np.asarray(lags)[ok]
+    lag = np.arange(1, int(n_lags.max()) + 1)
+    used = lag[None, :] <= n_lags[:, None]
+    best: tuple[float, float, float, float] | None = None
+    for beta in np.round(np.arange(0.05, BETA_MAX + 1e-9, 0.01), 2):
+        x = np.where(r1 > 0, -np.log(np.clip(r1, 1e-12, 0.99 * beta) / beta), SEQUENCE_X_MAX)
+        rates = _nonnegative_lstsq(design, x)
+        xf = design @ rates
+        kappa_fit = 1 + 2 * beta * (np.exp(-np.outer(xf, lag)) * used).sum(axis=1)
+        cost = float(np.sum((kappa_fit - kap) ** 2) + 25.0 * np.sum((beta * np.exp(-xf) - r1) ** 2))
+        if best is None or cost < best[0]:
+            best = (cost, float(beta), float(rates[0]), float(rates[1]))
+    assert best is not None  # noqa: S101
+    return best[1], best[2], best[3]
+
+
+def _nonnegative_lstsq(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> FloatArray:
+    """The u >= 0 that minimises |a u - b|, two unknowns (every active set tried)."""
+    best: tuple[float, FloatArray] | None = None
+    for cols in ([0, 1], [0], [1]):
+        sol, *_ = np.linalg.lstsq(a[:, cols], b, rcond=None)
         if np.any(sol < 0):
             continue
-        inv = np.zeros(2)
-        inv[cols] = sol
-        cost = float(np.sum((a @ inv - x) ** 2))
+        u = np.zeros(2)
+        u[cols] = sol
+        cost = float(np.sum((a @ u - b) ** 2))
         if best is None or cost < best[0]:
-            best = (cost, inv)
-    inv = best[1] if best is not None else np.zeros(2)
-    return float(inv[0]), float(inv[1])
+            best = (cost, u)
+    return best[1] if best is not None else np.zeros(2)
 
 
-def step_kappa(da_m: float, dc_m: float, rate_along_per_m: float, rate_cross_per_m: float) -> float:
-    """The discount of a fix one step (da, dc) on: coth(x / 2), x = a |da| + c |dc|."""
-    x = rate_along_per_m * abs(da_m) + rate_cross_per_m * abs(dc_m)
-    return math.inf if x <= 0 else 1.0 / math.tanh(x / 2)
+def fix_kappa(x: float, beta: float) -> float:
+    """Sum of a fix's error correlations with all its predecessors (inf when x = 0).
+
+    1 + 2 beta rho / (1 - rho) with rho = exp(-x) (coth(x / 2) for beta = 1): the factor
+    on its covariance when the graph takes fixes as independent.
+    """
+    if x <= 0:
+        return math.inf
+    rho = math.exp(-x)
+    return 1.0 + 2.0 * beta * rho / (1.0 - rho)
 
 
 def sequence_poses(
@@ -340,8 +452,8 @@ def _sequence_kappa(
     lateral_m: float,
     step_m: float,
     wavelength_m: float,
-) -> tuple[float, float]:
-    """One sequence set's kappa and mean sideways step [m].
+) -> tuple[float, float, float, int]:
+    """One sequence set's kappa, lag-one correlation, mean sideways step [m], lags summed.
 
     kappa = 1 + 2 sum_k rho_k of consecutive fixes' errors, along and cross track pooled.
     """
@@ -370,7 +482,9 @@ def _sequence_kappa(
             break
         a, b = a[good], b[good]
         rho.append(float(np.sum(a * b) / (0.5 * np.sum(a * a + b * b))))
-    return (1.0 + 2.0 * float(np.sum(rho)) if rho else math.nan), cross_step
+    if not rho:
+        return math.nan, math.nan, cross_step, 0
+    return 1.0 + 2.0 * float(np.sum(rho)), rho[0], cross_step, len(rho)
 
 
 def store_calibration(root: Path | str, calibration: FixCalibration) -> Path:
@@ -404,10 +518,13 @@ def stored_calibration(refmap: ReferenceMap) -> FixCalibration | None:
         rmse_m=nan if d.get("rmse_m") is None else float(d["rmse_m"]),
         conditions=tuple(d.get("conditions", CONDITIONS)),
         derotated=bool(d.get("derotated", False)),
+        turn_scale_rad=num("turn_scale_rad"),
         decorrelation_along_per_m=num("decorrelation_along_per_m"),
         decorrelation_cross_per_m=num("decorrelation_cross_per_m"),
+        coloured_fraction=num("coloured_fraction"),
+        sequence_rho1=tuple(float(v) for v in d.get("sequence_rho1") or ()),
         sequence_kappa=tuple(float(v) for v in d.get("sequence_kappa") or ()),
         sequence_cross_step_m=tuple(float(v) for v in d.get("sequence_cross_step_m") or ()),
-        sequence_step_m=num("sequence_step_m"),
+        sequence_step_m=tuple(float(v) for v in d.get("sequence_step_m") or ()),
         sequence_views=int(d.get("sequence_views", 0)),
     )

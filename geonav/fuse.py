@@ -53,7 +53,7 @@ from dataclasses import dataclass, field, replace
 import gtsam
 import numpy as np
 import numpy.typing as npt
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, E, V, X
 from tqdm import tqdm
 
 from factors.alignment import imu_informative, solve_heading, track_heading
@@ -66,6 +66,7 @@ from factors.backend import (
     Isam2Backend,
     IsamConfig,
 )
+from factors.fix_error import error_chain, error_prior, fix_with_error
 from factors.imu import (
     ImuNoise,
     ImuStream,
@@ -179,6 +180,10 @@ class FuseConfig:
     """Sigma of one altitude factor (noise and drift of the source) [m]."""
     altitude_window_s: float = 0.2
     """Altitude samples within +-half this of a keyframe are averaged into its factor [s]."""
+    fix_coloured_fraction: float = 0.9
+    """For fixes with a correlation to their predecessor (the fix table's ``rho_prev``):
+    the part of the fix covariance carried by the error state (`factors.fix_error`); the
+    rest is white [-]."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.keyframe_dt_s) and self.keyframe_dt_s > 0):
@@ -193,6 +198,10 @@ class FuseConfig:
             raise ValueError(f"gate_probability must be in (0, 1), got {self.gate_probability}")
         if not self.altitude_sigma_m > 0:
             raise ValueError(f"altitude_sigma_m must be > 0, got {self.altitude_sigma_m}")
+        if not 0.0 < self.fix_coloured_fraction < 1.0:
+            raise ValueError(
+                f"fix_coloured_fraction must be in (0, 1), got {self.fix_coloured_fraction!r}"
+            )
 
 
 # -- keyframes -------------------------------------------------------------------------------
@@ -291,6 +300,7 @@ class GrowingFixes:
         "z_m",
         "std_z_m",
         "cov_xy_m2",
+        "rho_prev",
     )
 
     def __init__(self, capacity: int = 1024) -> None:
@@ -322,8 +332,13 @@ class GrowingFixes:
         std_yaw_rad: float = math.nan,
         z_m: float = math.nan,
         std_z_m: float = math.nan,
+        rho_prev: float = math.nan,
     ) -> int:
-        """Add a fix; returns its row."""
+        """Add a fix; returns its row.
+
+        `rho_prev`: the correlation of its error with the previous used fix's, which the
+        fuser then carries as a state (`factors.fix_error`); NaN: an independent fix.
+        """
         if self._n == len(self._t):
             cap = 2 * len(self._t)
             self._t = np.resize(self._t, cap)
@@ -345,6 +360,7 @@ class GrowingFixes:
             "cov_xy_m2": 0.5 * (cov[0, 1] + cov[1, 0]),
             "z_m": z_m,
             "std_z_m": std_z_m,
+            "rho_prev": rho_prev,
         }
         for c, v in row.items():
             self._cols[c][i] = v
@@ -392,6 +408,9 @@ class _Fuser:
         self.pending: list[_Keyframe] = []  # buffered until the start-up solution
         self.last: _Keyframe | None = None  # the newest solved keyframe
         self.n_keyframes = 0
+        # fix error states (`factors.fix_error`): the newest (keyframe, t_ns), all keys
+        self._e_prev: tuple[int, int] | None = None
+        self._e_keys: set[int] = set()
 
     # -- factors ---------------------------------------------------------------------------
 
@@ -435,7 +454,14 @@ class _Fuser:
                 )
             )
         if kf.fix >= 0 and with_fix:
-            for factor in self._fix_factor(kf.fix, robust).built_in(X(k), ref):
+            fix = self._fix_factor(kf.fix, robust)
+            parts = fix.built_in(X(k), ref)
+            rho = self._rho_prev(kf.fix)
+            if rho is None:
+                g.add(parts[0])
+            else:
+                self._error_state(g, k, kf.t_ns, fix, rho)
+            for factor in parts[1:]:  # heading
                 g.add(factor)
             z, sz = float(self.fixes.z_m[kf.fix]), float(self.fixes.std_z_m[kf.fix])
             if math.isfinite(z):
@@ -445,9 +471,52 @@ class _Fuser:
             g.add(altitude_factor(X(k), alt, self.cfg.altitude_sigma_m))
         return g
 
+    def _rho_prev(self, i: int) -> float | None:
+        """Fix i's error correlation with the previous used fix, or None (independent)."""
+        col = getattr(self.fixes, "rho_prev", None)
+        if col is None:
+            return None
+        rho = float(col[i])
+        return min(1.0, max(0.0, rho)) if math.isfinite(rho) else None
+
+    def _chained(self, t_ns: int) -> bool:
+        """Is there a previous error state a fix at `t_ns` chains to (inside half the lag)?"""
+        prev = self._e_prev
+        return prev is not None and (t_ns - prev[1]) * 1e-9 < 0.5 * self.cfg.fixed_lag.lag_s
+
+    def _predicted_error(self, kf: _Keyframe) -> FloatArray:
+        """What the fix is expected to be off by: rho times the previous error's estimate.
+
+        Zero for independent fixes or a new chain.
+        """
+        rho = self._rho_prev(kf.fix)
+        if rho is None or rho <= 0 or self._e_prev is None or not self._chained(kf.t_ns):
+            return np.zeros(2)
+        est = self.backend.estimate([E(self._e_prev[0])])
+        return rho * np.asarray(est.atVector(E(self._e_prev[0])), dtype=np.float64)
+
+    def _error_state(
+        self, g: gtsam.NonlinearFactorGraph, k: int, t_ns: int, fix: KernelPoseFactor, rho: float
+    ) -> None:
+        """The fix as z = t_xy + e_k + white, e_k chained to the previous error state."""
+        cov = np.asarray(fix.cov, dtype=np.float64)[0:2, 0:2]
+        beta = self.cfg.fix_coloured_fraction
+        prev = self._e_prev
+        # The previous error must still be in the smoother's window (half the lag: safe).
+        if prev is None or not self._chained(t_ns) or rho <= 0.0:
+            g.add(error_prior(E(k), beta * cov))
+        else:
+            g.add(error_chain(E(k), E(prev[0]), rho, beta * cov))
+        g.add(fix_with_error(X(k), E(k), fix.x_m, fix.y_m, (1 - beta) * cov, fix.loss, fix.loss_k))
+        self._e_prev = (k, int(t_ns))
+        self._e_keys.add(k)
+
     def _stamps(self, k: int, t_ns: int) -> dict[int, float]:
         t = (t_ns - self.t0_ns) * 1e-9
-        return {X(k): t, V(k): t, B(k): t}
+        out = {X(k): t, V(k): t, B(k): t}
+        if k in self._e_keys:
+            out[E(k)] = t
+        return out
 
     def _values(
         self, k: int, state: gtsam.NavState, bias: gtsam.imuBias.ConstantBias
@@ -456,6 +525,8 @@ class _Fuser:
         v.insert(X(k), state.pose())
         v.insert(V(k), state.velocity())
         v.insert(B(k), bias)
+        if k in self._e_keys:
+            v.insert(E(k), np.zeros(2))
         return v
 
     def _new_pim(self, bias: gtsam.imuBias.ConstantBias) -> gtsam.PreintegratedCombinedMeasurements:
@@ -643,6 +714,8 @@ class _Fuser:
             values.insert(X(k), solved.atPose3(X(k)))
             values.insert(V(k), solved.atVector(V(k)))
             values.insert(B(k), solved.atConstantBias(B(k)))
+            if k in self._e_keys:
+                values.insert(E(k), solved.atVector(E(k)))
             fk = gtsam.NonlinearFactorGraph(factors[k])
             if k == 0:
                 fk.push_back(priors)

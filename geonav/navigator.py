@@ -41,7 +41,7 @@ import logging
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gtsam
@@ -50,7 +50,7 @@ import numpy.typing as npt
 
 from factors.imu import ImuNoise
 from factors.noise_models import position_cov_enu, xyyaw_cov_enu
-from geonav.calibration import step_kappa, stored_calibration
+from geonav.calibration import fix_kappa, stored_calibration, turn_factor
 from geonav.errors import GeonavError
 from geonav.frame_records import FixStatus, LocalizerFix
 from geonav.fuse import FuseConfig, GrowingFixes, _Fuser, _Keyframe
@@ -66,6 +66,8 @@ FloatArray = npt.NDArray[np.float64]
 
 NAV_RECORD_VERSION = 1
 """Version of `NavFrame.to_json`."""
+FIX_COLOURED_FRACTION = 0.9
+"""Correlated part of the fix error for maps calibrated without sequences [-]."""
 FIX_CORRELATION_M = 0.3
 """Fix error correlation length for maps calibrated without sequences [m] (the lag-one
 correlation of fix errors half a metre apart is 0.1-0.4 on the demo and turku flights)."""
@@ -141,15 +143,24 @@ class NavigatorConfig:
     max_speed_mps: float = 25.0
     """Fastest the vehicle moves: start-up consistency and search growth [m/s]."""
     fix_decorrelation_per_m: tuple[float, float] | None = None
-    """(a, c): consecutive fixes' errors correlate as exp(-(a |da| + c |dc|)), da and dc
-    the motion along and across the path between them [1/m]; None: the map's calibration
-    (`geonav.calibration`, measured on rendered sequences), else 1 / `FIX_CORRELATION_M`
-    both. The graph treats factors as independent, so a fix's covariance is multiplied
-    by coth(x / 2), x = a |da| + c |dc| since the previous used fix: the sum of the
-    correlations it shares with its predecessors. Flying straight at a constant offset
-    from the path, or hovering, that grows (the same grid phase, a similar error)."""
+    """(a, c): the correlated part of consecutive fixes' errors correlates as exp(-x),
+    x = a |da| + c |dc|, da and dc the motion along and across the path between them
+    [1/m]; None: the map's calibration (`geonav.calibration`, measured on rendered
+    sequences), else 1 / `FIX_CORRELATION_M` both. Flying straight at a constant offset
+    from the path, or hovering, x is small (the same grid phase, a similar error)."""
+    fix_coloured_fraction: float | None = None
+    """The correlated part of a fix's error variance (the rest is white) [-]; None: the
+    map's calibration, else `FIX_COLOURED_FRACTION`."""
+    fix_rho_max: float = 0.9
+    """Largest correlation of a fix's error state with the previous one [-]."""
     fix_inflation_max: float = 50.0
-    """Largest such factor [-]."""
+    """Largest factor on a fix's covariance for its correlation (`fix_error_state`) [-]."""
+    fix_error_state: bool = True
+    """Carry the fixes' correlated error as a Gauss-Markov state in the graph
+    (`factors.fix_error`, rho = exp(-x) to the previous used fix). Otherwise, and always
+    for the heading, a fix's variance is multiplied by the sum of its correlations with
+    all its predecessors (`geonav.calibration.fix_kappa`), which is right only for an
+    infinitely long average (the estimate averages a few fixes: too cautious)."""
     fix_z_sigma_m: float = 3.0
     """Without an altitude stream, each fix also says z = the map's altitude with this sigma
     [m] (the references were rendered from there): otherwise z is unobserved, and its
@@ -369,12 +380,18 @@ class Navigator:
         self.cov_scale = cfg.cov_scale or (cal.cov_scale if cal is not None else 1.0)
         yaw_cal = cal.yaw_var_scale if cal is not None else math.nan
         self.yaw_var_scale = cfg.yaw_var_scale or (yaw_cal if math.isfinite(yaw_cal) else 1.0)
-        rates = (math.nan, math.nan)
+        model = (math.nan, math.nan, math.nan)
         if cal is not None:
-            rates = (cal.decorrelation_along_per_m, cal.decorrelation_cross_per_m)
-        if not all(math.isfinite(r) for r in rates):
-            rates = (1.0 / FIX_CORRELATION_M, 1.0 / FIX_CORRELATION_M)
-        self.fix_decorrelation_per_m = cfg.fix_decorrelation_per_m or rates
+            model = (
+                cal.decorrelation_along_per_m,
+                cal.decorrelation_cross_per_m,
+                cal.coloured_fraction,
+            )
+        if not all(math.isfinite(r) for r in model):  # calibrated before sequences were
+            model = (1.0 / FIX_CORRELATION_M, 1.0 / FIX_CORRELATION_M, FIX_COLOURED_FRACTION)
+        self.fix_decorrelation_per_m = cfg.fix_decorrelation_per_m or model[:2]
+        self.fix_coloured_fraction = cfg.fix_coloured_fraction or model[2]
+        self.turn_scale_rad = cal.turn_scale_rad if cal is not None else math.nan
         extrinsic = None
         if body_T_imu is not None:
             extrinsic = gtsam.Pose3(np.asarray(body_T_imu, dtype=np.float64).reshape(4, 4))
@@ -384,7 +401,8 @@ class Navigator:
         if altitude is None:
             self._fix_z = (float(refmap.altitude_m), cfg.fix_z_sigma_m)
         self.fixes = GrowingFixes()
-        self.fuser = _Fuser(imu, self.fixes, altitude, imu_noise, cfg.fuse, extrinsic, keep_graph)
+        fuse_cfg = replace(cfg.fuse, fix_coloured_fraction=self.fix_coloured_fraction)
+        self.fuser = _Fuser(imu, self.fixes, altitude, imu_noise, fuse_cfg, extrinsic, keep_graph)
         self.keep_graph = keep_graph
         self._keyframes: list[_Keyframe] = []  # all solved keyframes (offline only)
         self._waiting: dict[int, NavFrame] = {}  # pushed, not solved yet (start-up)
@@ -442,15 +460,14 @@ class Navigator:
 
     # -- fixes --------------------------------------------------------------------------------
 
-    def _inflation(self, t_ns: int, pred: Any | None) -> float:
-        """Factor on a fix's covariance for its correlation with the previous used fix.
+    def _decorrelation(self, t_ns: int, pred: Any | None) -> float | None:
+        """Decorrelation of a fix now from the previous used fix, or None (unknown).
 
-        coth(x / 2), x = a |da| + c |dc| for the motion since then along and across the
-        path at the predicted station (`fix_decorrelation_per_m`).
+        x = a |da| + c |dc| for the motion since then, along and across the path at the
+        predicted station (`fix_decorrelation_per_m`).
         """
-        cfg = self.config
         if pred is None or self._last_used_ns is None:
-            return 1.0
+            return None
         v = np.asarray(pred[0].velocity(), dtype=np.float64)[:2]
         xy = np.asarray(pred[0].pose().translation(), dtype=np.float64)[:2]
         station, _ = self.path.project(xy)
@@ -458,14 +475,35 @@ class Navigator:
         dt = (t_ns - self._last_used_ns) * 1e-9
         da = dt * (math.cos(tangent) * v[0] + math.sin(tangent) * v[1])
         dc = dt * (-math.sin(tangent) * v[0] + math.cos(tangent) * v[1])
-        return min(cfg.fix_inflation_max, step_kappa(da, dc, *self.fix_decorrelation_per_m))
+        a, c = self.fix_decorrelation_per_m
+        return a * abs(da) + c * abs(dc)
+
+    def _kappa(self, x: float | None) -> float:
+        """`fix_kappa`, capped at `fix_inflation_max`; 1 for an unknown x."""
+        if x is None:
+            return 1.0
+        return min(self.config.fix_inflation_max, fix_kappa(x, self.fix_coloured_fraction))
 
     def _scaled(
-        self, fix: LocalizerFix, inflation: float = 1.0
-    ) -> tuple[FloatArray, float, float] | None:
-        """The fix's covariance as the graph takes it, or None if it cannot be used."""
+        self, fix: LocalizerFix, x: float | None = None
+    ) -> tuple[FloatArray, float, float, float] | None:
+        """The fix as the graph takes it (xy cov, yaw, yaw sigma, rho_prev), or None.
+
+        None when it cannot be used.
+        `x` is its decorrelation from the previous used fix (`_decorrelation`). With
+        `fix_error_state` the position's correlation is carried as a state (rho_prev =
+        exp(-x), 0 when unknown); otherwise, and always for the heading, the variance is
+        multiplied by coth(x / 2), the sum of the correlations with its predecessors
+        (rho_prev NaN).
+        """
         cfg = self.config
-        cov = inflation * self.cov_scale * np.asarray(fix.cov_xy_m2, dtype=np.float64)
+        kappa = self._kappa(x)
+        if cfg.fix_error_state:
+            inflation, rho = 1.0, (0.0 if x is None else min(cfg.fix_rho_max, math.exp(-x)))
+        else:
+            inflation, rho = kappa, math.nan
+        turn = turn_factor(float(fix.yaw_offset_rad), self.turn_scale_rad)
+        cov = inflation * turn * self.cov_scale * np.asarray(fix.cov_xy_m2, dtype=np.float64)
         cov = 0.5 * (cov + cov.T)
         w, v = np.linalg.eigh(cov)
         if not np.all(np.isfinite(w)):
@@ -475,11 +513,11 @@ class Navigator:
         if math.isfinite(yaw) and math.isfinite(std_yaw):
             std_yaw = max(
                 cfg.min_std_yaw_rad,
-                std_yaw * math.sqrt(inflation * self.yaw_var_scale),
+                std_yaw * math.sqrt(kappa * self.yaw_var_scale),
             )
         else:
             yaw, std_yaw = math.nan, math.nan
-        return cov, yaw, std_yaw
+        return cov, yaw, std_yaw, rho
 
     def _consistent(self, a: LocalizerFix, b: LocalizerFix) -> bool:
         """Could the vehicle have been at fix a and then at fix b?"""
@@ -545,8 +583,9 @@ class Navigator:
         tm["localize"] = _ms(ta)
         scaled = None
         if nf.fix is not None and nf.fix.status is FixStatus.OK:
-            nf.fix_inflation = self._inflation(t_ns, pred)
-            scaled = self._scaled(nf.fix, nf.fix_inflation)
+            x = self._decorrelation(t_ns, pred)
+            nf.fix_inflation = self._kappa(x)
+            scaled = self._scaled(nf.fix, x)
 
         # visual odometry to the previous frame, when that frame is the previous keyframe
         ta = time.perf_counter()
@@ -607,14 +646,16 @@ class Navigator:
             done.append(nf)
         return done
 
-    def _add_fix(self, fix: LocalizerFix, scaled: tuple[FloatArray, float, float]) -> int:
-        cov, yaw, std_yaw = scaled
-        return self.fixes.append(fix.t_ns, fix.world_xy, cov, yaw, std_yaw, *self._fix_z)
+    def _add_fix(self, fix: LocalizerFix, scaled: tuple[FloatArray, float, float, float]) -> int:
+        cov, yaw, std_yaw, rho = scaled
+        return self.fixes.append(
+            fix.t_ns, fix.world_xy, cov, yaw, std_yaw, *self._fix_z, rho_prev=rho
+        )
 
     def _push(
         self,
         nf: NavFrame,
-        scaled: tuple[FloatArray, float, float] | None,
+        scaled: tuple[FloatArray, float, float, float] | None,
         pred: Any | None,
         odometry: tuple[float, float, float, FloatArray] | None,
     ) -> list[NavFrame]:

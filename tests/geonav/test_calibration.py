@@ -11,9 +11,10 @@ import pytest
 
 from geonav.calibration import (
     calibrate_fix_covariance,
-    fit_decorrelation,
-    step_kappa,
+    fit_error_model,
+    fix_kappa,
     stored_calibration,
+    turn_factor,
 )
 from geonav.grid import GridConfig
 from geonav.map_train import train_map
@@ -62,26 +63,39 @@ def test_stored_calibration_has_the_correlation_model(pca_map: Path) -> None:
     # The constant-offset set moves 0 sideways, the fast one the most.
     assert cal.sequence_cross_step_m[0] < 1e-9 < cal.sequence_cross_step_m[1]
     assert cal.sequence_cross_step_m[1] < cal.sequence_cross_step_m[2]
+    assert cal.sequence_step_m == pytest.approx((0.465,) * 3)
     assert cal.decorrelation_along_per_m >= 0 and cal.decorrelation_cross_per_m >= 0
+    assert 0 < cal.coloured_fraction <= 0.95 and len(cal.sequence_rho1) == 3
+    # The de-rotation growth was measured (PCA codes lose accuracy in turns).
+    assert 0 < cal.turn_scale_rad
 
 
-def test_decorrelation_fit_recovers_the_rates_of_an_exponential_model() -> None:
-    """kappa = coth(x / 2) is the sum of the correlations of an AR(1) sequence with
-    rho = exp(-x) per step; from simulated sequences, the fit finds the rates again."""
+def test_error_model_fit_recovers_beta_and_the_rates() -> None:
+    """Sequences of white + AR(1) errors with known (beta, a, c): the fit finds them
+    again from each set's lag-one correlation and kappa, as the calibration measures."""
     rng = np.random.default_rng(0)
-    a_true, c_true, step = 1.5, 12.0, 0.465
-    kappas, cross = [], []
-    for dc in (0.0, 0.02, 0.08):
-        rho = math.exp(-(a_true * step + c_true * dc))
-        e = np.zeros(200_000)
-        w = rng.normal(size=len(e)) * math.sqrt(1 - rho**2)
-        for i in range(1, len(e)):
-            e[i] = rho * e[i - 1] + w[i]
-        r = [float(np.mean(e[:-k] * e[k:]) / np.mean(e * e)) for k in range(1, 40)]
+    beta_true, a_true, c_true, step, lags = 0.7, 1.5, 12.0, 0.465, 8
+    rho1, kappas, cross, steps = [], [], [], []
+    for st, dc in ((step, 0.0), (step, 0.02), (step, 0.08), (0.4 * step, 0.02)):
+        rho = math.exp(-(a_true * st + c_true * dc))
+        n = 400_000
+        w = rng.normal(size=n) * math.sqrt(1 - rho**2)
+        col = np.zeros(n)
+        for i in range(1, n):
+            col[i] = rho * col[i - 1] + w[i]
+        e = math.sqrt(beta_true) * col + math.sqrt(1 - beta_true) * rng.normal(size=n)
+        r = [float(np.mean(e[:-k] * e[k:]) / np.mean(e * e)) for k in range(1, lags + 1)]
+        rho1.append(r[0])
         kappas.append(1 + 2 * sum(r))
         cross.append(dc)
-    a, c = fit_decorrelation(kappas, step, cross)
-    assert a == pytest.approx(a_true, rel=0.1)
-    assert c == pytest.approx(c_true, rel=0.1)
-    assert step_kappa(step, 0.02, a, c) == pytest.approx(kappas[1], rel=0.1)
-    assert step_kappa(0.0, 0.0, a, c) == math.inf  # hovering: the same error again
+        steps.append(st)
+    beta, a, c = fit_error_model(rho1, kappas, steps, cross, [lags] * 4)
+    assert beta == pytest.approx(beta_true, abs=0.05)
+    assert a == pytest.approx(a_true, rel=0.15)
+    assert c == pytest.approx(c_true, rel=0.15)
+    # The sum over all predecessors: coth(x / 2) when everything is correlated.
+    assert fix_kappa(0.8, 1.0) == pytest.approx(1 / math.tanh(0.4))
+    assert fix_kappa(0.8, 0.0) == 1.0
+    assert fix_kappa(0.0, 0.5) == math.inf  # hovering: the same error again
+    assert turn_factor(0.5, 0.5) == pytest.approx(2.0)
+    assert turn_factor(0.5, math.inf) == turn_factor(0.5, math.nan) == 1.0
