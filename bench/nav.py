@@ -128,7 +128,7 @@ def bench_hour(
     if np.hypot(*(loop[0] - loop[-1])) > 1.0:
         raise SystemExit(f"{map_dir}: the hour needs a closed path (laps)")
     length = PathPolyline.from_world_xy(loop).length_m
-    laps = math.ceil(hour_s * TrajectoryConfig.cruise_speed_mps / length) + 1
+    laps = math.ceil(hour_s * TrajectoryConfig().cruise_speed_mps / length) + 1
     many = np.concatenate([loop] + [loop[1:]] * (laps - 1))
     traj = Trajectory.along(
         PathPolyline.from_world_xy(many),
