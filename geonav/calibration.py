@@ -36,7 +36,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -47,6 +47,7 @@ import numpy.typing as npt
 from geonav.appearance import CONDITIONS, apply_sensor, condition_lighting, sensor_preset
 from geonav.evaluate import wrap
 from geonav.files import atomic_file
+from geonav.frame_records import LocalizerFix
 from geonav.localizer import Localizer, LocalizerConfig
 from geonav.path import PathPolyline
 from geonav.refmap import MANIFEST, ReferenceMap
@@ -205,15 +206,11 @@ def calibrate_fix_covariance(
     tangent = path.tangent_yaw_at(stations)
     rng = np.random.default_rng(seed + 7)
     offsets = wrap(poses[:, 2] - tangent) + np.radians(DEROTATE_SIGMA_DEG) * rng.normal(size=n)
-    for i in range(n):
-        fix = loc.localize(
-            live[i], float(stations[i]), yaw_offset_rad=float(offsets[i]) if derotate else 0.0
-        )
-        if not fix.accepted:
-            continue
+    for i, fix, d, is_gross in _accepted_fixes(
+        loc, live, poses, stations, offsets if derotate else np.zeros(n)
+    ):
         accepted += 1
-        d = fix.world_xy - poses[i, :2]
-        if math.hypot(*d) > GROSS_ERROR_M:
+        if is_gross:
             gross += 1
             continue
         d2.append(float(d @ np.linalg.solve(fix.cov_xy_m2, d)))
@@ -279,6 +276,25 @@ def calibrate_fix_covariance(
     return cal
 
 
+def _accepted_fixes(
+    loc: Localizer,
+    live: npt.NDArray[np.uint8],
+    poses: FloatArray,
+    stations: FloatArray,
+    offsets_rad: FloatArray,
+) -> Iterator[tuple[int, LocalizerFix, FloatArray, bool]]:
+    """Localize each view (window on its true station, turned by its offset).
+
+    Yields, for each accepted fix: (view, fix, its world xy error [m], whether it is more
+    than `GROSS_ERROR_M` off).
+    """
+    for i in range(len(poses)):
+        fix = loc.localize(live[i], float(stations[i]), yaw_offset_rad=float(offsets_rad[i]))
+        if fix.accepted:
+            d = np.asarray(fix.world_xy, dtype=np.float64) - poses[i, :2]
+            yield i, fix, d, math.hypot(*d) > GROSS_ERROR_M
+
+
 def turn_factor(offset_rad: float, turn_scale_rad: float) -> float:
     """1 + (offset / o)^2: the fix covariance's growth with the de-rotation angle."""
     if not math.isfinite(turn_scale_rad) or turn_scale_rad <= 0:
@@ -311,10 +327,8 @@ def _turn_scale(
     live = live_renderer(refmap, seed + 5)(poses)
     offsets = off_true + np.radians(DEROTATE_SIGMA_DEG) * rng.normal(size=n)
     g, o2 = [], []
-    for i in range(n):
-        fix = loc.localize(live[i], float(stations[i]), yaw_offset_rad=float(offsets[i]))
-        d = fix.world_xy - poses[i, :2]
-        if not fix.accepted or math.hypot(*d) > GROSS_ERROR_M:
+    for i, fix, d, is_gross in _accepted_fixes(loc, live, poses, stations, offsets):
+        if is_gross:
             continue
         g.append(float(d @ np.linalg.solve(cov_scale * fix.cov_xy_m2, d)) / 2.0)
         o2.append(float(offsets[i]) ** 2)
@@ -463,10 +477,8 @@ def _sequence_kappa(
     rng = np.random.default_rng([seed, 4])
     offsets = wrap(poses[:, 2] - tangent) + np.radians(DEROTATE_SIGMA_DEG) * rng.normal(size=n)
     err = np.full((n, 2), np.nan)
-    for i in range(n):
-        fix = loc.localize(live[i], float(stations[i]), yaw_offset_rad=float(offsets[i]))
-        d = fix.world_xy - poses[i, :2]
-        if fix.accepted and math.hypot(*d) <= GROSS_ERROR_M:
+    for i, _, d, is_gross in _accepted_fixes(loc, live, poses, stations, offsets):
+        if not is_gross:
             c, s = math.cos(tangent[i]), math.sin(tangent[i])
             err[i] = (c * d[0] + s * d[1], -s * d[0] + c * d[1])
     _, lateral = path.project(poses[:, :2])

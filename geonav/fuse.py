@@ -484,17 +484,6 @@ class _Fuser:
         prev = self._e_prev
         return prev is not None and (t_ns - prev[1]) * 1e-9 < 0.5 * self.cfg.fixed_lag.lag_s
 
-    def _predicted_error(self, kf: _Keyframe) -> FloatArray:
-        """What the fix is expected to be off by: rho times the previous error's estimate.
-
-        Zero for independent fixes or a new chain.
-        """
-        rho = self._rho_prev(kf.fix)
-        if rho is None or rho <= 0 or self._e_prev is None or not self._chained(kf.t_ns):
-            return np.zeros(2)
-        est = self.backend.estimate([E(self._e_prev[0])])
-        return rho * np.asarray(est.atVector(E(self._e_prev[0])), dtype=np.float64)
-
     def _error_state(
         self, g: gtsam.NonlinearFactorGraph, k: int, t_ns: int, fix: KernelPoseFactor, rho: float
     ) -> None:

@@ -489,12 +489,12 @@ class Navigator:
     ) -> tuple[FloatArray, float, float, float] | None:
         """The fix as the graph takes it (xy cov, yaw, yaw sigma, rho_prev), or None.
 
-        None when it cannot be used.
-        `x` is its decorrelation from the previous used fix (`_decorrelation`). With
-        `fix_error_state` the position's correlation is carried as a state (rho_prev =
-        exp(-x), 0 when unknown); otherwise, and always for the heading, the variance is
-        multiplied by coth(x / 2), the sum of the correlations with its predecessors
-        (rho_prev NaN).
+        None when it cannot be used. `x` is its decorrelation from the previous used fix
+        (`_decorrelation`). The position covariance grows with the de-rotation angle
+        (`geonav.calibration.turn_factor`). With `fix_error_state` the position's
+        correlation is carried as a state (rho_prev = min(exp(-x), `fix_rho_max`), 0
+        when unknown); otherwise, and always for the heading, the variance is multiplied
+        by the sum of the correlations with its predecessors (`_kappa`; rho_prev NaN).
         """
         cfg = self.config
         kappa = self._kappa(x)
