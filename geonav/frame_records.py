@@ -135,6 +135,9 @@ class LocalizerFix:
     yaw_offset_rad: float = 0.0
     """The live image was turned by this before the comparison (the predicted heading minus
     the path tangent), CCW [rad]; `yaw_rad` includes it."""
+    scale: float = 1.0
+    """The live image was magnified by this before the comparison (its altitude over the
+    map's) [-]."""
     search_window: tuple[int, int] | None = None
     """Reference indices [start, stop) of the coarse search that centred `window` on its
     best reference (an uncertain prediction); None: no coarse search."""
@@ -209,6 +212,7 @@ class LocalizerFix:
             "timings_ms": dict(self.timings_ms),
             "search_window": None if self.search_window is None else list(self.search_window),
             "yaw_offset_rad": float(self.yaw_offset_rad),
+            "scale": float(self.scale),
         }
         out: dict[str, Any] = {k: _jsonable(v) for k, v in d.items()}
         out["timings_ms"] = {k: _jsonable(v) for k, v in self.timings_ms.items()}
@@ -246,6 +250,7 @@ class LocalizerFix:
                 timings_ms={k: _unnull(v) for k, v in d.get("timings_ms", {}).items()},
                 method=str(d.get("method", "kernel")),
                 yaw_offset_rad=float(d.get("yaw_offset_rad") or 0.0),
+                scale=float(d.get("scale") or 1.0),
                 search_window=None
                 if d.get("search_window") is None
                 else (int(d["search_window"][0]), int(d["search_window"][1])),

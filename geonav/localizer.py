@@ -78,6 +78,8 @@ FloatArray = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
 
 HEADING_ESTIMATORS = ("paper", "parabola")
+ALTITUDE_SCALE_RANGE = (0.5, 2.0)
+"""Magnification of a live image to the map's altitude is clipped to this range [-]."""
 _BORDERS = {"reflect": cv2.BORDER_REFLECT_101, "constant": cv2.BORDER_CONSTANT}
 
 
@@ -325,7 +327,12 @@ def localize_weights(
     return KernelFix(status, xy, cov, cov_ac, tangent, best, cut, kept)
 
 
-def rotate_images(live_u8: npt.ArrayLike, angles_deg: npt.ArrayLike, border: str = "reflect") -> U8:
+def rotate_images(
+    live_u8: npt.ArrayLike,
+    angles_deg: npt.ArrayLike,
+    border: str = "reflect",
+    scale: float = 1.0,
+) -> U8:
     """The live image rotated about its centre by each angle, CCW on the screen.
 
     Args:
@@ -333,6 +340,8 @@ def rotate_images(live_u8: npt.ArrayLike, angles_deg: npt.ArrayLike, border: str
         angles_deg: Rotations, positive counter-clockwise as seen on the screen
             (`cv2.getRotationMatrix2D`) [deg].
         border: ``reflect`` (mirror the image into the uncovered corners) or ``constant`` (0).
+        scale: Also magnify about the centre by this factor (> 0) [-]: a view taken at
+            altitude h looks as one from h0 after magnifying it by h / h0.
 
     Shape:
         live_u8: (H, W) uint8. angles_deg: (A,). Output: (A, H, W) uint8.
@@ -343,22 +352,28 @@ def rotate_images(live_u8: npt.ArrayLike, angles_deg: npt.ArrayLike, border: str
     h, w = img.shape
     centre = ((w - 1) / 2.0, (h - 1) / 2.0)
     angles = np.asarray(angles_deg, dtype=np.float64).reshape(-1)
+    scale = float(scale)
+    if not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale must be positive, got {scale}")
     src, pad = img, 0
-    if border == "reflect" and np.any(angles != 0.0):
-        # Mirror once, wide enough for the turned corners (r * |a| + 2 px), then warp the
-        # padded image: the same pixels as BORDER_REFLECT_101 on every warp (to within one
-        # grey level of fixed-point rounding) at about half the cost, since the warp's own
-        # border handling is never reached.
+    if border == "reflect" and (np.any(angles != 0.0) or scale != 1.0):
+        # Mirror once, wide enough for the turned (and shrunk) corners (r |a| / scale +
+        # r (1 / scale - 1) + 2 px), then warp the padded image: the same pixels as
+        # BORDER_REFLECT_101 on every warp (to within one grey level of fixed-point
+        # rounding) at about half the cost, since the warp's own border handling is never
+        # reached.
         r = math.hypot(w, h) / 2.0
-        pad = min(math.ceil(r * math.radians(float(np.abs(angles).max()))) + 2, min(h, w) - 1)
+        a_max = math.radians(float(np.abs(angles).max())) if len(angles) else 0.0
+        need = r * a_max / scale + r * max(0.0, 1.0 / scale - 1.0)
+        pad = min(math.ceil(need) + 2, min(h, w) - 1)
         src = cv2.copyMakeBorder(img, pad, pad, pad, pad, cv2.BORDER_REFLECT_101)
     mode = cv2.BORDER_REFLECT_101 if border == "reflect" else _BORDERS[border]
     out = np.empty((len(angles), h, w), np.uint8)
     for k, a in enumerate(angles):
-        if a == 0.0:
+        if a == 0.0 and scale == 1.0:
             out[k] = img
             continue
-        M = np.asarray(cv2.getRotationMatrix2D(centre, float(a), 1.0), dtype=np.float64)
+        M = np.asarray(cv2.getRotationMatrix2D(centre, float(a), scale), dtype=np.float64)
         M[:, 2] -= M[:, :2] @ np.array([pad, pad], dtype=np.float64)
         out[k] = cv2.warpAffine(src, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=mode)
     return out
@@ -500,6 +515,7 @@ class Localizer:
         t_ns: int = 0,
         search_half_m: float | None = None,
         yaw_offset_rad: float = 0.0,
+        altitude_m: float | None = None,
     ) -> LocalizerFix:
         """Localize a live image in the window around a predicted station.
 
@@ -519,6 +535,10 @@ class Localizer:
                 heading is the tangent), and the heading found includes it. Kernel
                 weights fall fast with a heading difference (a few degrees cost accuracy,
                 a turn's tens lose the fix), so a navigator that knows its heading gives it.
+            altitude_m: The camera's height above the ground when the image was taken
+                (predicted or measured) [m]: the image is also magnified by altitude_m /
+                the map's altitude (clipped to `ALTITUDE_SCALE_RANGE`), to the
+                references' scale. None: taken at the map's altitude.
         """
         t0 = time.perf_counter_ns()
         half = self.config.window_half_m
@@ -526,7 +546,9 @@ class Localizer:
         if search_half_m is not None and search_half_m > half:
             coarse = self.refmap.window(station_m, search_half_m)
         window = self.refmap.window(station_m, half)
-        return self._run(live_u8, window, t_ns, float(station_m), t0, coarse, yaw_offset_rad)
+        return self._run(
+            live_u8, window, t_ns, float(station_m), t0, coarse, yaw_offset_rad, altitude_m
+        )
 
     def localize_window(
         self,
@@ -560,14 +582,20 @@ class Localizer:
         t0: int,
         coarse: slice | None = None,
         yaw_offset_rad: float = 0.0,
+        altitude_m: float | None = None,
     ) -> LocalizerFix:
         cfg = self.config
         live = np.asarray(live_u8)
         if live.dtype != np.uint8 or live.shape != self._hw:
             raise ValueError(f"live image must be uint8 {self._hw}, got {live.dtype} {live.shape}")
         offset = float(yaw_offset_rad) if math.isfinite(yaw_offset_rad) else 0.0
-        if offset != 0.0:  # turning the image CCW by the offset undoes a CCW yaw offset
-            live = rotate_images(live, np.array([math.degrees(offset)]), cfg.heading_border)[0]
+        scale = 1.0
+        if altitude_m is not None and math.isfinite(altitude_m) and altitude_m > 0:
+            scale = float(np.clip(altitude_m / self.refmap.altitude_m, *ALTITUDE_SCALE_RANGE))
+        if offset != 0.0 or scale != 1.0:
+            # turning the image CCW by the offset undoes a CCW yaw offset
+            turn = np.array([math.degrees(offset)])
+            live = rotate_images(live, turn, cfg.heading_border, scale)[0]
         if coarse is not None and coarse.stop <= coarse.start:
             window = coarse  # nothing to search: OFF_MAP below
             coarse = None
@@ -587,6 +615,7 @@ class Localizer:
             "station_m": station_m,
             "timings_ms": tm,
             "yaw_offset_rad": offset,
+            "scale": scale,
         }
         if stop == start:
             tm["total"] = _ms(t0, time.perf_counter_ns())

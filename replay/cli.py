@@ -151,6 +151,11 @@ def _cmd_sim_flight(args: argparse.Namespace) -> None:
         cfg = SimConfig(
             trajectory=TrajectoryConfig(
                 **({} if args.speed is None else {"cruise_speed_mps": args.speed}),
+                **(
+                    {}
+                    if args.altitude_wobble is None
+                    else {"altitude_wobble_m": args.altitude_wobble}
+                ),
                 duration_s=args.duration,
                 start_station_m=args.start_m,
                 end_station_m=args.end_m,
@@ -448,6 +453,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="cruise speed, m/s (default: the simulator's, 4.6: not a whole number of grid "
         "steps per frame)",
+    )
+    simf.add_argument(
+        "--altitude-wobble",
+        type=_non_negative,
+        default=None,
+        help="largest smooth deviation from the map's altitude, m (default: the simulator's, 0.5)",
     )
     simf.add_argument(
         "--duration",

@@ -233,6 +233,48 @@ def test_ccw_image_rotation_undoes_a_ccw_yaw(refmap: ReferenceMap) -> None:
     assert np.array_equal(rotate_images(turned, [0.0])[0], turned)
 
 
+def test_magnifying_by_the_altitude_ratio_undoes_a_higher_view(refmap: ReferenceMap) -> None:
+    # The renderer is the truth: the view from 10% higher, magnified 1.1x about the centre,
+    # is the view from the map's altitude; shrunk instead, it is further from it.
+    pose = refmap.grid.world_xyyaw[15 * 9 + 4].copy()
+    h0 = refmap.altitude_m
+    ref = refmap.renderer.render(pose)
+    high = refmap.renderer.render(pose, altitude_m=1.1 * h0)
+    (up,) = rotate_images(high, [0.0], scale=1.1)
+    (down,) = rotate_images(high, [0.0], scale=1 / 1.1)
+    assert _centre_ncc(up, ref) > 0.97
+    assert _centre_ncc(down, ref) < _centre_ncc(high, ref) < _centre_ncc(up, ref)
+    # Turned and lower at once: one warp undoes both.
+    low_turned = refmap.renderer.render(pose + [0.0, 0.0, math.radians(2.0)], altitude_m=0.9 * h0)
+    assert _centre_ncc(rotate_images(low_turned, [2.0], scale=0.9)[0], ref) > 0.97
+    with pytest.raises(ValueError, match="scale"):
+        rotate_images(high, [0.0], scale=0.0)
+
+
+def test_a_view_off_the_map_altitude_localizes_when_its_altitude_is_given(
+    refmap: ReferenceMap,
+) -> None:
+    loc = Localizer(refmap, config=LocalizerConfig(heading=False))
+    path = PathPolyline.from_world_xy(refmap.manifest["path"]["world_xy"])
+    h = 1.15 * refmap.altitude_m
+    errs = {False: [], True: []}
+    for s_true, lat in ((9.25, 0.7), (12.75, -0.4), (17.25, 1.1), (20.75, 0.3)):
+        c, t = path.point_at([s_true])[0], float(path.tangent_yaw_at([s_true])[0])
+        pose = np.array([c[0] - math.sin(t) * lat, c[1] + math.cos(t) * lat, t])
+        live = refmap.renderer.render(pose, altitude_m=h)
+        for given in (False, True):
+            fix = loc.localize(live, s_true, altitude_m=h if given else None)
+            assert fix.scale == pytest.approx(1.15 if given else 1.0)
+            assert LocalizerFix.from_json(fix.to_json()).scale == fix.scale
+            errs[given].append(float(np.linalg.norm(fix.world_xy - pose[:2])))
+    assert max(errs[True]) < SPACING, errs
+    assert np.mean(errs[True]) < np.mean(errs[False]), errs
+    # At the map's altitude the image is left as it is.
+    live = refmap.renderer.render(refmap.grid.world_xyyaw[100])
+    a = loc.localize(live, 10.0, altitude_m=refmap.altitude_m)
+    assert a.scale == 1.0 and np.allclose(a.world_xy, loc.localize(live, 10.0).world_xy)
+
+
 OFFSETS_DEG = (-4.0, -2.5, -1.3, 0.0, 0.7, 2.0, 3.0, 4.4)
 
 

@@ -153,6 +153,8 @@ def test_cli_sim_flight_and_bad_input(world_map: tuple[Path, Path], tmp_path: Pa
             "8",
             "--condition",
             "morning",
+            "--altitude-wobble",
+            "2.5",
             "-q",
         ],
         capture_output=True,
@@ -160,7 +162,9 @@ def test_cli_sim_flight_and_bad_input(world_map: tuple[Path, Path], tmp_path: Pa
         check=False,
     )
     assert ok.returncode == 0, ok.stderr
-    assert Flight.open(tmp_path / "f").has_ground_truth
+    flight = Flight.open(tmp_path / "f")
+    assert flight.has_ground_truth
+    assert flight.meta.source["trajectory"]["altitude_wobble_m"] == 2.5
     bad = subprocess.run(
         [
             sys.executable,
