@@ -22,11 +22,13 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from geonav.encoder import INPUT_NORMS
 
 logger = logging.getLogger(__name__)
 
@@ -68,10 +70,17 @@ class AutoencoderConfig:
     has not improved for this many evaluations; None trains every epoch [-]."""
     input_norm: str = "unit"
     """Input normalisation (`geonav.encoder.INPUT_NORMS`): ``unit`` = v / 255 as the paper;
-    ``lcn`` = local contrast normalisation, invariant to exposure and vignetting."""
+    ``lcn`` = local contrast normalisation, invariant to exposure and vignetting; ``grad`` =
+    the locally normalised gradient magnitude, which keeps edges and drops tone."""
     augment: bool = False
     """Denoising: feed each training view relit under a random lighting condition with
     sensor effects (`geonav.appearance.augment_views`) and reconstruct the clean view."""
+    augment_tilt_deg: float = 0.0
+    """With `augment`, also tilt each training view by up to this roll and pitch
+    (`geonav.appearance.geometric_jitter`) [deg]."""
+    augment_scale: float = 0.0
+    """With `augment`, also change each training view's ground scale by up to this fraction
+    (an altitude error) [-]."""
     score_every: int | None = None
     """Also evaluate that score every this many optimizer steps, not only at epoch ends
     [steps]; None: at epoch ends only."""
@@ -102,8 +111,13 @@ class AutoencoderConfig:
             raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay=}")
         if self.patience is not None and self.patience < 1:
             raise ValueError(f"patience must be >= 1 or None, got {self.patience=}")
-        if self.input_norm not in ("unit", "lcn"):
-            raise ValueError(f"input_norm must be unit or lcn, got {self.input_norm=}")
+        if self.input_norm not in INPUT_NORMS:
+            raise ValueError(f"input_norm must be one of {INPUT_NORMS}, got {self.input_norm=}")
+        if not (0 <= self.augment_tilt_deg <= 10 and 0 <= self.augment_scale < 0.5):
+            raise ValueError(
+                "augment_tilt_deg must be in [0, 10] and augment_scale in [0, 0.5), got "
+                f"{self.augment_tilt_deg=}, {self.augment_scale=}"
+            )
         if self.score_every is not None and self.score_every < 1:
             raise ValueError(f"score_every must be >= 1 or None, got {self.score_every=}")
 
@@ -112,6 +126,18 @@ class AutoencoderConfig:
         """Feature-map size after the last encoder convolution [px]."""
         step = 2 ** len(self.channels)
         return self.input_hw[0] // step, self.input_hw[1] // step
+
+
+_CPU = AutoencoderConfig(
+    channels=(8, 16, 32, 64, 128),
+    code_dim=256,
+    lr=1e-3,
+    batch_size=32,
+    epochs=6,
+    patience=4,
+    score_every=25,
+    input_norm="lcn",
+)
 
 
 PRESETS: dict[str, AutoencoderConfig] = {
@@ -129,15 +155,15 @@ PRESETS: dict[str, AutoencoderConfig] = {
     # with v / 255 inputs the trained codes collapsed under the camera's vignetting (turku,
     # 200 live views, best match within 0.5 m: 97.5% clean but 14.5% vignetted after 100
     # steps), with LCN they do not (96.5% for both at the start).
-    "cpu": AutoencoderConfig(
-        channels=(8, 16, 32, 64, 128),
-        code_dim=256,
-        lr=1e-3,
-        batch_size=32,
-        epochs=6,
-        patience=4,
-        score_every=25,
-        input_norm="lcn",
+    "cpu": _CPU,
+    # For maps years older than the flight: the `cpu` recipe on edges (the locally
+    # normalised gradient magnitude; on the LEVIR-CD pairs it took PCA from 85% of the
+    # frames with a fix at 1.79 m RMSE to 94% at 1.28 m, see README), trained as a
+    # denoiser: each view relit under a random condition with sensor effects, tilted by
+    # up to 0.3 deg (0.2 m on the ground at 40 m) and scaled by up to 3% (1.2 m of
+    # altitude), reconstructing the clean view.
+    "cpu-dates": replace(
+        _CPU, input_norm="grad", augment=True, augment_tilt_deg=0.3, augment_scale=0.03
     ),
     # For tests only.
     "tiny": AutoencoderConfig(

@@ -45,7 +45,8 @@ import numpy as np
 import numpy.typing as npt
 
 from geonav.appearance import CONDITIONS, apply_sensor, condition_lighting, sensor_preset
-from geonav.evaluate import wrap
+from geonav.errors import InputError
+from geonav.evaluate import json_safe, wrap
 from geonav.files import atomic_file
 from geonav.frame_records import LocalizerFix
 from geonav.localizer import Localizer, LocalizerConfig
@@ -540,3 +541,46 @@ def stored_calibration(refmap: ReferenceMap) -> FixCalibration | None:
         sequence_step_m=tuple(float(v) for v in d.get("sequence_step_m") or ()),
         sequence_views=int(d.get("sequence_views", 0)),
     )
+
+
+def store_cross_date_scale(root: Path | str, cov_scale: float, places: list[str]) -> Path:
+    """Write a cross-date fix covariance scale into the map's manifest (atomically).
+
+    It goes under ``calibration.cross_date`` beside the same-date calibration, which it
+    leaves as it is; `geonav nav --calibration cross-date` uses it.
+
+    Args:
+        root: The map folder.
+        cov_scale: The scale (NaN: none could be fitted).
+        places: The places whose accepted fixes fitted it (not this map's).
+    """
+    path = Path(root) / MANIFEST
+    manifest = json.loads(path.read_text())
+    manifest.setdefault("calibration", {})["cross_date"] = {
+        "cov_scale": cov_scale,
+        "method": "leave one place out: the other places' pooled NEES of accepted fixes = 2",
+        "places": list(places),
+    }
+    with atomic_file(path) as tmp:
+        tmp.write_text(json.dumps(json_safe(manifest), indent=2) + "\n")
+    return path
+
+
+def cross_date_cov_scale(root: Path | str) -> float:
+    """The cross-date fix covariance scale stored with a map (``calibration.cross_date``).
+
+    Raises:
+        InputError: The map has none (`geonav eval --pairs` writes it).
+    """
+    path = Path(root) / MANIFEST
+    try:
+        d = json.loads(path.read_text())["calibration"]["cross_date"]
+        scale = float(d["cov_scale"])
+    except (OSError, ValueError, KeyError, TypeError):
+        raise InputError(
+            f"{path}: no cross-date calibration (calibration.cross_date.cov_scale); "
+            "geonav eval --pairs stores one"
+        ) from None
+    if not (math.isfinite(scale) and scale > 0):
+        raise InputError(f"{path}: calibration.cross_date.cov_scale must be positive, got {scale}")
+    return scale

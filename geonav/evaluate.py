@@ -145,6 +145,8 @@ def error_metrics(
 
 
 def _nees_mean(d: F64, cov: F64) -> float:
+    if len(cov) == 0:
+        return math.nan
     ok = np.all(np.isfinite(cov.reshape(len(cov), -1)), axis=1) & (np.linalg.det(cov) > 0)
     if not ok.any():
         return math.nan

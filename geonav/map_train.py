@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from geonav.calibration import live_renderer
 from geonav.codestore import write_codes
-from geonav.encoder import Encoder, OnnxEncoder, PcaEncoder, fit_whitening
+from geonav.encoder import INPUT_NORMS, Encoder, OnnxEncoder, PcaEncoder, fit_whitening
 from geonav.errors import InputError
 from geonav.path import PathPolyline
 from geonav.refmap import ReferenceMap
@@ -112,6 +112,8 @@ def train_map(
     max_train_views: int | None = None,
     select: str = "retrieval",
     calibration_views: int = 300,
+    input_norm: str | None = None,
+    code_dim: int | None = None,
 ) -> Path:
     """Train the map's encoder, store its codes and calibrate the fix covariance.
 
@@ -136,6 +138,9 @@ def train_map(
             the default is retrieval.
         calibration_views: Live views (held-out stations, six lighting conditions) that
             calibrate the localizer's covariance (`geonav.calibration`); 0 skips it.
+        input_norm: The encoder's input preprocessing (`geonav.encoder.INPUT_NORMS`);
+            None: the preset's for ``ae``, ``unit`` for ``pca``.
+        code_dim: Length of the codes; None: the preset's for ``ae``, 256 for ``pca``.
 
     Returns:
         The map folder.
@@ -143,6 +148,10 @@ def train_map(
     root = Path(map_dir)
     if select not in ("retrieval", "loss"):
         raise InputError(f"--select: expected retrieval or loss, got {select!r}")
+    if input_norm is not None and input_norm not in INPUT_NORMS:
+        raise InputError(f"--input-norm: expected one of {INPUT_NORMS}, got {input_norm!r}")
+    if code_dim is not None and code_dim < 1:
+        raise InputError(f"--code-dim: expected a positive integer, got {code_dim}")
     refmap = ReferenceMap.open(root)
     try:
         _train_map(
@@ -159,6 +168,8 @@ def train_map(
             max_steps,
             max_train_views,
             select,
+            input_norm,
+            code_dim,
         )
     finally:
         refmap.close()
@@ -199,6 +210,8 @@ def _train_map(
     max_steps: int | None,
     max_train_views: int | None,
     select: str,
+    input_norm: str | None = None,
+    code_dim: int | None = None,
 ) -> Path:
     root = refmap.root
     t0 = time.perf_counter()
@@ -210,10 +223,15 @@ def _train_map(
     with tempfile.TemporaryDirectory() as tmp:
         if encoder_kind == "pca":
             train, _ = split_train_val(station, 0.1, seed=0, block_stations=VAL_BLOCK_STATIONS)
-            pca = PcaEncoder.fit(views[train][:: max(1, int(train.sum()) // 8000)])
+            pca = PcaEncoder.fit(
+                views[train][:: max(1, int(train.sum()) // 8000)],
+                code_dim=code_dim or 256,
+                norm=input_norm or "unit",
+            )
             enc_file = pca.save(Path(tmp) / "encoder_pca.npz")
             encoder: Encoder = pca
             info["preset"] = "pca"
+            info["input_norm"] = pca.norm
         elif encoder_kind == "ae":
             enc_file, train_info = _train_ae(
                 refmap,
@@ -228,6 +246,8 @@ def _train_map(
                 max_steps,
                 Path(tmp),
                 select,
+                input_norm,
+                code_dim,
             )
             info.update(train_info)
             if int(os.environ.get("RANK", "0")) != 0:
@@ -256,6 +276,8 @@ def _train_ae(
     max_steps: int | None,
     tmp: Path,
     select: str,
+    input_norm: str | None = None,
+    code_dim: int | None = None,
 ) -> tuple[Path, dict[str, Any]]:
     try:
         from geonav.autoencoder import PRESETS, Autoencoder
@@ -269,6 +291,10 @@ def _train_ae(
     cfg = PRESETS[preset]
     if epochs is not None:
         cfg = replace(cfg, epochs=epochs)
+    if input_norm is not None:
+        cfg = replace(cfg, input_norm=input_norm)
+    if code_dim is not None:
+        cfg = replace(cfg, code_dim=code_dim)
     root, station = refmap.root, refmap.grid.station_m
     train, val = split_train_val(station, cfg.val_fraction, cfg.seed, VAL_BLOCK_STATIONS)
     train_idx, val_idx = np.flatnonzero(train), np.flatnonzero(val)

@@ -306,7 +306,9 @@ def train_autoencoder(
             x = _to_device(preprocess(train_views[idx], config.input_norm), dev)
             x_in = x
             if config.augment:
-                aug = augment_views(train_views[idx], aug_rng)
+                aug = augment_views(
+                    train_views[idx], aug_rng, config.augment_tilt_deg, config.augment_scale
+                )
                 x_in = _to_device(preprocess(aug, config.input_norm), dev)
             optimizer.zero_grad(set_to_none=True)
             recon, enc, dec = net(x_in)

@@ -244,6 +244,8 @@ def _cmd_map_train(args: argparse.Namespace) -> None:
             device=args.device,
             threads=args.threads,
             progress=_progress(args),
+            input_norm=args.input_norm,
+            code_dim=args.code_dim,
         )
     )
 
@@ -532,6 +534,20 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["ae", "pca"],
         default="ae",
         help="the autoencoder or the PCA baseline (default: %(default)s)",
+    )
+    train.add_argument(
+        "--input-norm",
+        choices=["unit", "lcn", "grad"],
+        default=None,
+        help="input preprocessing: unit (v / 255), lcn (local contrast), grad (locally "
+        "normalised gradient magnitude: edges, for maps years older than the flight) "
+        "(default: the preset's for ae, unit for pca)",
+    )
+    train.add_argument(
+        "--code-dim",
+        type=int,
+        default=None,
+        help="code length (default: the preset's for ae, 256 for pca)",
     )
     train.add_argument(
         "--code-dtype",

@@ -41,8 +41,18 @@ def _cmd_localize(args: argparse.Namespace) -> None:
 
 
 def _cmd_eval(args: argparse.Namespace) -> None:
+    from geonav.errors import InputError
     from replay.report import METRICS, REPORT, evaluate_run, evaluate_runs
 
+    if args.pairs is not None:
+        if args.runs:
+            raise InputError("geonav eval: give RUN folders or --pairs DIR, not both")
+        if args.out is None:
+            raise InputError("geonav eval --pairs: --out OUT is required")
+        _cmd_eval_pairs(args)
+        return
+    if not args.runs:
+        raise InputError("geonav eval: expected RUN folders, or --pairs DIR")
     if len(args.runs) == 1 and args.out is None:
         evaluate_run(args.runs[0], args.flight)
         print(args.runs[0] / METRICS)
@@ -51,6 +61,31 @@ def _cmd_eval(args: argparse.Namespace) -> None:
     evaluate_runs(args.runs, args.out, args.flight)
     out = args.out if args.out is not None else args.runs[0].parent
     print(out / REPORT)
+
+
+def _cmd_eval_pairs(args: argparse.Namespace) -> None:
+    from replay.cross_date import REPORT, RESULTS, evaluate_pairs
+
+    result = evaluate_pairs(
+        args.pairs,
+        args.out,
+        encoders=tuple(e.strip() for e in args.encoders.split(",") if e.strip()),
+        preset=args.preset,
+        epochs=args.epochs,
+        gsd_m=args.gsd,
+        seed=args.seed,
+        input_norm=args.input_norm,
+        code_dim=args.code_dim,
+        progress=not getattr(args, "quiet", False),
+    )
+    for enc, o in result["overall"].items():
+        c, s = o["cross_date"], o["same_date"]
+        print(
+            f"{enc}: across dates {100 * c['success_rate']:.1f}% accepted, RMSE "
+            f"{c['rmse_m']:.2f} m; same date {100 * s['success_rate']:.1f}%, {s['rmse_m']:.2f} m"
+        )
+    print(args.out / RESULTS)
+    print(args.out / REPORT)
 
 
 def add_commands(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -107,9 +142,51 @@ def add_commands(sub: Any, common: argparse.ArgumentParser) -> None:
         description="Evaluate runs against the flight's ground truth: RUN/metrics.json, "
         "RUN/report.md with the paper's Tables I and II recomputed beside the published "
         "numbers, and PNG plots. Several runs (one per lighting condition, say) make one "
-        "table in OUT/report.md.",
+        "table in OUT/report.md. With --pairs DIR (A/ and B/ holding images of the same "
+        "places on two dates, as LEVIR-CD): for every pair, a map from A, each encoder "
+        "trained on it, flights from B and from A, the localizer alone on both; "
+        "OUT/report.md and OUT/cross_date.json hold success and RMSE per place and "
+        "overall, across dates beside the same date, and the fixes' NEES.",
     )
-    ev.add_argument("runs", type=Path, nargs="+", metavar="RUN", help="run folders")
+    ev.add_argument("runs", type=Path, nargs="*", metavar="RUN", help="run folders")
+    ev.add_argument(
+        "--pairs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="evaluate across dates on the image pairs DIR/A/NAME, DIR/B/NAME",
+    )
+    ev.add_argument(
+        "--encoders",
+        default="ae,pca",
+        help="with --pairs: encoders to train and compare (default: %(default)s)",
+    )
+    ev.add_argument(
+        "--preset", default="cpu", help="with --pairs: autoencoder preset (default: %(default)s)"
+    )
+    ev.add_argument(
+        "--epochs", type=int, default=None, help="with --pairs: override the preset's epochs"
+    )
+    ev.add_argument(
+        "--gsd",
+        type=float,
+        default=0.5,
+        help="with --pairs: pixel size of images without a world file, m (default: "
+        "%(default)s, LEVIR-CD's)",
+    )
+    ev.add_argument("--seed", type=int, default=0, help="with --pairs: flight seed")
+    ev.add_argument(
+        "--input-norm",
+        choices=["unit", "lcn", "grad"],
+        default=None,
+        help="with --pairs: every encoder's input preprocessing (default: each one's own)",
+    )
+    ev.add_argument(
+        "--code-dim",
+        type=int,
+        default=None,
+        help="with --pairs: every encoder's code length (default: each one's own)",
+    )
     ev.add_argument(
         "--flight", type=Path, default=None, help="flight folder (default: the run's own)"
     )

@@ -79,6 +79,7 @@ def _cmd_nav(args: argparse.Namespace) -> None:
 def _nav_map(args: argparse.Namespace, progress: bool) -> Path:
     from dataclasses import replace
 
+    from geonav.calibration import cross_date_cov_scale
     from geonav.fuse import FuseConfig
     from geonav.localizer import LocalizerConfig
     from geonav.navigator import Faults, NavigatorConfig, StartPose
@@ -91,7 +92,12 @@ def _nav_map(args: argparse.Namespace, progress: bool) -> Path:
         fuse = FuseConfig()
         if args.keyframe_dt is not None:
             fuse = replace(fuse, keyframe_dt_s=args.keyframe_dt)
-        cfg = NavigatorConfig(fuse=fuse, localizer=loc, visual_odometry=args.vo)
+        cov_scale = None
+        if args.calibration == "cross-date" and args.map is not None:
+            cov_scale = cross_date_cov_scale(args.map)
+        cfg = NavigatorConfig(
+            fuse=fuse, localizer=loc, visual_odometry=args.vo, cov_scale=cov_scale
+        )
         faults = Faults(
             blackout_start_s=None if args.blackout is None else args.blackout[0],
             blackout_s=30.0
@@ -192,6 +198,14 @@ def add_nav_command(sub: Any, common: argparse.ArgumentParser) -> None:
         metavar="DEG,...",
         help="rotations tried by the heading search, deg (default: %(default)s; the paper's "
         "-5,-4,...,5 costs twice the time)",
+    )
+    nav.add_argument(
+        "--calibration",
+        choices=("same-date", "cross-date"),
+        default="same-date",
+        help="fix covariance scale: the map's own (relit views of its orthophoto), or the "
+        "cross-date one `geonav eval --pairs` stored with it, for imagery years older "
+        "than the flight (default: %(default)s)",
     )
     nav.add_argument(
         "--vo",

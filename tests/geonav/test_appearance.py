@@ -14,6 +14,7 @@ from geonav.appearance import (
     augment_view,
     augment_views,
     condition_lighting,
+    geometric_jitter,
     no_effects,
     relight,
     sensor_preset,
@@ -287,3 +288,19 @@ def test_augment_view_matches_a_grey_scene_relit_and_sensed() -> None:
     assert a.mean() < noon.mean()
     batch = augment_views(np.stack([view] * 12), np.random.default_rng(1))
     assert batch.shape == (12, 32, 64) and len({int(x.mean()) for x in batch}) > 2
+
+
+def test_geometric_jitter_is_seeded_bounded_and_off_at_zero() -> None:
+    view = np.tile(np.linspace(20, 230, 320).astype(np.uint8), (160, 1))
+    view[70:90, 150:170] = 255
+    a = geometric_jitter(view, np.random.default_rng(0), 0.3, 0.03)
+    assert np.array_equal(a, geometric_jitter(view, np.random.default_rng(0), 0.3, 0.03))
+    # 0.3 deg at f = 160 px moves the centre by at most 0.9 px; 3% by at most 0.3 px there.
+    ys, xs = np.nonzero(a == 255)
+    assert abs(xs.mean() - 159.5) < 1.5 and abs(ys.mean() - 79.5) < 1.5
+    assert not np.array_equal(a, view)
+    assert np.array_equal(geometric_jitter(view, np.random.default_rng(0), 0.0, 0.0), view)
+    with pytest.raises(ValueError, match="tilt_deg"):
+        geometric_jitter(view, np.random.default_rng(0), -1.0, 0.0)
+    batch = augment_views(np.stack([view] * 4), np.random.default_rng(1), 0.3, 0.03)
+    assert batch.shape == (4, 160, 320)

@@ -322,3 +322,23 @@ def test_lcn_encoder_exports_its_normalisation(views: np.ndarray, tmp_path: Path
     unit = OnnxEncoder(export_onnx(Autoencoder(TINY).eval(), tmp_path / "u.onnx"))
     cos_unit = np.sum(unit.encode(views[:5]) * unit.encode(dimmed), axis=1)
     assert unit.input_norm == "unit" and cos.min() > cos_unit.min()
+
+
+def test_grad_encoder_exports_its_normalisation_and_trains_on_jittered_views(
+    views: np.ndarray, tmp_path: Path
+) -> None:
+    cfg = replace(TINY, input_norm="grad")
+    torch.manual_seed(2)
+    model = Autoencoder(cfg).eval()
+    enc = OnnxEncoder(export_onnx(model, tmp_path / "g.onnx"))
+    assert enc.input_norm == "grad"
+    assert np.abs(enc.encode(views[:5]) - encode_torch(model, views[:5])).max() <= 1e-4
+    # The cross-date preset: edges in, denoising with relighting and geometric jitter.
+    dates = PRESETS["cpu-dates"]
+    assert dates.input_norm == "grad" and dates.augment
+    assert dates.augment_tilt_deg > 0 and dates.augment_scale > 0
+    jit = replace(cfg, augment=True, augment_tilt_deg=0.3, augment_scale=0.03, epochs=1)
+    r = train_autoencoder(views[:16], views[40:], jit, tmp_path / "t", max_steps=2)
+    assert r.epochs_run == 1 and np.isfinite(r.best_val_loss)
+    with pytest.raises(ValueError, match="augment_tilt_deg"):
+        replace(cfg, augment_tilt_deg=-1.0)

@@ -61,6 +61,10 @@ def test_nees_of_a_consistent_estimate_is_near_two() -> None:
     assert lo < m["nees_mean"] < hi, (m["nees_mean"], lo, hi)
     over = error_metrics(tr, tr.world_xy + d, cov_xy_m2=np.tile(cov / 4, (len(gt), 1, 1)))
     assert over["nees_mean"] > hi  # an overconfident covariance falls outside the band
+    # Nothing counts (no accepted fix): NaN, not a crash.
+    none = np.zeros(len(gt), bool)
+    empty = error_metrics(tr, tr.world_xy + d, cov_xy_m2=np.tile(cov, (len(gt), 1, 1)), mask=none)
+    assert empty["count"] == 0 and math.isnan(empty["nees_mean"])
 
 
 def test_timing_and_json_safety() -> None:

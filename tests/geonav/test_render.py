@@ -10,7 +10,7 @@ import numpy as np
 import pyproj
 import pytest
 
-from geonav.appearance import condition_lighting
+from geonav.appearance import condition_lighting, tilt_homography
 from geonav.camera import NadirCamera
 from geonav.ortho import Orthophoto, write_geotiff
 from geonav.render import Renderer
@@ -254,3 +254,38 @@ def test_another_date_renders_in_the_same_world_frame(tmp_path: Path) -> None:
     corr_shifted = np.corrcoef(va.ravel(), shifted.ravel())[0, 1]
     assert not np.array_equal(va, vb)
     assert corr > 0.5 and corr > corr_shifted  # same place, other date: aligned
+
+
+def _centre_ncc(a: np.ndarray, b: np.ndarray) -> float:
+    x, y = a[40:120, 80:240].astype(float), b[40:120, 80:240].astype(float)
+    x, y = x - x.mean(), y - y.mean()
+    return float((x * y).sum() / np.sqrt((x * x).sum() * (y * y).sum()))
+
+
+def test_tilt_homography_is_the_renderers_pitch_roll_and_height(tmp_path: Path) -> None:
+    # The augmentation's image-space warp against the renderer's own tilted and higher
+    # views of a textured orthophoto: pitch is the turn about the image x axis, roll the
+    # one about y, a height change a magnification; with the wrong sign they do not match.
+    rng = np.random.default_rng(3)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (900, 900)).astype(np.float32), (0, 0), 2.0)
+    tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    path = tmp_path / "tex.png"
+    cv2.imwrite(str(path), tex)
+    path.with_suffix(".pgw").write_text("0.15\n0\n0\n-0.15\n0.075\n134.925\n")
+    with Orthophoto.open(path) as ortho:
+        r = Renderer(ortho, NadirCamera(), 40.0)
+        pose = (67.5, 67.5, 0.3)
+        level = r.render(pose)
+        cases = [
+            (r.render(pose, pitch=math.radians(2.0)), (2.0, 0.0, 1.0), (-2.0, 0.0, 1.0)),
+            (r.render(pose, roll=math.radians(2.0)), (0.0, 2.0, 1.0), (0.0, -2.0, 1.0)),
+            (r.render(pose, altitude_m=40.0 / 1.05), (0.0, 0.0, 1.05), (0.0, 0.0, 1 / 1.05)),
+        ]
+    for truth, right, wrong in cases:
+
+        def warp(args: tuple[float, float, float]) -> np.ndarray:
+            H = tilt_homography(level.shape, *args)
+            return cv2.warpPerspective(level, H, (320, 160), borderMode=cv2.BORDER_REFLECT_101)
+
+        assert _centre_ncc(warp(right), truth) > 0.97
+        assert _centre_ncc(level, truth) < 0.9 and _centre_ncc(warp(wrong), truth) < 0.5
