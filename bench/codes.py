@@ -1,14 +1,15 @@
 """Do the codes discriminate? Best-match accuracy on real maps, quantisation, storage.
 
-For each encoder (the `cpu` autoencoder preset and PCA), trained on a map's own
-reference views: live views rendered at random poses between the grid points
+For each encoder (the autoencoder of `--preset`, `cpu` by default, and PCA), trained on
+a map's own reference views: live views rendered at random poses between the grid points
 (lateral within +-4 m, yaw jitter 0.5 deg), encoded, and matched against the
 +-4 m window around the true station; reported is the fraction whose best
 match lies within 0.5 m of the truth, with the codes stored as float32,
 float16 and int8. Maps: the first 150 m of turku (live views from the same
 orthophoto), and each LEVIR-CD pair (map from image A, live views from image B,
 another year). Prints one JSON object. Slow (trains several models): run
-`.venv/bin/python bench/codes.py [--encoders ae,pca] [--levir-epochs 4]`.
+`.venv/bin/python bench/codes.py [--encoders ae,pca] [--preset cpu-dates]
+[--input-norm grad] [--levir-epochs 4]`.
 """
 
 from __future__ import annotations
@@ -72,6 +73,8 @@ def run_case(
     epochs: int | None,
     n_live: int,
     work: Path,
+    preset: str = "cpu",
+    input_norm: str | None = None,
 ) -> dict[str, object]:
     res: dict[str, object] = {}
     for kind in encoders:
@@ -80,8 +83,9 @@ def run_case(
         train_map(
             map_dir,
             encoder_kind=kind,
-            preset="cpu",
+            preset=preset,
             epochs=epochs,
+            input_norm=input_norm,
             workdir=work / f"{name}_{kind}.train",
         )
         train_s = time.perf_counter() - t0
@@ -116,11 +120,18 @@ def main() -> int:
     ap.add_argument("--levir-epochs", type=int, default=None, help="default: the preset's")
     ap.add_argument("--live", type=int, default=400, help="live views per case")
     ap.add_argument("--skip-levir", action="store_true")
+    ap.add_argument("--preset", default="cpu", help="autoencoder preset (default: cpu)")
+    ap.add_argument("--input-norm", default=None, help="every encoder's input (default: own)")
     ap.add_argument("--skip-turku", action="store_true")
     args = ap.parse_args()
     encoders = args.encoders.split(",")
     work = Path(tempfile.mkdtemp())
-    result: dict[str, object] = {"bench": "codes", "live_views": args.live}
+    result: dict[str, object] = {
+        "bench": "codes",
+        "live_views": args.live,
+        "preset": args.preset,
+        "input_norm": args.input_norm,
+    }
     try:
         if not args.skip_turku:
             turku = DATA / "turku"
@@ -143,6 +154,8 @@ def main() -> int:
                 args.turku_epochs,
                 args.live,
                 work,
+                args.preset,
+                args.input_norm,
             )
         if not args.skip_levir:
             levir: dict[str, object] = {}
@@ -164,6 +177,8 @@ def main() -> int:
                     args.levir_epochs,
                     args.live,
                     work,
+                    args.preset,
+                    args.input_norm,
                 )
             result["levir_cd_A_to_B"] = levir
     finally:

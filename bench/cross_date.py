@@ -35,6 +35,22 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "ae-cpu": {"encoders": ("ae",), "preset": "cpu"},
     "ae-cpu-grad": {"encoders": ("ae",), "preset": "cpu", "input_norm": "grad"},
     "ae-cpu-dates": {"encoders": ("ae",), "preset": "cpu-dates"},
+    # On these small maps the held-out retrieval is perfect at the initialisation, so the
+    # selection keeps the untrained network: the same two, trained for one epoch (the
+    # augmented one takes about 3 minutes per place) and kept.
+    "ae-cpu-grad-loss": {
+        "encoders": ("ae",),
+        "preset": "cpu",
+        "input_norm": "grad",
+        "select": "loss",
+        "epochs": 1,
+    },
+    "ae-cpu-dates-loss": {
+        "encoders": ("ae",),
+        "preset": "cpu-dates",
+        "select": "loss",
+        "epochs": 1,
+    },
 }
 
 

@@ -208,6 +208,7 @@ def evaluate_pairs(
     calibration_views: int = 300,
     input_norm: str | None = None,
     code_dim: int | None = None,
+    select: str = "retrieval",
     progress: bool = False,
 ) -> dict[str, Any]:
     """Maps from A, flights from B (and from A), for every pair of `root`; see the module.
@@ -224,6 +225,7 @@ def evaluate_pairs(
         input_norm: Every encoder's input preprocessing (`geonav.encoder.INPUT_NORMS`);
             None: each one's default.
         code_dim: Every encoder's code length; None: each one's default.
+        select: How the autoencoder's checkpoint is chosen (`geonav.map_train.train_map`).
         progress: Show progress bars.
 
     Returns:
@@ -271,6 +273,7 @@ def evaluate_pairs(
                 calibration_views=calibration_views,
                 input_norm=input_norm,
                 code_dim=code_dim,
+                select=select,
             )
             train_s = time.perf_counter() - t0
             if not flights:  # the same flights for every encoder
@@ -303,6 +306,7 @@ def evaluate_pairs(
         "preset": preset,
         "input_norm": input_norm,
         "code_dim": code_dim,
+        "select": select,
         "places": places,
         "overall": {},
     }
