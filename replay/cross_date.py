@@ -163,7 +163,7 @@ def _summary(m: dict[str, Any], cov_scale: float) -> dict[str, Any]:
     }
 
 
-def _pooled(rows: list[dict[str, Any]], key: str = "nees") -> dict[str, Any]:
+def _pooled(rows: list[dict[str, Any]]) -> dict[str, Any]:
     n = sum(r["frames"] for r in rows)
     acc = sum(r["accepted"] for r in rows)
     sq = sum(r["accepted"] * r["rmse_m"] ** 2 for r in rows if r["accepted"])
@@ -298,6 +298,7 @@ def evaluate_pairs(
                 res[key] = _summary(metrics, scale)
             place[enc] = res
         places[pair.name] = place
+        logger.info("%s: %s", pair.name, {e: place[e]["cross_date"]["rmse_m"] for e in encoders})
     names = list(places)
     result: dict[str, Any] = {
         "bench": "cross_date",
