@@ -16,8 +16,8 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)  ## everything end to end on the embedded procedural world
 	$(VENV)/bin/geonav demo --out $(DEMO_OUT)
 
-test: $(STAMP)  ## the test suite (CPU only, a few minutes)
-	$(PY) -m pytest -q
+test: $(STAMP)  ## the test suite (CPU only; one worker per core, a module per worker)
+	$(PY) -m pytest -q -n auto --dist loadscope
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

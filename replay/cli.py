@@ -261,6 +261,7 @@ def _cmd_demo(args: argparse.Namespace) -> None:
         train_epochs=args.epochs,
         train_views=args.train_views,
         train_steps=args.train_steps,
+        calibration_views=args.calibration_views,
         path_m=args.path_m,
     )
     print(summary)
@@ -594,8 +595,10 @@ def build_parser() -> argparse.ArgumentParser:
         "demo",
         parents=[common],
         help="run the pipeline end to end on the procedural world",
-        description="Procedural world -> reference map -> views under every lighting "
-        "condition and another date, saved as a contact sheet.",
+        description="Procedural world -> reference map -> autoencoder (cpu preset) -> "
+        "flights at noon and in the evening -> the localizer alone and navigation online "
+        "and offline -> report, headline table and Rerun recordings; prints where "
+        "everything is.",
     )
     demo.add_argument(
         "--out", type=Path, default=Path("demo_out"), help="output folder (default: %(default)s)"
@@ -628,6 +631,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=25,
         help="most autoencoder steps; the held-out score picks the best (default: %(default)s)",
+    )
+    demo.add_argument(
+        "--calibration-views",
+        type=int,
+        default=300,
+        help="live views that calibrate the fix covariance; 0 skips it (default: %(default)s)",
     )
     demo.set_defaults(func=_cmd_demo)
     from replay.cli_nav import add_nav_command

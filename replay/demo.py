@@ -97,6 +97,7 @@ def run_demo(
     train_epochs: int = 2,
     train_views: int = 6000,
     train_steps: int = 25,
+    calibration_views: int = 300,
     path_m: float = 330.0,
     flight_m: tuple[float, float] = (15.0, 315.0),
     progress: bool = False,
@@ -128,6 +129,7 @@ def run_demo(
         progress=progress,
         max_train_views=train_views,
         max_steps=train_steps,
+        calibration_views=calibration_views,
     )
     result.seconds["map train"] = time.perf_counter() - t0
 

@@ -44,7 +44,7 @@ def test_quantisation_round_trip() -> None:
 
 @pytest.mark.parametrize("dtype", ["float16", "int8"])
 def test_pca_codes_stored_memory_mapped_and_windowed(tiny_map: Path, dtype: str) -> None:
-    train_map(tiny_map, encoder_kind="pca", code_dtype=dtype)
+    train_map(tiny_map, encoder_kind="pca", code_dtype=dtype, calibration_views=0)
     m = ReferenceMap.open(tiny_map)
     try:
         assert m.has_codes and isinstance(m._codes, np.memmap)
@@ -67,7 +67,7 @@ def test_pca_codes_stored_memory_mapped_and_windowed(tiny_map: Path, dtype: str)
 
 
 def _store(tiny_map: Path) -> Path:
-    train_map(tiny_map, encoder_kind="pca")
+    train_map(tiny_map, encoder_kind="pca", calibration_views=0)  # the store, not the NEES
     return tiny_map
 
 

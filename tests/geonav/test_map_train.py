@@ -24,7 +24,14 @@ def test_autoencoder_map_is_selected_by_held_out_retrieval(tmp_path: Path) -> No
     path = tmp_path / "path.csv"
     path.write_text(f"x,y\n{x0 + 55},{y0 - 60}\n{x0 + 100},{y0 - 60}\n")
     root = build_map(ortho, path, tmp_path / "map", grid_config=GridConfig(0.5, 1.0))
-    train_map(root, encoder_kind="ae", preset="tiny", epochs=2, workdir=tmp_path / "w")
+    train_map(
+        root,
+        encoder_kind="ae",
+        preset="tiny",
+        epochs=2,
+        workdir=tmp_path / "w",
+        calibration_views=0,
+    )
     m = ReferenceMap.open(root)
     try:
         enc = m.manifest["encoder"]

@@ -179,6 +179,8 @@ def test_demo_writes_a_contact_sheet(tmp_path: Path) -> None:
         "2",
         "--path-m",
         "60",
+        "--calibration-views",
+        "60",
     )
     assert res.returncode == 0, res.stderr
     sheet = cv2.imread(str(tmp_path / "demo" / "contact_sheet.png"), cv2.IMREAD_UNCHANGED)

@@ -36,7 +36,7 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
     short = d / "path.csv"
     short.write_text("x,y\n" + "".join(f"{x!r},{y!r}\n" for x, y in crs_xy.tolist()))
     m = build_map(files.ortho, short, d / "map", grid_config=GridConfig(0.5, 5.0))
-    train_map(m, encoder_kind="pca")
+    train_map(m, encoder_kind="pca", calibration_views=0)  # no NEES asserted here
     cfg = SimConfig(
         # Start inside the map: a hover on its first station is an edge peak (rejected).
         trajectory=TrajectoryConfig(duration_s=14.0, start_station_m=5.0),
