@@ -1,9 +1,10 @@
 """Across dates, the ablation: what preprocessing, augmentation and code size each buy.
 
 Each variant is one `geonav eval --pairs` (`replay.cross_date.evaluate_pairs`) over the
-LEVIR-CD pairs of the shared data (map from image A, flight from image B, and the same
-date beside it); printed is one JSON object with, per variant, the pooled and per-place
-success and RMSE of the accepted fixes and the NEES under the cross-date calibration.
+LEVIR-CD pairs of the shared data (map from image A, flight from image B co-registered onto
+A, from B as it ships, and the same date beside it); printed is one JSON object with, per
+variant, the pooled and per-place success and RMSE of the accepted fixes and the NEES under
+the cross-date calibration.
 Slow (the autoencoder variants train four models each, about 5 minutes apiece on 2
 cores): run `.venv/bin/python bench/cross_date.py [--variants pca-unit,pca-grad,...]
 [--pairs DIR] [--keep DIR]`.
@@ -62,12 +63,18 @@ def _row(result: dict[str, Any]) -> dict[str, Any]:
         return None if not math.isfinite(v) else round(v, 3)
 
     return {
-        "cross_date": {k: r(v) if isinstance(v, float) else v for k, v in o["cross_date"].items()},
-        "same_date": {k: r(v) if isinstance(v, float) else v for k, v in o["same_date"].items()},
+        key: {k: r(v) if isinstance(v, float) else v for k, v in o[key].items()}
+        for key in ("cross_date", "cross_date_as_shipped", "same_date")
+    } | {
         "places": {
             name: {
+                "coregistration_px": [round(v, 2) for v in p["coregistration_px"]],
                 "success_rate": r(p[enc]["cross_date"]["success_rate"]),
                 "rmse_m": r(p[enc]["cross_date"]["rmse_m"]),
+                "nees_cross_date_calibration": r(
+                    p[enc]["cross_date"]["nees_cross_date_calibration"]
+                ),
+                "as_shipped_rmse_m": r(p[enc]["cross_date_as_shipped"]["rmse_m"]),
                 "same_date_rmse_m": r(p[enc]["same_date"]["rmse_m"]),
             }
             for name, p in result["places"].items()

@@ -79,10 +79,11 @@ def _cmd_eval_pairs(args: argparse.Namespace) -> None:
         progress=not getattr(args, "quiet", False),
     )
     for enc, o in result["overall"].items():
-        c, s = o["cross_date"], o["same_date"]
+        c, s, r = o["cross_date"], o["same_date"], o["cross_date_as_shipped"]
         print(
             f"{enc}: across dates {100 * c['success_rate']:.1f}% accepted, RMSE "
-            f"{c['rmse_m']:.2f} m; same date {100 * s['success_rate']:.1f}%, {s['rmse_m']:.2f} m"
+            f"{c['rmse_m']:.2f} m (B as shipped, unregistered: {100 * r['success_rate']:.1f}%, "
+            f"{r['rmse_m']:.2f} m); same date {100 * s['success_rate']:.1f}%, {s['rmse_m']:.2f} m"
         )
     print(args.out / RESULTS)
     print(args.out / REPORT)
@@ -144,7 +145,8 @@ def add_commands(sub: Any, common: argparse.ArgumentParser) -> None:
         "numbers, and PNG plots. Several runs (one per lighting condition, say) make one "
         "table in OUT/report.md. With --pairs DIR (A/ and B/ holding images of the same "
         "places on two dates, as LEVIR-CD): for every pair, a map from A, each encoder "
-        "trained on it, flights from B and from A, the localizer alone on both; "
+        "trained on it, flights from B (co-registered onto A by phase correlation, and as "
+        "it ships) and from A, the localizer alone on each; "
         "OUT/report.md and OUT/cross_date.json hold success and RMSE per place and "
         "overall, across dates beside the same date, and the fixes' NEES.",
     )

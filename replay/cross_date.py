@@ -11,13 +11,22 @@ each encoder (``pca``, the baseline, and ``ae``, the autoencoder preset):
    (on a 128 m LEVIR-CD tile: x = 64 m, y = 28 -> 100 m, as `BASELINES.md`);
 2. the encoder trained on that map (`geonav.map_train.train_map`, same-date calibration
    included);
-3. two simulated flights along the path, from 4.5 m after its start to 4.5 m before its
-   end (so that every window is whole), rendered as the orthophotos are (sensor effects on,
-   no relighting): one from image B (across dates) and one from image A (the same date);
+3. simulated flights along the path, from 4.5 m after its start to 4.5 m before its end
+   (so that every window is whole), rendered as the orthophotos are (sensor effects on, no
+   relighting): from image B co-registered onto A (across dates), from image B as it ships
+   (across dates, the pair's own registration) and from image A (the same date);
 4. the localizer alone on every frame (`replay.localize_run`, windows centred on the truth
    as in the paper), and its metrics.
 
-Reported, per place and pooled over all places: the share of frames with an accepted fix,
+Co-registration: two dates of a place are seldom registered to the pixel (on LEVIR-CD, B
+lies up to 3 px, 1.5 m, off A). A flight over B whose truth is taken in B's own frame then
+charges that offset to the localizer, which can only ever find where B's ground lies in A.
+So B is first registered onto A by phase correlation of the whole images (`coregister`, an
+estimate independent of the encoders), its world file shifted by the result, and the
+flight over that copy is the headline; the flight over B as it ships is reported beside it.
+
+Reported, per place and pooled over all places: the shift of B onto A, the share of frames
+with an accepted fix,
 the RMSE of the accepted fixes, and their mean NEES under two calibrations of the fix
 covariance: the map's own (same date, relit views) and a cross-date scale fitted, for each
 place, on the accepted fixes of the *other* places (leave one place out), which is stored in
@@ -92,29 +101,69 @@ def find_pairs(root: Path | str) -> list[ImagePair]:
     return pairs
 
 
-def _local_ortho(src: Path, dst: Path, gsd_m: float) -> tuple[Path, tuple[float, float]]:
+def _read_gray(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise InputError(f"{path}: not a readable image")
+    return img
+
+
+def coregister(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
+    """Where image B's content lies against image A's: phase correlation of the whole images.
+
+    Args:
+        a: Image A, grayscale.
+        b: Image B of the same size, grayscale.
+
+    Returns:
+        (dx, dy, response): what A shows at column c, row r, B shows at c + dx, r + dy
+        [px]; the response is the correlation peak's height (1: a pure shift, near 0: no
+        agreement) [-].
+
+    Shape:
+        a, b: (H, W).
+    """
+    if a.shape != b.shape or a.ndim != 2:
+        raise ValueError(
+            f"coregister needs two grayscale images of one size, got {a.shape}, {b.shape}"
+        )
+    window = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
+    (dx, dy), response = cv2.phaseCorrelate(a.astype(np.float32), b.astype(np.float32), window)
+    return float(dx), float(dy), float(response)
+
+
+def _local_ortho(
+    src: Path, dst: Path, gsd_m: float, shift_px: tuple[float, float] = (0.0, 0.0)
+) -> tuple[Path, tuple[float, float]]:
     """Copy an image beside a world file (its own, or `gsd_m` per pixel from the corner).
+
+    With `shift_px` = (dx, dy) (`coregister`'s), the world file is moved so that the copy's
+    pixel (c + dx, r + dy) lies where the original's pixel (c, r) lies.
 
     Returns the copy and the image's size in metres (width, height).
     """
-    img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(f"{src}: not a readable image")
-    h, w = img.shape[:2]
+    h, w = _read_gray(src).shape
     dst.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(src, dst)
     own = [src.with_suffix(s) for s in (WORLD_FILE_SUFFIX.get(src.suffix.lower(), ""), ".wld")]
     own = [p for p in own if p.suffix and p.is_file()]
     world = dst.with_suffix(WORLD_FILE_SUFFIX.get(src.suffix.lower(), ".wld"))
     if own:
-        shutil.copyfile(own[0], world)
-        vals = [float(v) for v in own[0].read_text().split()[:4]]
-        return dst, (w * abs(vals[0]), h * abs(vals[3]))
-    if src.suffix.lower() in (".tif", ".tiff"):
+        try:
+            vals = [float(v) for v in own[0].read_text().split()]
+        except ValueError:
+            vals = []
+        if len(vals) != 6:
+            raise InputError(f"{own[0]}: expected a world file of six numbers")
+    elif src.suffix.lower() in (".tif", ".tiff"):
         raise InputError(f"{src}: a TIFF pair image needs a world file beside it (.wld)")
-    # Pixel centres: the world file names the centre of the top-left pixel.
-    world.write_text(f"{gsd_m!r}\n0\n0\n{-gsd_m!r}\n{gsd_m / 2!r}\n{h * gsd_m - gsd_m / 2!r}\n")
-    return dst, (w * gsd_m, h * gsd_m)
+    else:  # the world file names the centre of the top-left pixel
+        vals = [gsd_m, 0.0, 0.0, -gsd_m, gsd_m / 2, h * gsd_m - gsd_m / 2]
+    ax, dy_dc, bx, ey, cx, fy = vals  # x = ax c + bx r + cx, y = dy_dc c + ey r + fy
+    sx, sy = shift_px
+    cx, fy = cx - ax * sx - bx * sy, fy - dy_dc * sx - ey * sy
+    world.write_text("".join(f"{v!r}\n" for v in (ax, dy_dc, bx, ey, cx, fy)))
+    return dst, (w * math.hypot(ax, dy_dc), h * math.hypot(bx, ey))
 
 
 def pair_path(size_m: tuple[float, float], footprint_m: tuple[float, float]) -> np.ndarray:
@@ -252,14 +301,28 @@ def evaluate_pairs(
     t_start = time.perf_counter()
     for pair in tqdm(pairs, desc="pairs", unit="pair", disable=not progress):
         work = out / pair.name
+        img_a, img_b = _read_gray(pair.a), _read_gray(pair.b)
+        if img_a.shape != img_b.shape:
+            raise InputError(
+                f"{pair.b}: {img_b.shape[::-1]} px, but {pair.a} is {img_a.shape[::-1]}"
+            )
+        shift = coregister(img_a, img_b)
         a, size_m = _local_ortho(pair.a, work / f"A{pair.a.suffix.lower()}", gsd_m)
-        b, size_b = _local_ortho(pair.b, work / f"B{pair.b.suffix.lower()}", gsd_m)
+        b_raw, size_b = _local_ortho(pair.b, work / f"B_shipped{pair.b.suffix.lower()}", gsd_m)
+        b, _ = _local_ortho(pair.b, work / f"B{pair.b.suffix.lower()}", gsd_m, shift[:2])
         if not np.allclose(size_m, size_b, rtol=0.02):
             raise InputError(f"{pair.b}: covers {size_b} m, but {pair.a} covers {size_m} m")
         ends = pair_path(size_m, NadirCamera().footprint_m(40.0))
         path_csv = work / "path.csv"
         path_csv.write_text("x,y\n" + "".join(f"{x!r},{y!r}\n" for x, y in ends.tolist()))
-        place: dict[str, Any] = {"path_world_xy": ends.tolist(), "size_m": list(size_m)}
+        px_m = size_m[0] / img_a.shape[1], size_m[1] / img_a.shape[0]
+        place: dict[str, Any] = {
+            "path_world_xy": ends.tolist(),
+            "size_m": list(size_m),
+            "coregistration_px": [shift[0], shift[1]],
+            "coregistration_m": math.hypot(shift[0] * px_m[0], shift[1] * px_m[1]),
+            "coregistration_response": shift[2],
+        }
         flights: dict[str, Path] = {}
         for enc in encoders:
             t0 = time.perf_counter()
@@ -281,7 +344,7 @@ def evaluate_pairs(
                 traj = TrajectoryConfig(  # full windows: no fix rejected at a path end
                     start_station_m=WINDOW_HALF_M + 0.5, end_station_m=length - WINDOW_HALF_M - 0.5
                 )
-                for side, live in (("B", b), ("A", None)):
+                for side, live in (("B", b), ("B_shipped", b_raw), ("A", None)):
                     cfg = SimConfig(trajectory=traj, condition=None, seed=seed)
                     flights[side] = simulate_flight(
                         map_dir, work / f"flight_{side}", cfg, live_ortho=live, overwrite=True
@@ -293,7 +356,12 @@ def evaluate_pairs(
                 m.close()
             scale = cal.cov_scale if cal is not None else 1.0
             res: dict[str, Any] = {"train_s": round(train_s, 1), "same_date_cov_scale": scale}
-            for side, key in (("B", "cross_date"), ("A", "same_date")):
+            sides = (
+                ("B", "cross_date"),
+                ("B_shipped", "cross_date_as_shipped"),
+                ("A", "same_date"),
+            )
+            for side, key in sides:
                 metrics = _localize(map_dir, flights[side], work / f"localize_{enc}_{side}")
                 res[key] = _summary(metrics, scale)
             place[enc] = res
@@ -322,6 +390,9 @@ def evaluate_pairs(
         pooled["nees_band95"] = list(chi2_band_95(2, max(1, pooled["accepted"])))
         result["overall"][enc] = {
             "cross_date": pooled,
+            "cross_date_as_shipped": _pooled(
+                [places[n][enc]["cross_date_as_shipped"] for n in names]
+            ),
             "same_date": _pooled([places[n][enc]["same_date"] for n in names]),
         }
     result["total_s"] = round(time.perf_counter() - t_start, 1)
@@ -345,29 +416,38 @@ def report_markdown(result: dict[str, Any]) -> str:
         "",
         f"Pairs: `{result['pairs']}`; autoencoder preset `{result['preset']}`. Localizer "
         "alone, windows centred on the truth; success = frames with an accepted fix; "
-        "RMSE and NEES over the accepted fixes. NEES under the map's own (same-date) "
-        "calibration and under the cross-date scale fitted on the other places.",
+        "RMSE and NEES over the accepted fixes. Across dates: B co-registered onto A by "
+        "phase correlation (the shift in px, and its length in m), and B as it ships "
+        "(its RMSE includes the pair's misregistration). NEES under the map's own "
+        "(same-date) calibration and under the cross-date scale fitted on the other places.",
         "",
-        "| place | encoder | success % | RMSE m | along m | cross m | NEES same-date cal. "
-        "| NEES cross-date cal. | same date: success % | same date: RMSE m |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| place | encoder | B onto A px | success % | RMSE m | along m | cross m "
+        "| NEES same-date cal. | NEES cross-date cal. | as shipped: success % | as shipped: "
+        "RMSE m | same date: success % | same date: RMSE m |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, place in result["places"].items():
+        dx, dy = place.get("coregistration_px", (math.nan, math.nan))
         for enc in result["encoders"]:
             c, s = place[enc]["cross_date"], place[enc]["same_date"]
+            r = place[enc].get("cross_date_as_shipped", {})
             lines.append(
-                f"| {name} | {enc} | {_f(c['success_rate'], pct=True)} | {_f(c['rmse_m'])} "
+                f"| {name} | {enc} | {dx:+.1f}, {dy:+.1f} ({_f(place.get('coregistration_m'))} m) "
+                f"| {_f(c['success_rate'], pct=True)} | {_f(c['rmse_m'])} "
                 f"| {_f(c['rmse_along_m'])} | {_f(c['rmse_cross_m'])} "
                 f"| {_f(c['nees_same_date_calibration'])} "
                 f"| {_f(c.get('nees_cross_date_calibration'))} "
+                f"| {_f(r.get('success_rate'), pct=True)} | {_f(r.get('rmse_m'))} "
                 f"| {_f(s['success_rate'], pct=True)} | {_f(s['rmse_m'])} |"
             )
     for enc in result["encoders"]:
-        c, s = result["overall"][enc]["cross_date"], result["overall"][enc]["same_date"]
+        o = result["overall"][enc]
+        c, s, r = o["cross_date"], o["same_date"], o.get("cross_date_as_shipped", {})
         lines.append(
-            f"| **all** | {enc} | {_f(c['success_rate'], pct=True)} | {_f(c['rmse_m'])} | | "
+            f"| **all** | {enc} | | {_f(c['success_rate'], pct=True)} | {_f(c['rmse_m'])} | | "
             f"| {_f(c.get('nees_same_date_calibration'))} "
             f"| {_f(c.get('nees_cross_date_calibration'))} "
+            f"| {_f(r.get('success_rate'), pct=True)} | {_f(r.get('rmse_m'))} "
             f"| {_f(s['success_rate'], pct=True)} | {_f(s['rmse_m'])} |"
         )
     band = next(iter(result["overall"].values()))["cross_date"].get("nees_band95")

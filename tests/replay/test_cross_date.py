@@ -16,6 +16,7 @@ from geonav.calibration import cross_date_cov_scale
 from geonav.errors import InputError
 from geonav.refmap import ReferenceMap
 from replay.cross_date import (
+    coregister,
     evaluate_pairs,
     find_pairs,
     leave_one_out_scales,
@@ -26,11 +27,12 @@ from replay.cross_date import (
 from ..conftest import textured
 
 
-def _pair(root: Path, name: str, seed: int) -> None:
+def _pair(root: Path, name: str, seed: int, shift_px: tuple[int, int] = (0, 0)) -> None:
     """A 100 x 80 m place (0.5 m pixels) and its 'later' image: lower contrast, blurred,
-    with a new 'building' on it."""
+    with a new 'building' on it, and its content moved by `shift_px` (columns, rows)."""
     a = textured(160, 200, seed=seed)[..., 0]
     b = cv2.GaussianBlur((40 + 0.6 * a).astype(np.uint8), (0, 0), 1.5)
+    b = np.roll(b, (shift_px[1], shift_px[0]), axis=(0, 1))
     b[20:50, 30:70] = 200
     for side, img in (("A", a), ("B", b)):
         (root / side).mkdir(parents=True, exist_ok=True)
@@ -61,10 +63,23 @@ def test_leave_one_out_scale_by_hand() -> None:
     assert math.isnan(leave_one_out_scales([3.0], [5])[0])
 
 
+def test_coregister_finds_a_sub_pixel_shift_and_its_sign() -> None:
+    a = textured(200, 240, seed=3)[..., 0]
+    # B shows A's content 2.4 px to the right and 1.3 px up, under other light and noise.
+    m = np.float32([[1, 0, 2.4], [0, 1, -1.3]])
+    b = cv2.warpAffine(a, m, (240, 200), borderMode=cv2.BORDER_REFLECT)
+    b = np.clip(30 + 0.7 * b + np.random.default_rng(0).normal(0, 4, b.shape), 0, 255)
+    dx, dy, response = coregister(a, b.astype(np.uint8))
+    assert (dx, dy) == pytest.approx((2.4, -1.3), abs=0.15) and response > 0.3  # 0.11 px off
+    assert coregister(a, a)[:2] == pytest.approx((0.0, 0.0), abs=1e-6)
+    with pytest.raises(ValueError, match="one size"):
+        coregister(a, a[:100])
+
+
 def test_cross_date_eval_end_to_end(tmp_path: Path) -> None:
     pairs = tmp_path / "pairs"
     _pair(pairs, "north", 1)
-    _pair(pairs, "south", 2)
+    _pair(pairs, "south", 2, shift_px=(4, -2))  # B misregistered by 2 m east, 1 m north
     out = tmp_path / "out"
     res = evaluate_pairs(
         pairs, out, encoders=("pca",), calibration_views=0, input_norm="grad", code_dim=48
@@ -79,13 +94,22 @@ def test_cross_date_eval_end_to_end(tmp_path: Path) -> None:
         place = res["places"][name]["pca"]
         same, cross = place["same_date"], place["cross_date"]
         assert same["frames"] == cross["frames"] > 100
-        # The same date: PCA is good; the other date costs it.
+        # The same date: PCA on edges is good; co-registered, the other date is too here
+        # (measured 0.10 and 0.09 m the same date, 0.14 and 0.09 m across).
         assert same["success_rate"] > 0.9 and same["rmse_m"] < 0.5
-        assert cross["rmse_m"] > same["rmse_m"]
+        assert cross["success_rate"] > 0.9 and cross["rmse_m"] < 0.5
         rows[name] = cross
         # The ends of the flight stay a window inside the path: nothing rejected there.
         st = json.loads((out / name / "localize_pca_A" / "metrics.json").read_text())
         assert "rejected_edge" not in st["status_counts"]
+    # South's B ships 4 px right and 2 px up of A (2.24 m): found, and taken out of its truth.
+    assert res["places"]["south"]["coregistration_px"] == pytest.approx([4, -2], abs=0.3)
+    assert res["places"]["south"]["coregistration_m"] == pytest.approx(math.hypot(2, 1), abs=0.2)
+    assert res["places"]["north"]["coregistration_m"] < 0.15
+    shipped = res["places"]["south"]["pca"]["cross_date_as_shipped"]
+    assert shipped["rmse_m"] > rows["south"]["rmse_m"] + 1.5 and rows["south"]["rmse_m"] < 1.0
+    north_shipped = res["places"]["north"]["pca"]["cross_date_as_shipped"]["rmse_m"]
+    assert north_shipped == pytest.approx(rows["north"]["rmse_m"], abs=0.1)
     # Each place's cross-date scale is the other's raw NEES over 2, stored with its map.
     for name, other in (("north", "south"), ("south", "north")):
         scale = rows[other]["nees_raw"] / 2
