@@ -55,6 +55,26 @@ def test_pairs_are_found_and_bad_folders_refused(tmp_path: Path) -> None:
         pair_path((60.0, 128.0), (80.0, 40.0))
 
 
+def test_a_shift_moves_the_world_file_and_a_bad_one_is_refused(tmp_path: Path) -> None:
+    from replay.cross_date import _local_ortho
+
+    _pair(tmp_path, "p", 1)
+    src = tmp_path / "B" / "p.png"
+    # Its own world file (0.25 m pixels, top-left pixel centre at 1000, 2000), shifted by
+    # (+4, -2) px: the copy's pixel (c + 4, r - 2) lies where the original's (c, r) does.
+    src.with_suffix(".pgw").write_text("0.25\n0\n0\n-0.25\n1000.0\n2000.0\n")
+    dst, size_m = _local_ortho(src, tmp_path / "o" / "B.png", 0.5, (4.0, -2.0))
+    vals = [float(v) for v in dst.with_suffix(".pgw").read_text().split()]
+    assert size_m == pytest.approx((200 * 0.25, 160 * 0.25))
+    c, r = 10.0, 20.0
+    x_orig, y_orig = 1000.0 + 0.25 * c, 2000.0 - 0.25 * r
+    assert vals[4] + vals[0] * (c + 4) == pytest.approx(x_orig)
+    assert vals[5] + vals[3] * (r - 2) == pytest.approx(y_orig)
+    src.with_suffix(".pgw").write_text("0.25\n0\n")
+    with pytest.raises(InputError, match=r"p\.pgw: expected a world file of six numbers"):
+        _local_ortho(src, tmp_path / "o2" / "B.png", 0.5)
+
+
 def test_leave_one_out_scale_by_hand() -> None:
     # Places with NEES 4, 8, 2 (raw) on 10, 30, 60 fixes: for the first, the others pool to
     # (30 * 8 + 60 * 2) / 90 = 4, so its scale is 2 (NEES 2 after scaling); and so on.
