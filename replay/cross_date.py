@@ -24,6 +24,8 @@ charges that offset to the localizer, which can only ever find where B's ground 
 So B is first registered onto A by phase correlation of the whole images (`coregister`, an
 estimate independent of the encoders), its world file shifted by the result, and the
 flight over that copy is the headline; the flight over B as it ships is reported beside it.
+The two images of a pair are taken to share one pixel grid, as LEVIR-CD's do (B's own
+world file, where it has one, is shifted by the pixels found).
 
 Reported, per place and pooled over all places: the shift of B onto A, the share of frames
 with an accepted fix,
