@@ -51,6 +51,16 @@ def _non_negative(text: str) -> float:
     return value
 
 
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return value
+
+
 def _at(text: str) -> tuple[float, float, float]:
     parts = text.split(",")
     try:
@@ -634,7 +644,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument(
         "--calibration-views",
-        type=int,
+        type=_count,
         default=300,
         help="live views that calibrate the fix covariance; 0 skips it (default: %(default)s)",
     )

@@ -135,6 +135,11 @@ def _bad_cases(world: Path, tmp: Path) -> list[tuple[list[str | Path], str, str]
             "plain.png",
             "neither",
         ),
+        (
+            ["demo", "--out", tmp / "out", "--calibration-views", "-3"],
+            "--calibration-views",
+            ">= 0",
+        ),
     ]
 
 
