@@ -62,25 +62,35 @@ def _row(result: dict[str, Any]) -> dict[str, Any]:
     def r(v: float) -> float | None:
         return None if not math.isfinite(v) else round(v, 3)
 
-    return {
-        key: {k: r(v) if isinstance(v, float) else v for k, v in o[key].items()}
-        for key in ("cross_date", "cross_date_as_shipped", "same_date")
-    } | {
-        "places": {
-            name: {
-                "coregistration_px": [round(v, 2) for v in p["coregistration_px"]],
-                "success_rate": r(p[enc]["cross_date"]["success_rate"]),
-                "rmse_m": r(p[enc]["cross_date"]["rmse_m"]),
-                "nees_cross_date_calibration": r(
-                    p[enc]["cross_date"]["nees_cross_date_calibration"]
-                ),
-                "as_shipped_rmse_m": r(p[enc]["cross_date_as_shipped"]["rmse_m"]),
-                "same_date_rmse_m": r(p[enc]["same_date"]["rmse_m"]),
-            }
-            for name, p in result["places"].items()
-        },
-        "total_s": result["total_s"],
-    }
+    return (
+        {
+            key: {k: r(v) if isinstance(v, float) else v for k, v in o[key].items()}
+            for key in ("cross_date", "cross_date_as_shipped", "same_date")
+        }
+        | {
+            key: {k: r(v) if isinstance(v, float) else v for k, v in o[key].items()}
+            for key in ("nav_cross_date", "nav_same_date")
+            if key in o
+        }
+        | {
+            "places": {
+                name: {
+                    "coregistration_px": [round(v, 2) for v in p["coregistration_px"]],
+                    "success_rate": r(p[enc]["cross_date"]["success_rate"]),
+                    "rmse_m": r(p[enc]["cross_date"]["rmse_m"]),
+                    "nees_cross_date_calibration": r(
+                        p[enc]["cross_date"]["nees_cross_date_calibration"]
+                    ),
+                    "as_shipped_rmse_m": r(p[enc]["cross_date_as_shipped"]["rmse_m"]),
+                    "nav_rmse_m": r(p[enc].get("nav_cross_date", {}).get("rmse_m", math.nan)),
+                    "nav_nees": r(p[enc].get("nav_cross_date", {}).get("nees_mean", math.nan)),
+                    "same_date_rmse_m": r(p[enc]["same_date"]["rmse_m"]),
+                }
+                for name, p in result["places"].items()
+            },
+            "total_s": result["total_s"],
+        }
+    )
 
 
 def main() -> int:

@@ -511,9 +511,9 @@ def store_calibration(root: Path | str, calibration: FixCalibration) -> Path:
 
 
 def stored_calibration(refmap: ReferenceMap) -> FixCalibration | None:
-    """The map's calibration, or None when it has none."""
+    """The map's calibration, or None when it has none (a cross-date scale alone is none)."""
     d = refmap.manifest.get("calibration")
-    if not d:
+    if not d or "cov_scale" not in d:
         return None
     nan = float("nan")
 

@@ -76,6 +76,7 @@ def _cmd_eval_pairs(args: argparse.Namespace) -> None:
         seed=args.seed,
         input_norm=args.input_norm,
         code_dim=args.code_dim,
+        navigate=not args.no_nav,
         progress=not getattr(args, "quiet", False),
     )
     for enc, o in result["overall"].items():
@@ -85,6 +86,13 @@ def _cmd_eval_pairs(args: argparse.Namespace) -> None:
             f"{c['rmse_m']:.2f} m (B as shipped, unregistered: {100 * r['success_rate']:.1f}%, "
             f"{r['rmse_m']:.2f} m); same date {100 * s['success_rate']:.1f}%, {s['rmse_m']:.2f} m"
         )
+        if "nav_cross_date" in o:
+            nc, ns = o["nav_cross_date"], o["nav_same_date"]
+            print(
+                f"{enc}: navigation online across dates {nc['rmse_m']:.2f} m (NEES "
+                f"{nc['nees_mean']:.2f}); same date {ns['rmse_m']:.2f} m "
+                f"(NEES {ns['nees_mean']:.2f})"
+            )
     print(args.out / RESULTS)
     print(args.out / REPORT)
 
@@ -146,7 +154,8 @@ def add_commands(sub: Any, common: argparse.ArgumentParser) -> None:
         "table in OUT/report.md. With --pairs DIR (A/ and B/ holding images of the same "
         "places on two dates, as LEVIR-CD): for every pair, a map from A, each encoder "
         "trained on it, flights from B (co-registered onto A by phase correlation, and as "
-        "it ships) and from A, the localizer alone on each; "
+        "it ships) and from A, the localizer alone on each and the navigator online on B "
+        "(co-registered) and A unless --no-nav; "
         "OUT/report.md and OUT/cross_date.json hold success and RMSE per place and "
         "overall, across dates beside the same date, and the fixes' NEES.",
     )
@@ -188,6 +197,11 @@ def add_commands(sub: Any, common: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         help="with --pairs: every encoder's code length (default: each one's own)",
+    )
+    ev.add_argument(
+        "--no-nav",
+        action="store_true",
+        help="with --pairs: the localizer alone only, without navigating the flights",
     )
     ev.add_argument(
         "--flight", type=Path, default=None, help="flight folder (default: the run's own)"

@@ -16,7 +16,10 @@ each encoder (``pca``, the baseline, and ``ae``, the autoencoder preset):
    relighting): from image B co-registered onto A (across dates), from image B as it ships
    (across dates, the pair's own registration) and from image A (the same date);
 4. the localizer alone on every frame (`replay.localize_run`, windows centred on the truth
-   as in the paper), and its metrics.
+   as in the paper), and its metrics;
+5. with `navigate` (the default), the navigator online on the co-registered flight over B
+   (fix covariance under the cross-date scale below) and on the flight over A (the map's
+   own calibration): the windows then follow the graph's prediction, not the truth.
 
 Co-registration: two dates of a place are seldom registered to the pixel (on LEVIR-CD, B
 lies up to 3 px, 1.5 m, off A). A flight over B whose truth is taken in B's own frame then
@@ -230,6 +233,38 @@ def _pooled(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _navigate(map_dir: Path, flight: Path, out: Path, cov_scale: float | None) -> dict[str, Any]:
+    """The navigator online on one flight; the figures of its metrics.json."""
+    from geonav.navigator import NavigatorConfig
+    from replay.nav_run import nav_flight
+
+    ok = cov_scale is None or (math.isfinite(cov_scale) and cov_scale > 0)
+    cfg = NavigatorConfig(cov_scale=cov_scale if ok else None)
+    run = nav_flight(map_dir, flight, out, config=cfg, overwrite=True)
+    m = json.loads((run / "metrics.json").read_text())
+    return {
+        "frames": int(m["frames"]),
+        "frames_with_pose": int(m["frames_with_pose"]),
+        "fixes_used": int(m["fixes_used"]),
+        "rmse_m": float(m["rmse_horizontal_m"]),
+        "rmse_yaw_deg": float(m["rmse_yaw_deg"]),
+        "nees_mean": float(m["nees_mean"]) if m.get("nees_mean") is not None else math.nan,
+        "cov_scale": cov_scale,
+    }
+
+
+def _pooled_nav(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    n = sum(r["frames"] for r in rows)
+    return {
+        "frames": n,
+        "fixes_used": sum(r["fixes_used"] for r in rows),
+        "rmse_m": math.sqrt(sum(r["frames"] * r["rmse_m"] ** 2 for r in rows) / n)
+        if n
+        else math.nan,
+        "nees_mean": sum(r["frames"] * r["nees_mean"] for r in rows) / n if n else math.nan,
+    }
+
+
 def leave_one_out_scales(nees_raw: list[float], accepted: list[int]) -> list[float]:
     """Per place, the covariance scale that makes the other places' pooled NEES 2.
 
@@ -260,6 +295,7 @@ def evaluate_pairs(
     input_norm: str | None = None,
     code_dim: int | None = None,
     select: str = "retrieval",
+    navigate: bool = True,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Maps from A, flights from B (and from A), for every pair of `root`; see the module.
@@ -277,6 +313,7 @@ def evaluate_pairs(
             None: each one's default.
         code_dim: Every encoder's code length; None: each one's default.
         select: How the autoencoder's checkpoint is chosen (`geonav.map_train.train_map`).
+        navigate: Also navigate (online) the flights over B and over A.
         progress: Show progress bars.
 
     Returns:
@@ -390,6 +427,16 @@ def evaluate_pairs(
             store_cross_date_scale(out / n / f"map_{enc}", s, [o for o in names if o != n])
         pooled = _pooled(rows)
         pooled["nees_band95"] = list(chi2_band_95(2, max(1, pooled["accepted"])))
+        if navigate:
+            for n, s in zip(names, scales, strict=True):
+                work = out / n
+                for side, key, scale in (("B", "nav_cross_date", s), ("A", "nav_same_date", None)):
+                    places[n][enc][key] = _navigate(
+                        work / f"map_{enc}",
+                        work / f"flight_{side}",
+                        work / f"nav_{enc}_{side}",
+                        scale,
+                    )
         result["overall"][enc] = {
             "cross_date": pooled,
             "cross_date_as_shipped": _pooled(
@@ -397,6 +444,9 @@ def evaluate_pairs(
             ),
             "same_date": _pooled([places[n][enc]["same_date"] for n in names]),
         }
+        if navigate:
+            for key in ("nav_cross_date", "nav_same_date"):
+                result["overall"][enc][key] = _pooled_nav([places[n][enc][key] for n in names])
     result["total_s"] = round(time.perf_counter() - t_start, 1)
     with atomic_file(out / RESULTS) as tmp:
         tmp.write_text(json.dumps(json_safe(result), indent=2) + "\n")
@@ -455,4 +505,28 @@ def report_markdown(result: dict[str, Any]) -> str:
     band = next(iter(result["overall"].values()))["cross_date"].get("nees_band95")
     if band:
         lines += ["", f"95% band of the pooled NEES: {band[0]:.2f} - {band[1]:.2f}."]
+    if any("nav_cross_date" in o for o in result["overall"].values()):
+        lines += [
+            "",
+            "Navigation online (`geonav nav`; windows follow the graph's prediction): the "
+            "fused position's RMSE and mean NEES over every frame, and the share of frames "
+            "whose fix the graph used. Across dates under the cross-date scale, the same date "
+            "under the map's own calibration.",
+            "",
+            "| place | encoder | across dates: RMSE m | NEES | fixes used % "
+            "| same date: RMSE m | NEES | fixes used % |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        rows = [(n, p) for n, p in result["places"].items()] + [("**all**", None)]
+        for name, place in rows:
+            for enc in result["encoders"]:
+                src = result["overall"][enc] if place is None else place[enc]
+                if "nav_cross_date" not in src:
+                    continue
+                c, s = src["nav_cross_date"], src["nav_same_date"]
+                lines.append(
+                    f"| {name} | {enc} | {_f(c['rmse_m'])} | {_f(c['nees_mean'])} "
+                    f"| {_f(c['fixes_used'] / c['frames'], pct=True)} | {_f(s['rmse_m'])} "
+                    f"| {_f(s['nees_mean'])} | {_f(s['fixes_used'] / s['frames'], pct=True)} |"
+                )
     return "\n".join(lines) + "\n"

@@ -154,6 +154,17 @@ def test_cross_date_eval_end_to_end(tmp_path: Path) -> None:
     assert pooled["accepted"] == n and pooled["rmse_m"] == pytest.approx(rmse)
     md = (out / "report.md").read_text()
     assert md == report_markdown(res) and "| north | pca |" in md and "| **all** | pca |" in md
+    # The navigator flew both: a pose for every frame, under the cross-date scale across dates.
+    for name in ("north", "south"):
+        place = res["places"][name]["pca"]
+        nav_b, nav_a = place["nav_cross_date"], place["nav_same_date"]
+        assert nav_b["frames_with_pose"] == nav_b["frames"] == rows[name]["frames"]
+        assert nav_b["cov_scale"] == pytest.approx(rows[name]["cross_date_cov_scale"])
+        assert nav_a["frames_with_pose"] == nav_a["frames"] and nav_a["rmse_m"] < 0.5
+        assert nav_b["rmse_m"] < 1.0
+        assert (out / name / "nav_pca_B" / "trajectory.tum").is_file()
+    assert res["overall"]["pca"]["nav_cross_date"]["frames"] == 2 * rows["north"]["frames"]
+    assert "Navigation online" in md
 
 
 def test_cli_eval_pairs_bad_input(tmp_path: Path) -> None:
