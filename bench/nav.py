@@ -48,7 +48,7 @@ from geonav.render import Renderer  # noqa: E402
 from replay.flight_log import Flight  # noqa: E402
 from replay.sim_trajectory import IMU_PRESETS, Trajectory, TrajectoryConfig, simulate_imu  # noqa: E402
 
-ANGLES = (-4.0, -2.0, 0.0, 2.0, 4.0)
+ANGLES = LocalizerConfig().heading_angles_deg  # geonav nav's default: the paper's 11
 
 
 def _rss_mb() -> float:
@@ -80,7 +80,8 @@ def bench_step(map_dir: Path, flight_dir: Path, threads: int, vo: bool) -> dict[
         frames += nav.step(fr.t_ns, fr.image_gray_u8, i)
         if i % 4 == 0 and fr.image_gray_u8 is not None:  # the bare encoder call, same batch
             img = fr.image_gray_u8
-            batch = np.concatenate([img[None], rotate_images(img, np.array([-4.0, -2, 2, 4]))])
+            turns = np.array([a for a in ANGLES if a != 0.0])
+            batch = np.concatenate([img[None], rotate_images(img, turns)])
             t0 = time.perf_counter()
             nav.localizer.encoder.encode(batch)
             floor.append((time.perf_counter() - t0) * 1e3)

@@ -6,10 +6,16 @@ simulates one 40 s flight per condition). For each flight: `geonav nav --map` on
 (fixed-lag smoother) with the offline smoothing of the same pass, beside the localizer
 alone (WORK/ae_<condition>, windows on the truth). Then the faults on a slower, 78 s noon
 flight (simulated here): a 30 s camera blackout from 15 s, 20% wrong fixes (windows 40 m
-away), and a start 15 m off the path (claimed sigma 5 m). Writes WORK/nav/*/ and prints
-one JSON object; WORK/nav/report.md has the tables.
+away), and a start 15 m off the path (claimed sigma 5 m). With --monte-carlo K, K more
+flights over the same stations, each with its own wander, altitude wobble and IMU noise
+(seeds 100, 101, ...; the conditions in turn), pooled for the consistency test: the six
+flights above share one trajectory (seed 7), and along one flight the NEES of frame k is
+mostly that of frame k - 1, so a flight's mean NEES is worth only its effective number of
+independent frames (`geonav.evaluate.effective_sample_size`). Writes WORK/nav/*/ and
+prints one JSON object; WORK/nav/report.md has the tables.
 
     .venv/bin/python bench/turku_nav.py [--work bench_out/turku] [--conditions noon,...]
+        [--skip-faults] [--monte-carlo K]
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from geonav.appearance import CONDITIONS  # noqa: E402
-from geonav.evaluate import json_safe  # noqa: E402
+from geonav.evaluate import chi2_band_95, json_safe  # noqa: E402
 from geonav.navigator import Faults  # noqa: E402
 from replay.nav_run import nav_flight  # noqa: E402
 from replay.report import nav_report_markdown  # noqa: E402
@@ -41,6 +47,8 @@ KEYS = (
     "max_horizontal_error_m",
     "nees_mean",
     "nees_band_95",
+    "nees_n_effective",
+    "nees_band_95_effective",
     "localizer_success_rate",
     "localizer_rmse_horizontal_m",
     "localizer_rmse_yaw_deg",
@@ -62,6 +70,14 @@ def main() -> None:
     p.add_argument("--conditions", default=",".join(CONDITIONS))
     p.add_argument("--skip-faults", action="store_true")
     p.add_argument("--vo", action="store_true", help="with visual odometry factors")
+    p.add_argument(
+        "--heading-angles", default="", metavar="DEG,...",
+        help="heading rotations (default: geonav nav's, the paper's 11)",
+    )  # fmt: skip
+    p.add_argument(
+        "--monte-carlo", type=int, default=0, metavar="K",
+        help="fly K more flights of their own seeds and pool their NEES (default 0)",
+    )  # fmt: skip
     a = p.parse_args()
     map_dir = a.work / "map_ae"
     if not (map_dir / "manifest.json").is_file():
@@ -72,10 +88,9 @@ def main() -> None:
     from geonav.localizer import LocalizerConfig
     from geonav.navigator import NavigatorConfig
 
-    cfg = NavigatorConfig(
-        localizer=LocalizerConfig(heading_angles_deg=(-4.0, -2.0, 0.0, 2.0, 4.0)),
-        visual_odometry=a.vo,
-    )
+    angles = tuple(float(x) for x in a.heading_angles.split(",")) if a.heading_angles else None
+    loc = LocalizerConfig() if angles is None else LocalizerConfig(heading_angles_deg=angles)
+    cfg = NavigatorConfig(localizer=loc, visual_odometry=a.vo)
     for cond in a.conditions.split(","):
         flight = a.work / f"flight_{cond}"
         t0 = time.perf_counter()
@@ -125,9 +140,63 @@ def main() -> None:
             m = _metrics(run)
             rows.append((run.name, m))
             out["faults"][name] = {k: m.get(k) for k in KEYS}  # type: ignore[index]
+    if a.monte_carlo > 0:
+        mc_rows, out["monte_carlo"] = _monte_carlo(map_dir, a.work, a.monte_carlo, cfg)
+        rows += mc_rows
     (nav / "report.md").write_text(nav_report_markdown(rows))
     out["report"] = str(nav / "report.md")
     print(json.dumps(json_safe(out), indent=2))
+
+
+def _monte_carlo(
+    map_dir: Path, work: Path, k: int, cfg: object
+) -> tuple[list[tuple[str, dict[str, object]]], dict[str, object]]:
+    """K flights of their own seeds, online and offline; their NEES pooled."""
+    rows: list[tuple[str, dict[str, object]]] = []
+    runs: dict[str, list[dict[str, object]]] = {"online": [], "offline": []}
+    for i in range(k):
+        seed, cond = 100 + i, CONDITIONS[i % len(CONDITIONS)]
+        flight = work / "mc" / f"flight_{seed}"
+        if not (flight / "mav0").is_dir():
+            sim = SimConfig(
+                trajectory=TrajectoryConfig(start_station_m=5.0, end_station_m=145.0),
+                condition=cond,
+                seed=seed,
+            )
+            simulate_flight(map_dir, flight, sim, overwrite=True)
+        on, off = work / "nav" / f"mc_{seed}_online", work / "nav" / f"mc_{seed}_offline"
+        nav_flight(map_dir, flight, on, offline_out=off, config=cfg, overwrite=True)  # type: ignore[arg-type]
+        for mode, run in (("online", on), ("offline", off)):
+            m = _metrics(run)
+            rows.append((f"mc_{seed}_{mode}", m))
+            runs[mode].append(m)
+    out: dict[str, object] = {"flights": k, "seeds": [100, 100 + k - 1]}
+    for mode, ms in runs.items():
+        frames = [int(m["frames_with_pose"]) for m in ms]  # type: ignore[call-overload]
+        nees = [float(m["nees_mean"]) for m in ms]  # type: ignore[arg-type]
+        n_eff = [float(m["nees_n_effective"]) for m in ms]  # type: ignore[arg-type]
+        rmse = [float(m["rmse_horizontal_m"]) for m in ms]  # type: ignore[arg-type]
+        band_eff = [m["nees_band_95_effective"] for m in ms]
+        pooled = sum(f * z for f, z in zip(frames, nees, strict=True)) / sum(frames)
+        lo, hi = chi2_band_95(2, sum(n_eff))
+        out[mode] = {
+            "nees_mean_pooled": pooled,
+            "n_effective_pooled": sum(n_eff),
+            "band_95_pooled": [lo, hi],
+            "in_band_pooled": bool(lo <= pooled <= hi),
+            "flights_in_band_effective": sum(
+                bool(b[0] <= z <= b[1])  # type: ignore[index]
+                for z, b in zip(nees, band_eff, strict=True)
+            ),
+            "rmse_horizontal_m_pooled": (
+                sum(f * r * r for f, r in zip(frames, rmse, strict=True)) / sum(frames)
+            )
+            ** 0.5,
+            "nees_mean_per_flight": nees,
+            "n_effective_per_flight": n_eff,
+            "rmse_horizontal_m_per_flight": rmse,
+        }
+    return rows, out
 
 
 if __name__ == "__main__":

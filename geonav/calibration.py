@@ -62,6 +62,18 @@ FloatArray = npt.NDArray[np.float64]
 DEROTATE_SIGMA_DEG = 0.3
 """Heading error of the prediction the calibration views are turned by [deg] (the fused
 heading's RMSE on the demo and turku flights is 0.1-0.2 deg)."""
+CALIBRATION_VIEWS = 1000
+"""Live views at random poses a map is calibrated with by default (the covariance scale's
+sampling error is about 4% at 1,000, 7% at 300) [-]."""
+ALTITUDE_SPREAD_M = 0.5
+"""The calibration views are taken up to this far above or below the map's altitude
+(uniformly; one offset per sequence, as a flight's altitude wanders slowly) and magnified
+back to the map's scale as the navigator does [m]. The simulator's default altitude
+wobble. The magnification decorrelates consecutive fixes: on turku the sequences' lag-one
+correlation fell from 0.75 / 0.52 / 0.11 at the map's altitude to 0.48 / 0.25 / 0.18."""
+ALTITUDE_PREDICTION_SIGMA_M = 0.2
+"""Error of the altitude the calibration views are magnified by (the navigator's
+predicted altitude errs about this much) [m]."""
 GROSS_ERROR_M = 3.0
 """Fixes further than this from the truth do not enter the calibration [m]."""
 SEQUENCE_SETS = ((0.93, math.inf), (0.93, 200.0), (0.93, 40.0))
@@ -121,25 +133,36 @@ class FixCalibration:
     """Distance between consecutive views of each set along the path [m]."""
     sequence_views: int = 0
     """Sequence views rendered [-]."""
+    altitude_spread_m: float = 0.0
+    """The views were taken up to this far off the map's altitude and magnified back
+    (`ALTITUDE_SPREAD_M`) [m]."""
+    heading_angles_deg: tuple[float, ...] = ()
+    """The heading search the yaw scale was measured with (empty: not recorded) [deg]."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (NaN -> None)."""
         d = asdict(self)
         d["conditions"] = list(self.conditions)
+        d["heading_angles_deg"] = list(self.heading_angles_deg)
         return {
             k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()
         }
 
 
 def live_renderer(
-    refmap: ReferenceMap, seed: int, condition_index: npt.ArrayLike | None = None
+    refmap: ReferenceMap,
+    seed: int,
+    condition_index: npt.ArrayLike | None = None,
+    altitude_m: npt.ArrayLike | None = None,
 ) -> Callable[[npt.NDArray[np.float64]], npt.NDArray[np.uint8]]:
     """A renderer of poses as a flight would see them.
 
     The k-th pose is rendered under the k-th of the six lighting conditions (cyclically:
     relit orthophoto, shadows where heights exist) with that condition's sensor effects,
-    or under `CONDITIONS[condition_index[k]]` when that is given.
+    or under `CONDITIONS[condition_index[k]]` when that is given; from `altitude_m[k]`
+    above the ground when that is given, else from the map's altitude.
     """
+    alts = None if altitude_m is None else np.asarray(altitude_m, dtype=np.float64)
 
     def render(poses: npt.NDArray[np.float64]) -> npt.NDArray[np.uint8]:
         rng = np.random.default_rng([seed, 2])
@@ -156,7 +179,8 @@ def live_renderer(
             r = Renderer(refmap.ortho, refmap.camera, refmap.altitude_m, condition_lighting(cond))
             fx = sensor_preset(cond)
             for i in idx:
-                out[i] = apply_sensor(r.render(poses[i]), fx, rng)
+                alt = None if alts is None else float(alts[i])
+                out[i] = apply_sensor(r.render(poses[i], altitude_m=alt), fx, rng)
         return out
 
     return render
@@ -164,7 +188,7 @@ def live_renderer(
 
 def calibrate_fix_covariance(
     refmap: ReferenceMap,
-    n: int = 300,
+    n: int = CALIBRATION_VIEWS,
     seed: int = 11,
     station_ranges_m: list[tuple[float, float]] | None = None,
     config: LocalizerConfig | None = None,
@@ -172,13 +196,16 @@ def calibrate_fix_covariance(
     derotate: bool = True,
     sequence_views: int | None = None,
     turn_views: int | None = None,
+    altitude_spread_m: float = ALTITUDE_SPREAD_M,
 ) -> FixCalibration:
     """Localize `n` rendered live views and fit the covariance scales (module docstring).
 
     With `derotate` (the default) each view is localized as the navigator does it, turned
     by its heading's offset from the path tangent as a prediction would give it (the true
-    offset plus N(0, `DEROTATE_SIGMA_DEG`)); otherwise as ``geonav localize`` does,
-    unturned.
+    offset plus N(0, `DEROTATE_SIGMA_DEG`)) and, when `altitude_spread_m` > 0, taken from
+    an altitude off the map's and magnified back by a predicted one (true plus
+    N(0, `ALTITUDE_PREDICTION_SIGMA_M`)); otherwise as ``geonav localize`` does, unturned
+    and at the map's altitude.
 
     Args:
         refmap: An opened map with codes.
@@ -189,26 +216,35 @@ def calibrate_fix_covariance(
         config: Localizer settings (default: the localizer's defaults).
         threads: Encoder threads.
         derotate: Turn the live views by their predicted heading offset first.
-        sequence_views: Views of the correlation sequences (default `n`; 0: none). They
-            run over the whole path (the correlation is the kernel's and the grid's, not
-            a matter of which stations trained the encoder).
+        sequence_views: Views of the correlation sequences (default 3 `n`, at most 900; 0:
+            none). They run over the whole path (the correlation is the kernel's and the
+            grid's, not a matter of which stations trained the encoder).
         turn_views: Views headed up to `TURN_MAX_DEG` off the tangent, as in a turn, that
-            measure how the error grows with the de-rotation (default `n` // 2; 0: none).
+            measure how the error grows with the de-rotation (default `n` // 2, at most 300;
+            0: none).
+        altitude_spread_m: Take the views up to this far above or below the map's
+            altitude (`ALTITUDE_SPREAD_M`; 0: at the map's altitude, not magnified) [m].
     """
+    if not (math.isfinite(altitude_spread_m) and 0.0 <= altitude_spread_m < refmap.altitude_m):
+        raise ValueError(
+            f"altitude_spread_m must be in [0, {refmap.altitude_m:g}), got {altitude_spread_m!r}"
+        )
+    spread = altitude_spread_m if derotate else 0.0
     path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
     lateral = min(4.0, refmap.grid.config.lateral_m)
     poses, stations = random_live_poses(
         path, n, seed, lateral_m=lateral, station_ranges_m=station_ranges_m
     )
     loc = Localizer(refmap, config=config, threads=threads)
-    live = live_renderer(refmap, seed)(poses)
+    alt, alt_pred = _altitudes(refmap, np.arange(n), spread, [seed, 8])
+    live = live_renderer(refmap, seed, altitude_m=alt)(poses)
     d2, yaw_z2, err2 = [], [], []
     accepted = gross = 0
     tangent = path.tangent_yaw_at(stations)
     rng = np.random.default_rng(seed + 7)
     offsets = wrap(poses[:, 2] - tangent) + np.radians(DEROTATE_SIGMA_DEG) * rng.normal(size=n)
     for i, fix, d, is_gross in _accepted_fixes(
-        loc, live, poses, stations, offsets if derotate else np.zeros(n)
+        loc, live, poses, stations, offsets if derotate else np.zeros(n), alt_pred
     ):
         accepted += 1
         if is_gross:
@@ -219,27 +255,30 @@ def calibrate_fix_covariance(
         if fix.has_heading and fix.std_yaw_rad > 0:
             yaw_z2.append(float(wrap(fix.yaw_rad - poses[i, 2]) / fix.std_yaw_rad) ** 2)
     nees = float(np.mean(d2)) if d2 else math.nan
-    n_turn = n // 2 if turn_views is None else turn_views
+    n_turn = min(n // 2, 300) if turn_views is None else turn_views
     turn_scale = math.nan
     if derotate and n_turn > 0 and d2:
         turn_scale = _turn_scale(
-            refmap, loc, path, n_turn, seed, lateral, station_ranges_m, nees / 2.0
+            refmap, loc, path, n_turn, seed, lateral, station_ranges_m, nees / 2.0, spread
         )
-    m = n if sequence_views is None else sequence_views
-    kappas, rho1, cross_steps, steps, lags = [], [], [], [], []
+    m = min(3 * n, 900) if sequence_views is None else sequence_views
+    kappas, rho1, cross_steps, steps = [], [], [], []
+    rhos: list[list[float]] = []
+    runs: list[list[tuple[FloatArray, FloatArray]]] = []
     if m >= 2 * len(CONDITIONS) * len(SEQUENCE_SETS):
         for j, (frac, wavelength) in enumerate(SEQUENCE_SETS):
             step = frac * refmap.grid.config.spacing_m
-            k, r1, dc, n_lags = _sequence_kappa(
+            r, dc, set_runs = _sequence_correlations(
                 refmap, loc, path, m // len(SEQUENCE_SETS), seed + j, lateral, step,
-                wavelength,
+                wavelength, spread, nees / 2.0 if d2 else 1.0,
             )  # fmt: skip
-            kappas.append(k)
-            rho1.append(r1)
+            rhos.append(r)
+            runs.append(set_runs)
+            kappas.append(1.0 + 2.0 * float(np.sum(r)) if r else math.nan)
+            rho1.append(r[0] if r else math.nan)
             cross_steps.append(dc)
             steps.append(step)
-            lags.append(n_lags)
-    beta, rate_a, rate_c = fit_error_model(rho1, kappas, steps, cross_steps, lags)
+    beta, rate_a, rate_c = fit_error_model(rhos, steps, cross_steps, runs)
     cal = FixCalibration(
         cov_scale=nees / 2.0 if d2 else 1.0,
         yaw_var_scale=float(np.mean(yaw_z2)) if yaw_z2 else math.nan,
@@ -258,6 +297,8 @@ def calibrate_fix_covariance(
         sequence_cross_step_m=tuple(cross_steps),
         sequence_step_m=tuple(steps),
         sequence_views=m if kappas else 0,
+        altitude_spread_m=spread,
+        heading_angles_deg=tuple(float(a) for a in loc.config.heading_angles_deg),
     )
     logger.info(
         "calibration: %d/%d accepted, mean NEES %.3f -> covariance scale %.4f, yaw %.3f; "
@@ -277,20 +318,42 @@ def calibrate_fix_covariance(
     return cal
 
 
+def _altitudes(
+    refmap: ReferenceMap, group: npt.NDArray[np.int64], spread_m: float, seed: list[int]
+) -> tuple[FloatArray | None, FloatArray | None]:
+    """(altitude taken from, altitude magnified by) of each view [m]; (None, None) at 0.
+
+    One uniform offset within +-`spread_m` per group of views (a view, or a sequence).
+    """
+    if spread_m <= 0.0:
+        return None, None
+    rng = np.random.default_rng(seed)
+    k = int(group.max()) + 1 if len(group) else 0
+    offset = rng.uniform(-spread_m, spread_m, k)
+    pred_err = ALTITUDE_PREDICTION_SIGMA_M * rng.normal(size=k)
+    alt = refmap.altitude_m + offset[group]
+    return alt, alt + pred_err[group]
+
+
 def _accepted_fixes(
     loc: Localizer,
     live: npt.NDArray[np.uint8],
     poses: FloatArray,
     stations: FloatArray,
     offsets_rad: FloatArray,
+    altitudes_m: FloatArray | None = None,
 ) -> Iterator[tuple[int, LocalizerFix, FloatArray, bool]]:
-    """Localize each view (window on its true station, turned by its offset).
+    """Localize each view: window on its true station, turned by its offset.
 
-    Yields, for each accepted fix: (view, fix, its world xy error [m], whether it is more
-    than `GROSS_ERROR_M` off).
+    Magnified by its predicted altitude when `altitudes_m` is given. Yields, for each
+    accepted fix: (view, fix, its world xy error [m], whether it is more than
+    `GROSS_ERROR_M` off).
     """
     for i in range(len(poses)):
-        fix = loc.localize(live[i], float(stations[i]), yaw_offset_rad=float(offsets_rad[i]))
+        alt = None if altitudes_m is None else float(altitudes_m[i])
+        fix = loc.localize(
+            live[i], float(stations[i]), yaw_offset_rad=float(offsets_rad[i]), altitude_m=alt
+        )
         if fix.accepted:
             d = np.asarray(fix.world_xy, dtype=np.float64) - poses[i, :2]
             yield i, fix, d, math.hypot(*d) > GROSS_ERROR_M
@@ -312,6 +375,7 @@ def _turn_scale(
     lateral_m: float,
     station_ranges_m: list[tuple[float, float]] | None,
     cov_scale: float,
+    altitude_spread_m: float = 0.0,
 ) -> float:
     """The scale o of `turn_factor`, from views headed up to `TURN_MAX_DEG` off the tangent.
 
@@ -325,10 +389,11 @@ def _turn_scale(
     rng = np.random.default_rng([seed, 5])
     off_true = np.radians(rng.uniform(-TURN_MAX_DEG, TURN_MAX_DEG, n))
     poses[:, 2] += off_true
-    live = live_renderer(refmap, seed + 5)(poses)
+    alt, alt_pred = _altitudes(refmap, np.arange(n), altitude_spread_m, [seed, 6])
+    live = live_renderer(refmap, seed + 5, altitude_m=alt)(poses)
     offsets = off_true + np.radians(DEROTATE_SIGMA_DEG) * rng.normal(size=n)
     g, o2 = [], []
-    for i, fix, d, is_gross in _accepted_fixes(loc, live, poses, stations, offsets):
+    for i, fix, d, is_gross in _accepted_fixes(loc, live, poses, stations, offsets, alt_pred):
         if is_gross:
             continue
         g.append(float(d @ np.linalg.solve(cov_scale * fix.cov_xy_m2, d)) / 2.0)
@@ -341,45 +406,118 @@ def _turn_scale(
 
 
 def fit_error_model(
-    rho1: list[float],
-    kappas: list[float],
+    rhos: list[list[float]],
     steps_m: list[float],
     cross_steps_m: list[float],
-    lags: list[int],
+    runs: list[list[tuple[FloatArray, FloatArray]]] | None = None,
 ) -> tuple[float, float, float]:
     """(beta, a [1/m], c [1/m]) of the fix error model from the sequence sets.
 
     The error is white plus a Gauss-Markov part of fraction beta of the variance, whose
-    correlation over one step is exp(-x_j), x_j = a step_j + c dc_j; so a set's lag-one
-    correlation is beta exp(-x_j) and its kappa (summed over `lags[j]` lags, as measured)
-    1 + 2 beta sum_k exp(-k x_j). For each beta on a grid, (a, c) >= 0 come from the
-    lag-one correlations by least squares on x_j; the beta whose kappas fit best wins.
-    (NaN, NaN, NaN) without sets.
+    correlation over one step is exp(-x_j), x_j = a step_j + c dc_j; so set j's error
+    correlation at lag k is beta exp(-k x_j). `rhos[j]` holds set j's measured
+    correlations at lags 1, 2, ... For a given beta, each set's x_j is the one that fits
+    its correlations best (least squares over every lag) and (a, c) >= 0 come from the
+    x_j by least squares.
+
+    beta itself is chosen by what the navigator needs of the model: with `runs` (each
+    set's sequences of errors and variances, `_sequence_correlations`), among the betas
+    whose model fits the correlations nearly as well as the best (a sum of squares within
+    `LAG_FIT_SLACK` times the least), the one that makes estimates from windows of
+    consecutive fixes consistent (`window_nees` = 1, with the covariance scale fitted on
+    the random views: beta also absorbs any difference between the sequences' single
+    fixes and those views); without, the best fit. The
+    correlations alone pin beta poorly (on turku it swung between 0.16 and 0.76 with the
+    seed: a few hundred views give each correlation a standard error of about 0.1), and
+    the navigator's NEES follows beta (0.4: 2.08, 0.62: 1.75, 0.85: 1.57 over 18 turku
+    flights). (NaN, NaN, NaN) without sets.
     """
     ok = [
         j
-        for j in range(len(kappas))
-        if math.isfinite(kappas[j]) and math.isfinite(rho1[j]) and math.isfinite(cross_steps_m[j])
+        for j in range(len(rhos))
+        if len(rhos[j]) and np.all(np.isfinite(rhos[j])) and math.isfinite(cross_steps_m[j])
     ]
     if not ok:
         return math.nan, math.nan, math.nan
-    r1 = np.asarray(rho1, dtype=np.float64)[ok]
-    kap = np.asarray(kappas, dtype=np.float64)[ok]
     design = np.column_stack([np.asarray(steps_m)[ok], np.asarray(cross_steps_m)[ok]])
-    n_lags = np.asarray(lags)[ok]
-    lag = np.arange(1, int(n_lags.max()) + 1)
-    used = lag[None, :] <= n_lags[:, None]
-    best: tuple[float, float, float, float] | None = None
-    for beta in np.round(np.arange(0.05, BETA_MAX + 1e-9, 0.01), 2):
-        x = np.where(r1 > 0, -np.log(np.clip(r1, 1e-12, 0.99 * beta) / beta), SEQUENCE_X_MAX)
-        rates = _nonnegative_lstsq(design, x)
-        xf = design @ rates
-        kappa_fit = 1 + 2 * beta * (np.exp(-np.outer(xf, lag)) * used).sum(axis=1)
-        cost = float(np.sum((kappa_fit - kap) ** 2) + 25.0 * np.sum((beta * np.exp(-xf) - r1) ** 2))
-        if best is None or cost < best[0]:
-            best = (cost, float(beta), float(rates[0]), float(rates[1]))
-    assert best is not None  # noqa: S101
-    return best[1], best[2], best[3]
+    measured = [np.asarray(rhos[j], dtype=np.float64) for j in ok]
+    x_grid = np.geomspace(1e-3, SEQUENCE_X_MAX, 600)
+
+    def rates_for(beta: float) -> tuple[FloatArray, float]:
+        x_best = []
+        for r in measured:
+            pred = beta * np.exp(-np.outer(x_grid, np.arange(1, len(r) + 1)))
+            x_best.append(float(x_grid[np.argmin(np.sum((pred - r) ** 2, axis=1))]))
+        rates = _nonnegative_lstsq(design, np.asarray(x_best))
+        xs = design @ rates
+        cost = sum(
+            float(np.sum((beta * np.exp(-x * np.arange(1, len(r) + 1)) - r) ** 2))
+            for x, r in zip(xs, measured, strict=True)
+        )
+        return rates, cost
+
+    betas = np.round(np.arange(0.05, BETA_MAX + 1e-9, 0.01), 2)
+    fits = [rates_for(float(b)) for b in betas]
+    have_runs = runs is not None and any(len(runs[j]) for j in ok)
+    if not have_runs:
+        k = int(np.argmin([c for _, c in fits]))
+    else:
+        assert runs is not None  # noqa: S101
+        floor = min(c for _, c in fits)
+        sets = [runs[j] for j in ok]
+        score = []
+        for b, (rates, c) in zip(betas, fits, strict=True):
+            if c > LAG_FIT_SLACK * floor + 1e-9:  # does not describe the correlations
+                score.append(math.inf)
+                continue
+            nees = window_nees(sets, float(b), design @ rates)
+            score.append(abs(math.log(nees)) if nees > 0 and math.isfinite(nees) else math.inf)
+        k = int(np.argmin(score))
+    rates = fits[k][0]
+    return float(betas[k]), float(rates[0]), float(rates[1])
+
+
+LAG_FIT_SLACK = 2.0
+"""How much worse than the best fit of the correlations a model may fit them and still be
+chosen for its consistency (`fit_error_model`) [-]."""
+WINDOW_FIXES = (4, 8, 16)
+"""Lengths of the windows of consecutive fixes `window_nees` averages over [-]: the
+fused estimate averages a few to a few tens of fixes."""
+
+
+def window_nees(
+    runs: list[list[tuple[FloatArray, FloatArray]]],
+    beta: float,
+    x: npt.ArrayLike,
+    lengths: tuple[int, ...] = WINDOW_FIXES,
+) -> float:
+    """Mean NEES (per axis, expected 1) of windowed estimates under the error model.
+
+    In each window of m consecutive fixes of a run (half overlapping), along and cross
+    track separately, the generalised least squares estimate of a common offset under
+    the model's covariance (variances v_i, correlation (1 - beta) delta_ik + beta
+    exp(-x |i - k|)) and the variance it claims: the offset's truth is 0 (the errors are
+    fixes minus truth), so mu^2 / var is one NEES. `runs[j]` are set j's runs, `x[j]` its
+    decorrelation per step. Windows with a missing fix are skipped; NaN without any.
+    """
+    xs = np.asarray(x, dtype=np.float64).reshape(-1)
+    vals: list[float] = []
+    for runs_j, xj in zip(runs, xs, strict=True):
+        for m in lengths:
+            lag = np.abs(np.subtract.outer(np.arange(m), np.arange(m)))
+            corr = (1.0 - beta) * np.eye(m) + beta * np.exp(-xj * lag)
+            for err, var in runs_j:
+                for start in range(0, len(err) - m + 1, max(1, m // 2)):
+                    e, v = err[start : start + m], var[start : start + m]
+                    if not (np.all(np.isfinite(e)) and np.all(np.isfinite(v))):
+                        continue
+                    for axis in (0, 1):
+                        sd = np.sqrt(v[:, axis])
+                        w = np.linalg.solve(corr * np.outer(sd, sd), np.ones(m))
+                        claimed = 1.0 / float(np.sum(w))
+                        mu = claimed * float(w @ e[:, axis])
+                        vals.append(mu * mu / claimed)
+    return float(np.mean(vals)) if vals else math.nan
 
 
 def _nonnegative_lstsq(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> FloatArray:
@@ -458,7 +596,7 @@ def sequence_poses(
     return np.concatenate(poses), np.concatenate(stations), np.concatenate(which)
 
 
-def _sequence_kappa(
+def _sequence_correlations(
     refmap: ReferenceMap,
     loc: Localizer,
     path: PathPolyline,
@@ -467,21 +605,32 @@ def _sequence_kappa(
     lateral_m: float,
     step_m: float,
     wavelength_m: float,
-) -> tuple[float, float, float, int]:
-    """One sequence set's kappa, lag-one correlation, mean sideways step [m], lags summed.
+    altitude_spread_m: float = 0.0,
+    cov_scale: float = 1.0,
+) -> tuple[list[float], float, list[tuple[FloatArray, FloatArray]]]:
+    """(error correlations at lags 1, 2, ..., mean sideways step [m], runs) of one set.
 
-    kappa = 1 + 2 sum_k rho_k of consecutive fixes' errors, along and cross track pooled.
+    The lags run out to `SEQUENCE_MAX_LAG_M` (fewer where too few pairs); along and cross
+    track are pooled. Each run is (errors (k, 2), their variances (k, 2) with the
+    covariance scaled by `cov_scale`), along and cross track [m, m^2], NaN where the fix
+    was not accepted.
     """
     poses, stations, run = sequence_poses(path, n, seed, lateral_m, step_m, wavelength_m)
-    live = live_renderer(refmap, seed, condition_index=run % len(CONDITIONS))(poses)
+    alt, alt_pred = _altitudes(refmap, run, altitude_spread_m, [seed, 9])
+    which = run % len(CONDITIONS)
+    live = live_renderer(refmap, seed, condition_index=which, altitude_m=alt)(poses)
     tangent = path.tangent_yaw_at(stations)
     rng = np.random.default_rng([seed, 4])
     offsets = wrap(poses[:, 2] - tangent) + np.radians(DEROTATE_SIGMA_DEG) * rng.normal(size=n)
     err = np.full((n, 2), np.nan)
-    for i, _, d, is_gross in _accepted_fixes(loc, live, poses, stations, offsets):
+    var = np.full((n, 2), np.nan)
+    for i, fix, d, is_gross in _accepted_fixes(loc, live, poses, stations, offsets, alt_pred):
         if not is_gross:
             c, s = math.cos(tangent[i]), math.sin(tangent[i])
-            err[i] = (c * d[0] + s * d[1], -s * d[0] + c * d[1])
+            rot = np.array([[c, s], [-s, c]])
+            err[i] = rot @ d
+            var[i] = np.diag(rot @ (cov_scale * np.asarray(fix.cov_xy_m2)) @ rot.T)
+    runs = [(err[run == r], var[run == r]) for r in np.unique(run)]
     _, lateral = path.project(poses[:, :2])
     same1 = run[:-1] == run[1:]
     cross_step = float(np.mean(np.abs(np.diff(lateral))[same1])) if same1.any() else math.nan
@@ -495,16 +644,17 @@ def _sequence_kappa(
             break
         a, b = a[good], b[good]
         rho.append(float(np.sum(a * b) / (0.5 * np.sum(a * a + b * b))))
-    if not rho:
-        return math.nan, math.nan, cross_step, 0
-    return 1.0 + 2.0 * float(np.sum(rho)), rho[0], cross_step, len(rho)
+    return rho, cross_step, runs
 
 
 def store_calibration(root: Path | str, calibration: FixCalibration) -> Path:
-    """Write the calibration into the map's manifest (atomically)."""
+    """Write the calibration into the map's manifest (atomically), keeping its cross-date scale."""
     path = Path(root) / MANIFEST
     manifest = json.loads(path.read_text())
+    cross_date = (manifest.get("calibration") or {}).get("cross_date")
     manifest["calibration"] = calibration.to_dict()
+    if cross_date is not None:
+        manifest["calibration"]["cross_date"] = cross_date
     with atomic_file(path) as tmp:
         tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     return path
@@ -540,6 +690,8 @@ def stored_calibration(refmap: ReferenceMap) -> FixCalibration | None:
         sequence_cross_step_m=tuple(float(v) for v in d.get("sequence_cross_step_m") or ()),
         sequence_step_m=tuple(float(v) for v in d.get("sequence_step_m") or ()),
         sequence_views=int(d.get("sequence_views", 0)),
+        altitude_spread_m=float(d.get("altitude_spread_m") or 0.0),
+        heading_angles_deg=tuple(float(v) for v in d.get("heading_angles_deg") or ()),
     )
 
 

@@ -145,24 +145,75 @@ def error_metrics(
 
 
 def _nees_mean(d: F64, cov: F64) -> float:
-    if len(cov) == 0:
-        return math.nan
-    ok = np.all(np.isfinite(cov.reshape(len(cov), -1)), axis=1) & (np.linalg.det(cov) > 0)
-    if not ok.any():
-        return math.nan
-    sol = np.linalg.solve(cov[ok], d[ok][:, :, None])[:, :, 0]
-    return float(np.mean(np.sum(d[ok] * sol, axis=1)))
+    z = nees_values(d, cov)
+    z = z[np.isfinite(z)]
+    return float(np.mean(z)) if len(z) else math.nan
 
 
-def chi2_band_95(dof: int, n: int) -> tuple[float, float]:
-    """The 95% band of the mean of `n` chi-square(dof) NEES values.
+def nees_values(d: F64, cov: F64) -> F64:
+    """d_k^T P_k^-1 d_k of each error `d` (N, n) with its covariance `cov` (N, n, n).
 
-    A normal approximation of the chi-square(n * dof) / n distribution, good for n >= 30.
+    NaN where the covariance is not finite and positive definite.
     """
-    if n < 1:
+    d = np.asarray(d, dtype=np.float64)
+    cov = np.asarray(cov, dtype=np.float64)
+    out = np.full(len(cov), math.nan)
+    if len(cov) == 0:
+        return out
+    ok = np.all(np.isfinite(cov.reshape(len(cov), -1)), axis=1)
+    ok[ok] = np.linalg.det(cov[ok]) > 0
+    if ok.any():
+        sol = np.linalg.solve(cov[ok], d[ok][:, :, None])[:, :, 0]
+        out[ok] = np.sum(d[ok] * sol, axis=1)
+    return out
+
+
+def effective_sample_size(x: npt.ArrayLike) -> float:
+    """How many independent samples the mean of a correlated series is worth.
+
+    N / (1 + 2 sum_k rho_k), the autocorrelations summed by Geyer's initial positive
+    sequence (pairs rho_2m + rho_2m+1 while they stay positive), as for Markov chain
+    Monte Carlo output; clipped to [1, N]. The NEES of a filter's estimate along one
+    flight is such a series: the error at one frame is mostly the error at the last, so
+    its time average varies far more from flight to flight than N independent
+    chi-square values would. NaN entries are dropped.
+    """
+    v = np.asarray(x, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    n = len(v)
+    if n < 4:
+        return float(n)
+    c = v - v.mean()
+    var = float(np.mean(c * c))
+    if var <= 0:
+        return float(n)
+    spectrum = np.fft.rfft(c, 2 * n)
+    acov = np.fft.irfft(spectrum * np.conj(spectrum))[:n] / n
+    rho = acov / var
+    total = -1.0  # rho_0 counted once: 1 + 2 sum_{k>=1} = -1 + 2 sum_{k>=0}
+    for m in range(0, n // 2):
+        pair = rho[2 * m] + rho[2 * m + 1]
+        if pair <= 0:
+            break
+        total += 2.0 * pair
+    return float(min(n, max(1.0, n / max(total, 1e-12))))
+
+
+def chi2_band_95(dof: int, n: float) -> tuple[float, float]:
+    """The 95% band of the mean of `n` independent chi-square(dof) NEES values.
+
+    The 2.5% and 97.5% quantiles of chi-square(n * dof) / n, by the Wilson-Hilferty cube
+    root approximation (within 1% of the exact quantiles from n * dof = 10 up, 8% at 4;
+    at large n the normal band dof +- 1.96 sqrt(2 dof / n)). `n` may be fractional (an effective
+    sample size, `effective_sample_size`).
+    """
+    if not n >= 1:
         return math.nan, math.nan
-    half = 1.959964 * math.sqrt(2.0 * dof / n)
-    return max(0.0, dof - half), dof + half
+    k = dof * float(n)
+    q = []
+    for z in (-1.959964, 1.959964):
+        q.append(k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3 / n)
+    return max(0.0, q[0]), q[1]
 
 
 def timing_metrics(per_frame_ms: npt.ArrayLike) -> dict[str, float]:

@@ -24,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
-from geonav.calibration import live_renderer
+from geonav.calibration import CALIBRATION_VIEWS, FixCalibration, live_renderer
 from geonav.codestore import write_codes
 from geonav.encoder import INPUT_NORMS, Encoder, OnnxEncoder, PcaEncoder, fit_whitening
 from geonav.errors import InputError
@@ -111,7 +111,7 @@ def train_map(
     max_steps: int | None = None,
     max_train_views: int | None = None,
     select: str = "retrieval",
-    calibration_views: int = 300,
+    calibration_views: int = CALIBRATION_VIEWS,
     input_norm: str | None = None,
     code_dim: int | None = None,
 ) -> Path:
@@ -174,26 +174,70 @@ def train_map(
     finally:
         refmap.close()
     if calibration_views > 0 and int(os.environ.get("RANK", "0")) == 0:
-        _calibrate(root, calibration_views)
+        calibrate_map(root, calibration_views, threads=threads, strict=False)
     return root
 
 
-def _calibrate(root: Path, n: int) -> None:
-    from geonav.calibration import calibrate_fix_covariance, store_calibration
+def calibrate_map(
+    map_dir: Path | str,
+    views: int = CALIBRATION_VIEWS,
+    altitude_spread_m: float | None = None,
+    threads: int = 2,
+    strict: bool = True,
+) -> FixCalibration | None:
+    """Calibrate a trained map's fix covariance (`geonav.calibration`) and store it.
 
+    The views lie between the grid points of the held-out stations (the ones the encoder
+    was not fitted on). Replaces the map's same-date calibration; a cross-date scale is
+    kept.
+
+    Args:
+        map_dir: A map folder with codes (`geonav map train`).
+        views: Live views at random poses (sequences and turn views scale with it).
+        altitude_spread_m: Take the views up to this far off the map's altitude (default
+            `geonav.calibration.ALTITUDE_SPREAD_M`) [m].
+        threads: Encoder threads.
+        strict: Raise `InputError` when the map's path is too short to calibrate on;
+            otherwise warn and store nothing.
+
+    Returns:
+        The calibration stored, or None (not strict, path too short).
+    """
+    from geonav.calibration import ALTITUDE_SPREAD_M, calibrate_fix_covariance, store_calibration
+
+    root = Path(map_dir)
+    if views < 1:
+        raise InputError(f"{root}: expected at least 1 calibration view, got {views}")
+    spread = ALTITUDE_SPREAD_M if altitude_spread_m is None else altitude_spread_m
     refmap = ReferenceMap.open(root)
     try:
+        if not refmap.has_codes:
+            raise InputError(f"{root}: the map has no codes; run geonav map train first")
+        if not (math.isfinite(spread) and 0.0 <= spread < refmap.altitude_m):
+            raise InputError(
+                f"{root}: expected an altitude spread in [0, {refmap.altitude_m:g}) m, "
+                f"got {spread:g}"
+            )
         station = refmap.grid.station_m
         _, val = split_train_val(station, 0.1, seed=0, block_stations=VAL_BLOCK_STATIONS)
         ranges = station_ranges(station[val], refmap.grid.config.spacing_m)
         try:
-            cal = calibrate_fix_covariance(refmap, n=n, station_ranges_m=ranges or None)
+            cal = calibrate_fix_covariance(
+                refmap,
+                n=views,
+                station_ranges_m=ranges or None,
+                threads=threads,
+                altitude_spread_m=spread,
+            )
         except ValueError as exc:  # a path too short for the window margins
+            if strict:
+                raise InputError(f"{root}: cannot calibrate: {exc}") from None
             logger.warning("no covariance calibration: %s", exc)
-            return
+            return None
     finally:
         refmap.close()
     store_calibration(root, cal)
+    return cal
 
 
 def _train_map(

@@ -155,6 +155,18 @@ class NavigatorConfig:
     """Largest correlation of a fix's error state with the previous one [-]."""
     fix_inflation_max: float = 50.0
     """Largest factor on a fix's covariance for its correlation (`fix_error_state`) [-]."""
+    fix_rest_distance_m: float = 0.0
+    """Leave a fix out while the predicted motion since the last used fix is below this,
+    unless `fix_rest_interval_s` has passed [m]; 0 (the default): use every fix. At rest
+    the views repeat and so do much of their errors, which the error model, calibrated
+    on moving sequences, cannot know: hovers are overconfident offline (NEES 2.7 in the
+    hovers of 18 turku flights, 4.9 over their first 5 s). Leaving them out brought the
+    hovers to 2.0 offline, but 0.05 m cost accuracy (online RMSE 0.088 -> 0.095 m over
+    the same flights) and, on the 2 m/s fault flight, the IMU's bias estimate before a
+    30 s blackout (worst error in the dark 19.9 -> 23.8 m): repeated views still tell
+    the graph that the vehicle stood still."""
+    fix_rest_interval_s: float = 1.0
+    """At rest, use a fix at least this often, to hold the IMU's drift [s]."""
     scale_to_map_altitude: bool = True
     """Magnify each live image by the predicted altitude over the map's before localizing
     it (`Localizer.localize`'s `altitude_m`): a view from 0.5 m higher at 40 m is 1.25%
@@ -198,6 +210,10 @@ class NavigatorConfig:
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0 or None, got {v}")
+        for name in ("fix_rest_distance_m", "fix_rest_interval_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be >= 0, got {v}")
 
 
 @dataclass(slots=True)
@@ -216,6 +232,9 @@ class NavFrame:
     """Squared Mahalanobis distance of the fix to the prediction (NaN: not gated)."""
     fix_inflation: float = math.nan
     """Factor on the fix's covariance for its correlation with the previous used fix."""
+    fix_at_rest: bool = False
+    """An OK fix left out because the vehicle has hardly moved since the last used one
+    (`NavigatorConfig.fix_rest_distance_m`): it would repeat that fix's error."""
     image: str = "ok"
     """``ok``, ``blackout`` (injected) or why the image was unreadable."""
     fault: str = ""
@@ -290,6 +309,7 @@ class NavFrame:
             "fix_used": self.fix_used,
             "gate_d2": self.gate_d2,
             "fix_inflation": self.fix_inflation,
+            "fix_at_rest": self.fix_at_rest,
             "vo_ok": self.vo_ok,
             "timings_ms": dict(self.timings_ms),
             "fix": None if self.fix is None else self.fix.to_json(),
@@ -316,6 +336,7 @@ class NavFrame:
                 fix_used=bool(d["fix_used"]),
                 gate_d2=num(d.get("gate_d2")),
                 fix_inflation=num(d.get("fix_inflation")),
+                fix_at_rest=bool(d.get("fix_at_rest", False)),
                 image=str(d.get("image", "ok")),
                 fault=str(d.get("fault", "")),
                 search=str(d.get("search", "")),
@@ -385,6 +406,15 @@ class Navigator:
         cal = stored_calibration(refmap)
         self.cov_scale = cfg.cov_scale or (cal.cov_scale if cal is not None else 1.0)
         yaw_cal = cal.yaw_var_scale if cal is not None else math.nan
+        angles = tuple(float(a) for a in self.localizer.config.heading_angles_deg)
+        if cal is not None and cal.heading_angles_deg and cal.heading_angles_deg != angles:
+            logger.warning(
+                "%s: the heading variance scale was calibrated with the heading search %s "
+                "deg, this run searches %s deg: its yaw covariance may be off",
+                refmap.root,
+                ",".join(f"{a:g}" for a in cal.heading_angles_deg),
+                ",".join(f"{a:g}" for a in angles),
+            )
         self.yaw_var_scale = cfg.yaw_var_scale or (yaw_cal if math.isfinite(yaw_cal) else 1.0)
         model = (math.nan, math.nan, math.nan)
         if cal is not None:
@@ -472,6 +502,14 @@ class Navigator:
         x = a |da| + c |dc| for the motion since then, along and across the path at the
         predicted station (`fix_decorrelation_per_m`).
         """
+        motion = self._motion(t_ns, pred)
+        if motion is None:
+            return None
+        a, c = self.fix_decorrelation_per_m
+        return a * abs(motion[0]) + c * abs(motion[1])
+
+    def _motion(self, t_ns: int, pred: Any | None) -> tuple[float, float] | None:
+        """Predicted motion (along, across the path) since the last used fix [m], or None."""
         if pred is None or self._last_used_ns is None:
             return None
         v = np.asarray(pred[0].velocity(), dtype=np.float64)[:2]
@@ -481,8 +519,16 @@ class Navigator:
         dt = (t_ns - self._last_used_ns) * 1e-9
         da = dt * (math.cos(tangent) * v[0] + math.sin(tangent) * v[1])
         dc = dt * (-math.sin(tangent) * v[0] + math.cos(tangent) * v[1])
-        a, c = self.fix_decorrelation_per_m
-        return a * abs(da) + c * abs(dc)
+        return da, dc
+
+    def _at_rest(self, t_ns: int, pred: Any | None) -> bool:
+        """Hardly moved since the last used fix, and it is recent (`fix_rest_distance_m`)."""
+        cfg = self.config
+        motion = self._motion(t_ns, pred)
+        if motion is None or math.hypot(*motion) >= cfg.fix_rest_distance_m:
+            return False
+        assert self._last_used_ns is not None  # noqa: S101
+        return (t_ns - self._last_used_ns) * 1e-9 < cfg.fix_rest_interval_s
 
     def _kappa(self, x: float | None) -> float:
         """`fix_kappa`, capped at `fix_inflation_max`; 1 for an unknown x."""
@@ -597,6 +643,8 @@ class Navigator:
             x = self._decorrelation(t_ns, pred)
             nf.fix_inflation = self._kappa(x)
             scaled = self._scaled(nf.fix, x)
+            if scaled is not None and self._at_rest(t_ns, pred):
+                nf.fix_at_rest, scaled = True, None
 
         # visual odometry to the previous frame, when that frame is the previous keyframe
         ta = time.perf_counter()
@@ -629,7 +677,7 @@ class Navigator:
         if nf.fix_used:
             self._misses = 0
             self._last_used_ns = t_ns
-        else:
+        elif not nf.fix_at_rest:
             self._misses += 1
         return sorted(out, key=lambda f: f.t_ns)
 

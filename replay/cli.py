@@ -240,6 +240,7 @@ def _cmd_flight_tum(args: argparse.Namespace) -> None:
 
 
 def _cmd_map_train(args: argparse.Namespace) -> None:
+    from geonav.calibration import CALIBRATION_VIEWS
     from geonav.map_train import train_map
 
     print(
@@ -256,11 +257,32 @@ def _cmd_map_train(args: argparse.Namespace) -> None:
             progress=_progress(args),
             input_norm=args.input_norm,
             code_dim=args.code_dim,
+            calibration_views=(
+                CALIBRATION_VIEWS if args.calibration_views is None else args.calibration_views
+            ),
         )
     )
 
 
+def _cmd_map_calibrate(args: argparse.Namespace) -> None:
+    from geonav.calibration import CALIBRATION_VIEWS
+    from geonav.map_train import calibrate_map
+
+    views = CALIBRATION_VIEWS if args.views is None else args.views
+    cal = calibrate_map(
+        args.map, views=views, altitude_spread_m=args.altitude_spread, threads=args.threads
+    )
+    assert cal is not None  # noqa: S101 (strict)
+    print(
+        f"{args.map}: {cal.accepted}/{cal.views} fixes accepted, covariance scale "
+        f"{cal.cov_scale:.4g}, heading variance scale {cal.yaw_var_scale:.3g}; error model: "
+        f"beta {cal.coloured_fraction:.2f}, decorrelation {cal.decorrelation_along_per_m:.2f} "
+        f"/m along, {cal.decorrelation_cross_per_m:.1f} /m across"
+    )
+
+
 def _cmd_demo(args: argparse.Namespace) -> None:
+    from geonav.calibration import CALIBRATION_VIEWS
     from replay.demo import run_demo
 
     summary = run_demo(
@@ -271,7 +293,9 @@ def _cmd_demo(args: argparse.Namespace) -> None:
         train_epochs=args.epochs,
         train_views=args.train_views,
         train_steps=args.train_steps,
-        calibration_views=args.calibration_views,
+        calibration_views=(
+            CALIBRATION_VIEWS if args.calibration_views is None else args.calibration_views
+        ),
         path_m=args.path_m,
     )
     print(summary)
@@ -577,7 +601,47 @@ def build_parser() -> argparse.ArgumentParser:
         default=2,
         help="onnxruntime threads when encoding the map (default: %(default)s)",
     )
+    train.add_argument(
+        "--calibration-views",
+        type=_count,
+        default=None,
+        help="live views that calibrate the fix covariance afterwards (geonav map calibrate); "
+        "0 skips it (default: 1000)",
+    )
     train.set_defaults(func=_cmd_map_train)
+
+    cal = msub.add_parser(
+        "calibrate",
+        parents=[common],
+        help="(re)calibrate a trained map's fix covariance",
+        description="Render live views between the grid points of the map's held-out "
+        "stations under the six lighting conditions with sensor effects, taken from up to "
+        "--altitude-spread off the map's altitude; localize them as the navigator does and "
+        "store in MAP's manifest the covariance scale that makes their NEES right, the "
+        "heading variance scale, and the model of how consecutive fixes' errors correlate "
+        "(from sequences of views as a flight sees them). geonav map train runs this at the "
+        "end; run it again after changing the map's codes or to calibrate with more views.",
+    )
+    cal.add_argument("map", type=Path, help="map folder with codes (geonav map train)")
+    cal.add_argument(
+        "--views",
+        type=_count,
+        default=None,
+        help="live views at random poses (plus up to 900 in sequences and 300 in turns) "
+        "(default: 1000)",
+    )
+    cal.add_argument(
+        "--altitude-spread",
+        type=_non_negative,
+        default=None,
+        metavar="M",
+        help="take the views up to this far above or below the map's altitude, m; 0: at "
+        "the map's altitude (default: 0.5, the simulator's altitude wobble)",
+    )
+    cal.add_argument(
+        "--threads", type=int, default=2, help="onnxruntime threads (default: %(default)s)"
+    )
+    cal.set_defaults(func=_cmd_map_calibrate)
 
     fl = sub.add_parser("flight", help="flight folders (EuRoC layout)", parents=[common])
     fsub = fl.add_subparsers(dest="flight_command", required=True, parser_class=_Parser)
@@ -645,8 +709,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--calibration-views",
         type=_count,
-        default=300,
-        help="live views that calibrate the fix covariance; 0 skips it (default: %(default)s)",
+        default=None,
+        help="live views that calibrate the fix covariance; 0 skips it (default: 1000)",
     )
     demo.set_defaults(func=_cmd_demo)
     from replay.cli_nav import add_nav_command

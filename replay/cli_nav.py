@@ -14,8 +14,6 @@ from typing import Any
 
 from geonav.errors import GeonavError, InputError
 
-DEFAULT_NAV_HEADING_ANGLES = "-4,-2,0,2,4"
-
 
 def _numbers(text: str, n_min: int, n_max: int, what: str) -> list[float]:
     try:
@@ -87,8 +85,10 @@ def _nav_map(args: argparse.Namespace, progress: bool) -> Path:
     from replay.nav_run import nav_flight
 
     try:
-        angles = tuple(float(a) for a in args.heading_angles.split(","))
-        loc = LocalizerConfig(heading_angles_deg=angles)
+        loc = LocalizerConfig()
+        if args.heading_angles is not None:
+            angles = tuple(float(a) for a in args.heading_angles.split(","))
+            loc = LocalizerConfig(heading_angles_deg=angles)
         fuse = FuseConfig()
         if args.keyframe_dt is not None:
             fuse = replace(fuse, keyframe_dt_s=args.keyframe_dt)
@@ -194,10 +194,11 @@ def add_nav_command(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     nav.add_argument(
         "--heading-angles",
-        default=DEFAULT_NAV_HEADING_ANGLES,
+        default=None,
         metavar="DEG,...",
-        help="rotations tried by the heading search, deg (default: %(default)s; the paper's "
-        "-5,-4,...,5 costs twice the time)",
+        help="rotations tried by the heading search, deg (default: the paper's -5,-4,...,5, "
+        "as the map's heading covariance was calibrated; -4,-2,0,2,4 is about 30%% faster but "
+        "mostly returns the predicted heading)",
     )
     nav.add_argument(
         "--calibration",

@@ -430,12 +430,16 @@ def evaluate_pairs(
         if navigate:
             for n, s in zip(names, scales, strict=True):
                 work = out / n
-                for side, key, scale in (("B", "nav_cross_date", s), ("A", "nav_same_date", None)):
+                nav_sides: tuple[tuple[str, str, float | None], ...] = (
+                    ("B", "nav_cross_date", s),
+                    ("A", "nav_same_date", None),
+                )
+                for side, key, nav_scale in nav_sides:
                     places[n][enc][key] = _navigate(
                         work / f"map_{enc}",
                         work / f"flight_{side}",
                         work / f"nav_{enc}_{side}",
-                        scale,
+                        nav_scale,
                     )
         result["overall"][enc] = {
             "cross_date": pooled,

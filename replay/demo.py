@@ -23,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from geonav.appearance import CONDITIONS, apply_sensor, condition_lighting, sensor_preset
+from geonav.calibration import CALIBRATION_VIEWS
 from geonav.files import write_png
 from geonav.map_train import train_map
 from geonav.ortho import Orthophoto
@@ -97,7 +98,7 @@ def run_demo(
     train_epochs: int = 2,
     train_views: int = 6000,
     train_steps: int = 25,
-    calibration_views: int = 300,
+    calibration_views: int = CALIBRATION_VIEWS,
     path_m: float = 330.0,
     flight_m: tuple[float, float] = (15.0, 315.0),
     progress: bool = False,

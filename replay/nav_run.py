@@ -34,7 +34,16 @@ from tqdm import tqdm
 
 from factors.errors import FactorsError
 from geonav.errors import GeonavError, InputError
-from geonav.evaluate import chi2_band_95, error_metrics, json_safe, timing_metrics, truth_at
+from geonav.evaluate import (
+    chi2_band_95,
+    effective_sample_size,
+    error_metrics,
+    json_safe,
+    nees_values,
+    timing_metrics,
+    truth_at,
+    wrap,
+)
 from geonav.files import atomic_dir
 from geonav.frame_records import FixStatus
 from geonav.fuse import MODES
@@ -335,7 +344,7 @@ def _log(
     if fix is not None:
         if image is not None and len(nav.localizer.last_weights) == fix.window[1] - fix.window[0]:
             weights = nav.localizer.last_weights
-        if fix.accepted and not nf.fix_used:
+        if fix.accepted and not nf.fix_used and not nf.fix_at_rest:
             fix = replace(fix, status=FixStatus.REJECTED_GATE)
         if np.all(np.isfinite(fix.cov_xy_m2)):  # show the covariance the graph used
             fix = replace(fix, cov_xy_m2=nav.cov_scale * fix.cov_xy_m2)
@@ -441,7 +450,9 @@ def nav_run_metrics(
     The DESIGN keys over the frames with a pose (fused) and over the used fixes
     (``localizer_*``, with the covariance the graph used: the paper's times the map's
     calibrated scale). ``localizer_success_rate`` is the fraction of frames with an
-    image whose fix was used (status OK and through the gate). Also: NEES band, the
+    image whose fix was used (status OK and through the gate) or left out at rest
+    (``fixes_at_rest``, `NavigatorConfig.fix_rest_decorrelation`). Also: NEES band
+    (for independent frames, and for the NEES series' effective sample size), yaw NEES, the
     fault-recovery counts (frames until the fused error is back under 1 m for 10 frames
     in a row, and until the first used fix), wrong fixes injected / used.
     """
@@ -455,9 +466,12 @@ def nav_run_metrics(
     out["localizer_ok"] = sum(f.fix is not None and f.fix.accepted for f in frames)
     out["fixes_used"] = len(used)
     out["fixes_gated_out"] = sum(
-        f.fix is not None and f.fix.accepted and not f.fix_used for f in frames
+        f.fix is not None and f.fix.accepted and not f.fix_used and not f.fix_at_rest
+        for f in frames
     )
-    out["localizer_success_rate"] = len(used) / max(1, len(with_image))
+    at_rest = sum(f.fix_at_rest for f in frames)
+    out["fixes_at_rest"] = at_rest
+    out["localizer_success_rate"] = (len(used) + at_rest) / max(1, len(with_image))
     err = np.full(n, np.nan)
     if have:
         t = np.array([f.t_ns for f in have], dtype=np.int64)
@@ -469,6 +483,16 @@ def nav_run_metrics(
         lo, hi = chi2_band_95(2, len(have))
         out["nees_band_95"] = [lo, hi]
         out["nees_in_band"] = bool(lo <= out["nees_mean"] <= hi)
+        z = nees_values(T[:, :2, 3] - truth.world_xy, cov)
+        n_eff = effective_sample_size(z[truth.valid])
+        lo, hi = chi2_band_95(2, n_eff)
+        out["nees_n_effective"] = n_eff
+        out["nees_band_95_effective"] = [lo, hi]
+        out["nees_in_band_effective"] = bool(lo <= out["nees_mean"] <= hi)
+        sig = np.array([f.yaw_sigma_rad for f in have], dtype=np.float64)
+        dyaw = wrap(yaw - truth.yaw)
+        ok = truth.valid & np.isfinite(sig) & (sig > 0)
+        out["nees_yaw_mean"] = float(np.mean((dyaw[ok] / sig[ok]) ** 2)) if ok.any() else math.nan
         z_true = np.interp(t.astype(np.float64), gt.t_ns.astype(np.float64), gt.world_t_body[:, 2])
         out["rmse_z_m"] = float(np.sqrt(np.mean((T[:, 2, 3] - z_true) ** 2)))
         index = {f.t_ns: k for k, f in enumerate(frames)}

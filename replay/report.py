@@ -213,23 +213,28 @@ def nav_report_markdown(rows: list[tuple[str, dict[str, Any]]]) -> str:
         "# Navigation report",
         "",
         "Fused: every frame with a pose (RMSE horizontal, along / cross track, yaw, mean NEES "
-        "of the 2-D position with its 95% band). Localizer: the fixes the graph used, with "
-        'the covariance it used. Paper: Table I, "Ours A" (localizer alone).',
+        "of the 2-D position with its 95% band for independent frames, and the band for the "
+        "effective number of independent frames, n_eff, given the NEES series' "
+        "autocorrelation). Localizer: the fixes the graph used, with the covariance it used. "
+        'Paper: Table I, "Ours A" (localizer alone).',
         "",
         "| run | mode | condition | frames | with pose | fused horiz m | along m | cross m | "
-        "yaw deg | NEES (band) | worst m | fixes used % | localizer horiz m | localizer yaw "
-        "deg | ms/frame median (p95) | paper long m | paper lat m | paper heading deg |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "yaw deg | NEES (band) | n_eff (band) | worst m | fixes used % | localizer horiz m | "
+        "localizer yaw deg | ms/frame median (p95) | paper long m | paper lat m | "
+        "paper heading deg |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in rows:
         p = PAPER_TABLE_I.get(m.get("condition", ""), (math.nan,) * 4)
         band = m.get("nees_band_95") or [math.nan, math.nan]
+        eff = m.get("nees_band_95_effective") or [math.nan, math.nan]
         out.append(
             f"| {name} | {m.get('mode', '')} | {m.get('condition', '') or '-'} | {m['frames']} | "
             f"{m['frames_with_pose']} | {_f(m.get('rmse_horizontal_m'))} | "
             f"{_f(m.get('rmse_along_m'))} | {_f(m.get('rmse_cross_m'))} | "
             f"{_f(m.get('rmse_yaw_deg'))} | {_f(m.get('nees_mean'))} ({_f(band[0])}-"
-            f"{_f(band[1])}) | {_f(m.get('max_horizontal_error_m'))} | "
+            f"{_f(band[1])}) | {_f(m.get('nees_n_effective'), 1)} ({_f(eff[0])}-{_f(eff[1])}) | "
+            f"{_f(m.get('max_horizontal_error_m'))} | "
             f"{_f(100 * m['localizer_success_rate'], 1)} | "
             f"{_f(m.get('localizer_rmse_horizontal_m'))} | {_f(m.get('localizer_rmse_yaw_deg'))} | "
             f"{_f(m.get('per_frame_ms_median'), 1)} ({_f(m.get('per_frame_ms_p95'), 1)}) | "

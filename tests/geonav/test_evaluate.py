@@ -7,7 +7,16 @@ import math
 import numpy as np
 import pytest
 
-from geonav.evaluate import chi2_band_95, error_metrics, json_safe, timing_metrics, truth_at, wrap
+from geonav.evaluate import (
+    chi2_band_95,
+    effective_sample_size,
+    error_metrics,
+    json_safe,
+    nees_values,
+    timing_metrics,
+    truth_at,
+    wrap,
+)
 from geonav.records import GroundTruth
 
 
@@ -75,3 +84,36 @@ def test_timing_and_json_safety() -> None:
         "b": 1.5,
         "c": [3],
     }
+
+
+def test_chi2_band_matches_the_exact_quantiles() -> None:
+    # chi-square(20) 2.5% / 97.5% quantiles 9.591 / 34.170 (tables), over n = 10.
+    lo, hi = chi2_band_95(2, 10)
+    assert lo == pytest.approx(0.9591, rel=0.01) and hi == pytest.approx(3.4170, rel=0.01)
+    # Many frames: the normal band 2 +- 1.96 sqrt(4 / n).
+    lo, hi = chi2_band_95(2, 425)
+    assert lo == pytest.approx(2 - 1.96 * math.sqrt(4 / 425), abs=0.01)
+    assert hi == pytest.approx(2 + 1.96 * math.sqrt(4 / 425), abs=0.01)
+    assert all(math.isnan(v) for v in chi2_band_95(2, 0.5))
+
+
+def test_effective_sample_size_of_correlated_series() -> None:
+    """White noise is worth its length; an AR(1) series with correlation rho is worth
+    N (1 - rho) / (1 + rho), as the variance of its mean says; and the NEES of a
+    correlated 2-D error is worth fewer frames than it has."""
+    rng = np.random.default_rng(3)
+    n = 20_000
+    assert effective_sample_size(rng.normal(size=n)) == pytest.approx(n, rel=0.1)
+    rho = 0.9
+    x = np.zeros(n)
+    for i in range(1, n):
+        x[i] = rho * x[i - 1] + math.sqrt(1 - rho**2) * rng.normal()
+    assert effective_sample_size(x) == pytest.approx(n * (1 - rho) / (1 + rho), rel=0.25)
+    d = np.column_stack([x, np.roll(x, 5000)])
+    z = nees_values(d, np.tile(np.eye(2), (n, 1, 1)))
+    assert z == pytest.approx(np.sum(d * d, axis=1))
+    assert effective_sample_size(z) < n / 5
+    assert effective_sample_size([1.0, 2.0]) == 2.0  # too short to tell
+    assert effective_sample_size(np.full(100, 2.0)) == 100.0  # no spread, nothing to correct
+    # A singular covariance gives NaN, not a crash.
+    assert math.isnan(nees_values(np.ones((1, 2)), np.zeros((1, 2, 2)))[0])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 from collections import Counter
@@ -19,7 +20,7 @@ import pytest
 from geonav.evaluate import METRIC_KEYS, truth_at
 from geonav.grid import GridConfig
 from geonav.map_train import train_map
-from geonav.navigator import NavFrame
+from geonav.navigator import NavFrame, NavigatorConfig
 from geonav.ortho import Orthophoto
 from geonav.path import PathPolyline
 from geonav.refmap import build_map
@@ -108,6 +109,14 @@ def test_online_and_offline_beat_the_fixes_and_stay_consistent(
     cov = np.array([f.cov_enu_m2[:2, :2] for f in fr])  # type: ignore[index]
     nees = np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov), d)
     assert math.isclose(float(nees.mean()), on["nees_mean"], rel_tol=1e-6)
+    # Consecutive frames' NEES are far from independent: the band for the flight's
+    # effective number of frames is wider than the one for all of them.
+    lo, hi = on["nees_band_95"]
+    lo_eff, hi_eff = on["nees_band_95_effective"]
+    assert 1 <= on["nees_n_effective"] < on["frames_with_pose"] / 3
+    assert lo_eff < lo < 2 < hi < hi_eff
+    assert on["nees_in_band_effective"] == bool(lo_eff <= on["nees_mean"] <= hi_eff)
+    assert np.isfinite(on["nees_yaw_mean"]) and on["nees_yaw_mean"] > 0
     # GeoJSON: the map is in UTM, so WGS84 lon/lat, one vertex per pose.
     gj = json.loads((online / "track.geojson").read_text())
     line = gj["features"][0]["geometry"]
@@ -118,6 +127,7 @@ def test_online_and_offline_beat_the_fixes_and_stay_consistent(
     frames = read_nav_frames(online / "frames.jsonl")
     assert [f.frame_index for f in frames] == list(range(n_cam))
     assert sum(f.fix_used for f in frames) == on["fixes_used"]
+    assert on["fixes_at_rest"] == 0  # every fix is used by default, hovering or not
     # geonav eval recomputes the same metrics from the run folder.
     (online / "metrics.json").unlink()
     r = _geonav("eval", online, "-q")
@@ -125,6 +135,33 @@ def test_online_and_offline_beat_the_fixes_and_stay_consistent(
     again = json.loads((online / "metrics.json").read_text())
     assert again["rmse_horizontal_m"] == pytest.approx(on["rmse_horizontal_m"], rel=1e-9)
     assert "Navigation report" in (online / "report.md").read_text()
+
+
+def test_fixes_at_rest_are_used_once_a_second(world: tuple[Path, Path], tmp_path: Path) -> None:
+    """The flight hovers at both ends: with `fix_rest_distance_m` a fix is used there about
+    once a second, the others left out "at rest", each within a second of a used one."""
+    m, flight = world
+    cfg = NavigatorConfig(fix_rest_distance_m=0.05)
+    nav_flight(m, flight, tmp_path / "rest", config=cfg)
+    metrics = json.loads((tmp_path / "rest" / "metrics.json").read_text())
+    frames = read_nav_frames(tmp_path / "rest" / "frames.jsonl")
+    rest = [f for f in frames if f.fix_at_rest]
+    assert len(rest) == metrics["fixes_at_rest"] > 10
+    assert metrics["frames_with_pose"] == len(frames)
+    used_t = np.array([f.t_ns for f in frames if f.fix_used])
+    for f in rest:
+        assert not f.fix_used
+        before = used_t[used_t < f.t_ns]
+        assert len(before) and (f.t_ns - before[-1]) * 1e-9 < 1.0
+    # Moving, every fix is used: the rest are all where the predicted motion is under
+    # 5 cm a frame (hovering, or slowing into or out of a hover: below 1 m/s; the
+    # flight cruises at 2 m/s).
+    gt = Flight.open(flight).read_ground_truth()
+    assert gt is not None
+    v = np.hypot(
+        *[np.interp([f.t_ns for f in rest], gt.t_ns, gt.velocity_world_mps[:, i]) for i in (0, 1)]
+    )
+    assert np.all(v < 1.0)
 
 
 def test_the_rrd_is_real(world: tuple[Path, Path], tmp_path: Path) -> None:
@@ -215,6 +252,30 @@ def test_tolerant_flight_with_unreadable_images_falls_back_to_the_imu(
     assert r.returncode == 0, r.stderr
     met = json.loads((tmp_path / "tol" / "metrics.json").read_text())
     assert met["frames_without_image"] == 10 and met["frames_with_pose"] == 80
+
+
+def test_map_calibrate_recalibrates_and_refuses_bad_input(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    m, flight = world
+    root = tmp_path / "map"
+    shutil.copytree(m, root)
+    r = _geonav("map", "calibrate", root, "--views", "40", "--altitude-spread", "0.3", "-q")
+    assert r.returncode == 0, r.stderr
+    assert "covariance scale" in r.stdout
+    cal = json.loads((root / "manifest.json").read_text())["calibration"]
+    assert cal["views"] == 40 and cal["altitude_spread_m"] == 0.3
+    assert cal["sequence_views"] == 120 and 0 < cal["cov_scale"] < 1
+    for args, what in (
+        ((flight,), "manifest.json"),
+        ((root, "--views", "0"), "at least 1"),
+        ((root, "--altitude-spread", "-1"), ">= 0"),
+        ((root, "--altitude-spread", "100"), "altitude spread"),
+    ):
+        r = _geonav("map", "calibrate", *args)
+        assert r.returncode == 2, (args, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and what in lines[0], (args, r.stderr)
 
 
 def test_bad_input_is_one_line_and_exit_2(world: tuple[Path, Path], tmp_path: Path) -> None:
