@@ -20,15 +20,19 @@ are alike, the more so the less the view moves sideways (the grid's lateral phas
 what the error depends on most). So the calibration also renders sequences as a flight
 sees them (consecutive views a fraction of a grid spacing apart, the window on the
 truth, six conditions) in three sets (`SEQUENCE_SETS`: no, slow and fast sideways
-motion), measures for each the lag-one correlation rho_1
-of the fixes' errors and their sum of correlations out to `SEQUENCE_MAX_LAG_M`,
-kappa = 1 + 2 sum_k rho_k, and fits the model (`fit_error_model`)
+motion), measures for each the correlations of the fixes' errors at every lag out to
+`SEQUENCE_MAX_LAG_M`, and fits the model (`fit_error_model`)
 
     error = white + coloured,  var(coloured) = beta var(error),
     corr(coloured, one step) = exp(-x),  x = a |da| + c |dc|,
 
-da, dc the step along and across the path. The navigator carries the coloured part as
-a state in the graph (`factors.fix_error`) with rho = exp(-x) to the previous used fix.
+da, dc the step along and across the path: (a, c) to the correlations, beta so that
+estimates from windows of consecutive fixes are consistent (`window_nees`). The
+navigator carries the coloured part as a state in the graph (`factors.fix_error`) with
+rho = exp(-x) to the previous used fix.
+
+Every view is taken as a flight takes it: from up to `ALTITUDE_SPREAD_M` off the map's
+altitude, magnified back by a predicted altitude, turned by a predicted heading.
 """
 
 from __future__ import annotations
