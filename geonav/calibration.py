@@ -462,13 +462,11 @@ def fit_error_model(
 
     betas = np.round(np.arange(0.05, BETA_MAX + 1e-9, 0.01), 2)
     fits = [rates_for(float(b)) for b in betas]
-    have_runs = runs is not None and any(len(runs[j]) for j in ok)
-    if not have_runs:
+    sets = [runs[j] for j in ok] if runs is not None else []
+    if not any(sets):
         k = int(np.argmin([c for _, c in fits]))
     else:
-        assert runs is not None  # noqa: S101
         floor = min(c for _, c in fits)
-        sets = [runs[j] for j in ok]
         score = []
         for b, (rates, c) in zip(betas, fits, strict=True):
             if c > LAG_FIT_SLACK * floor + 1e-9:  # does not describe the correlations

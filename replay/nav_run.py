@@ -451,7 +451,7 @@ def nav_run_metrics(
     (``localizer_*``, with the covariance the graph used: the paper's times the map's
     calibrated scale). ``localizer_success_rate`` is the fraction of frames with an
     image whose fix was used (status OK and through the gate) or left out at rest
-    (``fixes_at_rest``, `NavigatorConfig.fix_rest_decorrelation`). Also: NEES band
+    (``fixes_at_rest``, `NavigatorConfig.fix_rest_distance_m`). Also: NEES band
     (for independent frames, and for the NEES series' effective sample size), yaw NEES, the
     fault-recovery counts (frames until the fused error is back under 1 m for 10 frames
     in a row, and until the first used fix), wrong fixes injected / used.
