@@ -46,6 +46,7 @@ KEYS = (
     "rmse_yaw_deg",
     "max_horizontal_error_m",
     "nees_mean",
+    "nees_yaw_mean",
     "nees_band_95",
     "nees_n_effective",
     "nees_band_95_effective",
@@ -91,7 +92,7 @@ def main() -> None:
     angles = tuple(float(x) for x in a.heading_angles.split(",")) if a.heading_angles else None
     loc = LocalizerConfig() if angles is None else LocalizerConfig(heading_angles_deg=angles)
     cfg = NavigatorConfig(localizer=loc, visual_odometry=a.vo)
-    for cond in a.conditions.split(","):
+    for cond in [c for c in a.conditions.split(",") if c]:
         flight = a.work / f"flight_{cond}"
         t0 = time.perf_counter()
         on, off = nav / f"{cond}_online", nav / f"{cond}_offline"
@@ -176,6 +177,8 @@ def _monte_carlo(
         nees = [float(m["nees_mean"]) for m in ms]  # type: ignore[arg-type]
         n_eff = [float(m["nees_n_effective"]) for m in ms]  # type: ignore[arg-type]
         rmse = [float(m["rmse_horizontal_m"]) for m in ms]  # type: ignore[arg-type]
+        nees_yaw = [float(m["nees_yaw_mean"]) for m in ms]  # type: ignore[arg-type]
+        rmse_yaw = [float(m["rmse_yaw_deg"]) for m in ms]  # type: ignore[arg-type]
         band_eff = [m["nees_band_95_effective"] for m in ms]
         pooled = sum(f * z for f, z in zip(frames, nees, strict=True)) / sum(frames)
         lo, hi = chi2_band_95(2, sum(n_eff))
@@ -192,7 +195,14 @@ def _monte_carlo(
                 sum(f * r * r for f, r in zip(frames, rmse, strict=True)) / sum(frames)
             )
             ** 0.5,
+            "nees_yaw_mean_pooled": sum(f * z for f, z in zip(frames, nees_yaw, strict=True))
+            / sum(frames),
+            "rmse_yaw_deg_pooled": (
+                sum(f * r * r for f, r in zip(frames, rmse_yaw, strict=True)) / sum(frames)
+            )
+            ** 0.5,
             "nees_mean_per_flight": nees,
+            "nees_yaw_mean_per_flight": nees_yaw,
             "n_effective_per_flight": n_eff,
             "rmse_horizontal_m_per_flight": rmse,
         }

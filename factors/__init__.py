@@ -31,7 +31,7 @@ from factors.backend import (
 from factors.errors import DegenerateCovarianceError, FactorsError, IndeterminateSystemError
 from factors.fix_error import error_chain, error_prior, fix_with_error
 from factors.imu import ImuNoise, ImuStream, preintegration_params
-from factors.kernel_pose import GateResult, KernelPoseFactor, gate
+from factors.kernel_pose import GateResult, KernelPoseFactor, gate, heading_with_altitude
 from factors.odometry import odometry_factor, planar_odometry_factor
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
@@ -57,6 +57,7 @@ __all__ = [
     "error_prior",
     "fix_with_error",
     "gate",
+    "heading_with_altitude",
     "odometry_factor",
     "planar_odometry_factor",
     "preintegration_params",

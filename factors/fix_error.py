@@ -14,10 +14,15 @@ rho_k is the correlation between this fix's error and the previous fix's (j). Wi
 rho = 0 the pair of factors is one independent fix of covariance P_white + P_coloured;
 with rho = 1 the error is the same as before and the fix says nothing new about the
 position. Every factor here is on an (x, y) error in the world frame, in metres.
+
+A fix may carry several such errors that decorrelate differently (geonav's navigator
+adds a second one, the part views from nearly the same pose share, which repeats at
+rest): `fix_with_error` takes their keys and adds them all, z = t_xy + e_k + w_k + w.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import gtsam
@@ -34,34 +39,41 @@ CHAIN_FLOOR = 1e-6
 
 def fix_with_error(
     pose_key: int,
-    error_key: int,
+    error_key: int | Sequence[int],
     x_m: float,
     y_m: float,
     cov_white_m2: npt.ArrayLike,
     loss: str | None = None,
     loss_k: float = 3.0,
 ) -> gtsam.CustomFactor:
-    """The fix z = (x, y) on a Pose3 (world_T_body) and its error state (a 2-vector).
+    """The fix z = (x, y) on a Pose3 (world_T_body) and its error states (2-vectors).
 
-    Error ``t_xy + e - z``; Jacobians ``[0, R_xy]`` (GTSAM's Pose3 tangent is rotation
-    then body-frame translation) and the identity.
+    Error ``t_xy + sum(e) - z`` over the error keys (one, or several parts of the error
+    that decorrelate differently); Jacobians ``[0, R_xy]`` (GTSAM's Pose3 tangent is
+    rotation then body-frame translation) and the identity for each.
     """
     cov = check_covariance(cov_white_m2, 2, "cov_white_m2")
     noise = robust(gtsam.noiseModel.Gaussian.Covariance(cov), loss, loss_k)
     z = np.array([x_m, y_m], dtype=np.float64)
+    error_keys = [error_key] if isinstance(error_key, int) else list(error_key)
+    if not error_keys:
+        raise ValueError("fix_with_error needs at least one error key")
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: Any) -> FloatArray:
-        pose = values.atPose3(this.keys()[0])
-        e = values.atVector(this.keys()[1])
+        keys = this.keys()
+        pose = values.atPose3(keys[0])
+        out: FloatArray = np.asarray(pose.translation(), dtype=np.float64)[:2] - z
+        for key in keys[1:]:
+            out = out + values.atVector(key)
         if jacobians is not None:
             j = np.zeros((2, 6))
             j[:, 3:6] = pose.rotation().matrix()[0:2, :]
             jacobians[0] = j
-            jacobians[1] = np.eye(2)
-        out: FloatArray = np.asarray(pose.translation(), dtype=np.float64)[:2] + e - z
+            for i in range(1, len(keys)):
+                jacobians[i] = np.eye(2)
         return out
 
-    return gtsam.CustomFactor(noise, [pose_key, error_key], error)
+    return gtsam.CustomFactor(noise, [pose_key, *error_keys], error)
 
 
 def error_chain(

@@ -23,6 +23,12 @@ from position (DESIGN.md: the heading search runs after the position fix), so th
 cross term is zero there anyway. `KernelPoseFactor.exact` is a CustomFactor on
 [x, y, yaw] with the full 3x3 covariance for sources that do correlate them.
 
+`heading_with_altitude` is the yaw part for a map-matching heading that errs with the
+altitude the live image was magnified by (the heading search confuses a small scale
+error with a turn): ``yaw_fix = yaw + k (z_ref - z)``, k measured by the calibration. It
+couples yaw and z, so that fixes erring alike through a slowly varying altitude error
+are not taken as independent evidence on yaw (a Python CustomFactor).
+
 `gate` tests a fix against the predicted pose with a chi-square test of the
 innovation.
 """
@@ -148,6 +154,54 @@ class KernelPoseFactor:
             return e[:dim]
 
         return gtsam.CustomFactor(noise, [key], error)
+
+
+def heading_with_altitude(
+    key: int,
+    yaw_rad: float,
+    sigma_yaw_rad: float,
+    yaw_per_z_rad_per_m: float,
+    z_ref_m: float,
+    loss: str | None = None,
+    loss_k: float = 3.0,
+) -> gtsam.CustomFactor:
+    """A heading fix that errs by k per metre of altitude error: ``yaw + k (z_ref - z)``.
+
+    The fix was taken from an image magnified as if from world z `z_ref_m`; when the body
+    was at z instead, the heading found is off by ``k (z_ref - z)``. The error is
+    ``wrap(yaw(R) + k (z_ref - t_z) - yaw_rad)``; its Jacobian by the body-frame Pose3
+    perturbation [omega, v] is ``[yaw_gradient(R), -k R[2, :]]`` (z moves by the world z
+    row of R for a body-frame translation). With k = 0 it is the yaw of `built_in`'s
+    rotation prior.
+
+    Args:
+        key: The Pose3 key (world_T_body).
+        yaw_rad: The fix's heading, CCW from east [rad].
+        sigma_yaw_rad: Its standard deviation at the true altitude [rad].
+        yaw_per_z_rad_per_m: k [rad/m].
+        z_ref_m: World z the image was magnified to [m].
+        loss: Robust loss ("huber", "cauchy") or None.
+        loss_k: Robust loss scale [sigmas].
+    """
+    values = (yaw_rad, sigma_yaw_rad, yaw_per_z_rad_per_m, z_ref_m)
+    if not all(math.isfinite(v) for v in values) or sigma_yaw_rad <= 0:
+        raise ValueError(f"heading fix needs finite values and sigma > 0, got {values}")
+    noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, sigma_yaw_rad), loss, loss_k)
+    k = float(yaw_per_z_rad_per_m)
+    offset = float(yaw_rad) - k * float(z_ref_m)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: Any) -> FloatArray:
+        pose = values.atPose3(this.keys()[0])
+        rot = pose.rotation()
+        z = float(pose.translation()[2])
+        if jacobians is not None:
+            j = np.zeros((1, 6))
+            j[0, 0:3] = yaw_gradient(rot)
+            j[0, 3:6] = -k * rot.matrix()[2, :]
+            jacobians[0] = j
+        return np.array([wrap_angle(yaw_of(rot) - k * z - offset)])
+
+    return gtsam.CustomFactor(noise, [key], error)
 
 
 # -- gate -------------------------------------------------------------------------------------

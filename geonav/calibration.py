@@ -33,6 +33,21 @@ rho = exp(-x) to the previous used fix.
 
 Every view is taken as a flight takes it: from up to `ALTITUDE_SPREAD_M` off the map's
 altitude, magnified back by a predicted altitude, turned by a predicted heading.
+
+Views from nearly the same pose may share more of their error than that model says (at
+rest a flight sees the same view again and again): for up to `VIEW_PAIRS` of the random
+views a second view is taken `VIEW_PAIR_DISTANCES_M` away (another draw of the sensor
+noise and of the de-rotation error), and what the coloured part leaves of the pairs'
+correlation is fitted as a view part v exp(-d / l) (`fit_view_model`), which the
+navigator carries as a second error state.
+
+The heading search reads a magnification error as a turn: a view magnified as if from
+dz above (or below) its true altitude has its heading off by about k dz. On turku k is
+0.7 deg/m at 40 m, against a heading error of 0.2 deg per fix, and a flight's altitude
+errs slowly, so its headings err together. The random views' predicted altitudes err by
+N(0, `ALTITUDE_PREDICTION_SIGMA_M`); k is fitted on them (`heading_scales`) and stored
+with the heading variance scale given the altitude error, for the navigator to couple
+each heading fix to the altitude state (`factors.kernel_pose.heading_with_altitude`).
 """
 
 from __future__ import annotations
@@ -142,12 +157,26 @@ class FixCalibration:
     (`ALTITUDE_SPREAD_M`) [m]."""
     heading_angles_deg: tuple[float, ...] = ()
     """The heading search the yaw scale was measured with (empty: not recorded) [deg]."""
+    yaw_per_altitude_rad_per_m: float = math.nan
+    """k: a fix's heading errs by k (z_ref - z) when its image was magnified as if from
+    z_ref and taken from z (`heading_scales`) [rad/m]; NaN: not measured."""
+    yaw_var_scale_given_altitude: float = math.nan
+    """The heading variance scale once k (z_ref - z) is taken out (what the navigator
+    uses with the coupling) [-]."""
+    view_fraction: float = math.nan
+    """The part of the fix error variance beyond the coloured one that views from nearly
+    the same pose share (`view_pairs`) [-]; NaN: not measured."""
+    view_length_m: float = math.nan
+    """Motion over which that part decorrelates, exp(-d / this) [m]."""
+    view_pair_corr: tuple[float, ...] = ()
+    """Error correlation of the view pairs at each of `VIEW_PAIR_DISTANCES_M` [-]."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (NaN -> None)."""
         d = asdict(self)
         d["conditions"] = list(self.conditions)
         d["heading_angles_deg"] = list(self.heading_angles_deg)
+        d["view_pair_corr"] = list(self.view_pair_corr)
         return {
             k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()
         }
@@ -201,6 +230,7 @@ def calibrate_fix_covariance(
     sequence_views: int | None = None,
     turn_views: int | None = None,
     altitude_spread_m: float = ALTITUDE_SPREAD_M,
+    view_pairs: int | None = None,
 ) -> FixCalibration:
     """Localize `n` rendered live views and fit the covariance scales (module docstring).
 
@@ -228,6 +258,9 @@ def calibrate_fix_covariance(
             0: none).
         altitude_spread_m: Take the views up to this far above or below the map's
             altitude (`ALTITUDE_SPREAD_M`; 0: at the map's altitude, not magnified) [m].
+        view_pairs: Second views per distance of `VIEW_PAIR_DISTANCES_M` beside the
+            random views, for the view part of the error model (default `n` // 4, at most
+            `VIEW_PAIRS`; fewer than 10: none).
     """
     if not (math.isfinite(altitude_spread_m) and 0.0 <= altitude_spread_m < refmap.altitude_m):
         raise ValueError(
@@ -242,7 +275,9 @@ def calibrate_fix_covariance(
     loc = Localizer(refmap, config=config, threads=threads)
     alt, alt_pred = _altitudes(refmap, np.arange(n), spread, [seed, 8])
     live = live_renderer(refmap, seed, altitude_m=alt)(poses)
-    d2, yaw_z2, err2 = [], [], []
+    d2, err2 = [], []
+    yaw_err, yaw_std, yaw_dz = [], [], []
+    base_err = np.full((n, 2), np.nan)
     accepted = gross = 0
     tangent = path.tangent_yaw_at(stations)
     rng = np.random.default_rng(seed + 7)
@@ -256,9 +291,13 @@ def calibrate_fix_covariance(
             continue
         d2.append(float(d @ np.linalg.solve(fix.cov_xy_m2, d)))
         err2.append(float(d @ d))
+        base_err[i] = d
         if fix.has_heading and fix.std_yaw_rad > 0:
-            yaw_z2.append(float(wrap(fix.yaw_rad - poses[i, 2]) / fix.std_yaw_rad) ** 2)
+            yaw_err.append(float(wrap(fix.yaw_rad - poses[i, 2])))
+            yaw_std.append(float(fix.std_yaw_rad))
+            yaw_dz.append(0.0 if alt is None or alt_pred is None else float(alt_pred[i] - alt[i]))
     nees = float(np.mean(d2)) if d2 else math.nan
+    yaw_scale, yaw_per_z, yaw_scale_given = heading_scales(yaw_err, yaw_std, yaw_dz)
     n_turn = min(n // 2, 300) if turn_views is None else turn_views
     turn_scale = math.nan
     if derotate and n_turn > 0 and d2:
@@ -283,9 +322,18 @@ def calibrate_fix_covariance(
             cross_steps.append(dc)
             steps.append(step)
     beta, rate_a, rate_c = fit_error_model(rhos, steps, cross_steps, runs)
+    n_pairs = min(n // 4, VIEW_PAIRS) if view_pairs is None else view_pairs
+    view_corr: tuple[float, ...] = ()
+    view_fraction = view_length = math.nan
+    if derotate and n_pairs >= 10 and math.isfinite(beta):
+        view_corr, coloured = _view_pairs(
+            refmap, loc, path, poses, stations, base_err, n_pairs, seed, alt, alt_pred,
+            (beta, rate_a, rate_c),
+        )  # fmt: skip
+        view_fraction, view_length = fit_view_model(view_corr, coloured, beta)
     cal = FixCalibration(
         cov_scale=nees / 2.0 if d2 else 1.0,
-        yaw_var_scale=float(np.mean(yaw_z2)) if yaw_z2 else math.nan,
+        yaw_var_scale=yaw_scale,
         nees_raw=nees,
         accepted=accepted,
         gross=gross,
@@ -303,16 +351,23 @@ def calibrate_fix_covariance(
         sequence_views=m if kappas else 0,
         altitude_spread_m=spread,
         heading_angles_deg=tuple(float(a) for a in loc.config.heading_angles_deg),
+        yaw_per_altitude_rad_per_m=yaw_per_z,
+        yaw_var_scale_given_altitude=yaw_scale_given,
+        view_fraction=view_fraction,
+        view_length_m=view_length,
+        view_pair_corr=view_corr,
     )
     logger.info(
-        "calibration: %d/%d accepted, mean NEES %.3f -> covariance scale %.4f, yaw %.3f; "
-        "sequences: rho_1 %s, kappa %s -> beta %.2f, decorrelation %.2f /m along, "
-        "%.1f /m across",
+        "calibration: %d/%d accepted, mean NEES %.3f -> covariance scale %.4f, yaw %.3f "
+        "(%.3f given the altitude error, %.2f deg/m); sequences: rho_1 %s, kappa %s -> "
+        "beta %.2f, decorrelation %.2f /m along, %.1f /m across",
         accepted,
         n,
         nees,
         cal.cov_scale,
         cal.yaw_var_scale,
+        yaw_scale_given,
+        math.degrees(yaw_per_z),
         ", ".join(f"{r:.2f}" for r in rho1),
         ", ".join(f"{k:.2f}" for k in kappas),
         beta,
@@ -320,6 +375,129 @@ def calibrate_fix_covariance(
         rate_c,
     )
     return cal
+
+
+VIEW_PAIR_DISTANCES_M = (0.0, 0.05, 0.1, 0.2, 0.4)
+"""Distances of the second views from random views (`_view_pairs`) [m]."""
+VIEW_PAIRS = 150
+"""Second views per distance by default (at most) [-]."""
+VIEW_SHARED_MAX = 0.8
+"""Most of a fix's error variance the coloured and view parts may carry together [-].
+What is left is white, and bounds how well the graph takes the difference of two
+consecutive fixes to measure the motion between them. On the PCA test world (pairs
+correlated 0.98 at the same pose, beta 0.81) a view part up to 0.98 let fix errors that
+changed along the path read as motion: the velocity erred, and once the gate refused
+the fixes the estimate drifted 5.4 m (with 20% wrong fixes: RMSE 0.79 m, against 0.44 m
+without the view part)."""
+
+
+def _view_pairs(
+    refmap: ReferenceMap,
+    loc: Localizer,
+    path: PathPolyline,
+    poses: FloatArray,
+    stations: FloatArray,
+    base_err: FloatArray,
+    n_pairs: int,
+    seed: int,
+    alt: FloatArray | None,
+    alt_pred: FloatArray | None,
+    model: tuple[float, float, float],
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(error correlation, the coloured model's share of it) of view pairs per distance.
+
+    The first `n_pairs` random views with a fix (not gross) each get a second view
+    d away in a random direction (d in `VIEW_PAIR_DISTANCES_M`; d = 0 is the same pose),
+    under the same condition and altitude but another draw of the sensor noise and of
+    the de-rotation error, as the next frame of a flight at rest or creeping. The
+    coloured share is beta exp(-(a |d_along| + c |d_cross|)) averaged over the pairs.
+    """
+    beta, rate_a, rate_c = model
+    good = np.flatnonzero(np.all(np.isfinite(base_err), axis=1))[:n_pairs]
+    if len(good) < 3:
+        return (), ()
+    rng = np.random.default_rng([seed, 12])
+    tangent = path.tangent_yaw_at(stations[good])
+    corr, coloured = [], []
+    for j, d in enumerate(VIEW_PAIR_DISTANCES_M):
+        phi = rng.uniform(0.0, 2.0 * math.pi, len(good))
+        second = poses[good].copy()
+        second[:, 0] += d * np.cos(phi)
+        second[:, 1] += d * np.sin(phi)
+        which = good % len(CONDITIONS)
+        live = live_renderer(
+            refmap, seed + 31 + j, condition_index=which,
+            altitude_m=None if alt is None else alt[good],
+        )(second)  # fmt: skip
+        offsets = wrap(second[:, 2] - tangent) + np.radians(DEROTATE_SIGMA_DEG) * rng.normal(
+            size=len(good)
+        )
+        pred = None if alt_pred is None else alt_pred[good]
+        e1, e2 = [], []
+        for i, _, err, is_gross in _accepted_fixes(
+            loc, live, second, stations[good], offsets, pred
+        ):
+            if not is_gross:
+                e1.append(base_err[good[i]])
+                e2.append(err)
+        if len(e1) < 3:
+            return (), ()
+        a, b = np.asarray(e1), np.asarray(e2)
+        corr.append(float(np.sum(a * b) / (0.5 * np.sum(a * a + b * b))))
+        rel = phi - tangent
+        x = rate_a * d * np.abs(np.cos(rel)) + rate_c * d * np.abs(np.sin(rel))
+        coloured.append(float(beta * np.mean(np.exp(-x))))
+    return tuple(corr), tuple(coloured)
+
+
+def fit_view_model(
+    corr: tuple[float, ...] | list[float], coloured: tuple[float, ...] | list[float], beta: float
+) -> tuple[float, float]:
+    """(v, l [m]): the view part of the fix error from the pairs' correlations.
+
+    r(d) = corr(d) - coloured(d) is what the coloured model leaves; v = r(0) (clipped to
+    [0, `VIEW_SHARED_MAX` - beta]) and l the length that fits r(d) = v exp(-d / l) at
+    the other distances by least squares. (0, NaN) when the coloured model already
+    explains the pairs (v < 0.05); (NaN, NaN) without pairs.
+    """
+    if not len(corr) or len(corr) != len(coloured) or not math.isfinite(beta):
+        return math.nan, math.nan
+    d = np.asarray(VIEW_PAIR_DISTANCES_M[: len(corr)], dtype=np.float64)
+    r = np.asarray(corr, dtype=np.float64) - np.asarray(coloured, dtype=np.float64)
+    v = float(np.clip(r[0], 0.0, max(0.0, VIEW_SHARED_MAX - beta)))
+    if v < 0.05 or len(d) < 2:
+        return 0.0, math.nan
+    grid = np.geomspace(0.005, 2.0, 400)
+    cost = [float(np.sum((r[1:] - v * np.exp(-d[1:] / ell)) ** 2)) for ell in grid]
+    return v, float(grid[int(np.argmin(cost))])
+
+
+HEADING_MIN_FIXES = 20
+"""Fewest heading fixes that fit the heading's altitude coefficient (`heading_scales`)."""
+
+
+def heading_scales(
+    errors_rad: list[float], std_rad: list[float], dz_m: list[float]
+) -> tuple[float, float, float]:
+    """(yaw variance scale, k [rad/m], yaw variance scale given the altitude error).
+
+    The heading search reads a magnification error as a turn, so a fix's heading error
+    e_i = k dz_i + n_i, dz_i = (altitude the view was magnified to) - (its true altitude).
+    k is the weighted least squares fit of e on dz (weights 1 / sigma_i^2, through the
+    origin); the scales are mean((e / sigma)^2) and mean(((e - k dz) / sigma)^2). NaN
+    for what cannot be fitted (no headings; k and the second scale also without
+    `HEADING_MIN_FIXES` fixes or without altitude errors).
+    """
+    e, sd, dz = (np.asarray(v, dtype=np.float64) for v in (errors_rad, std_rad, dz_m))
+    if not len(e):
+        return math.nan, math.nan, math.nan
+    w = 1.0 / sd**2
+    scale = float(np.mean(w * e**2))
+    sxx = float(np.sum(w * dz**2))
+    if len(e) < HEADING_MIN_FIXES or sxx <= 0.0:
+        return scale, math.nan, math.nan
+    k = float(np.sum(w * e * dz)) / sxx
+    return scale, k, float(np.mean(w * (e - k * dz) ** 2))
 
 
 def _altitudes(
@@ -694,6 +872,11 @@ def stored_calibration(refmap: ReferenceMap) -> FixCalibration | None:
         sequence_views=int(d.get("sequence_views", 0)),
         altitude_spread_m=float(d.get("altitude_spread_m") or 0.0),
         heading_angles_deg=tuple(float(v) for v in d.get("heading_angles_deg") or ()),
+        yaw_per_altitude_rad_per_m=num("yaw_per_altitude_rad_per_m"),
+        yaw_var_scale_given_altitude=num("yaw_var_scale_given_altitude"),
+        view_fraction=num("view_fraction"),
+        view_length_m=num("view_length_m"),
+        view_pair_corr=tuple(float(v) for v in d.get("view_pair_corr") or ()),
     )
 
 

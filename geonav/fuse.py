@@ -48,12 +48,13 @@ import itertools
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
 import numpy.typing as npt
-from gtsam.symbol_shorthand import B, E, V, X
+from gtsam.symbol_shorthand import B, E, V, W, X
 from tqdm import tqdm
 
 from factors.alignment import imu_informative, solve_heading, track_heading
@@ -75,7 +76,7 @@ from factors.imu import (
     combined_imu_factor,
     preintegration_params,
 )
-from factors.kernel_pose import KernelPoseFactor, chi2_quantile, gate
+from factors.kernel_pose import KernelPoseFactor, chi2_quantile, gate, heading_with_altitude
 from factors.noise_models import (
     ROBUST_LOSSES,
     position_cov_enu,
@@ -99,6 +100,9 @@ FloatArray = npt.NDArray[np.float64]
 I64Array = npt.NDArray[np.int64]
 
 MODES = ("online", "offline")
+FIX_WHITE_MIN = 0.02
+"""Least white part of a fix's covariance beside its error states (keeps the fix factor
+regular when the states carry nearly all of it) [-]."""
 """What `fuse_fixes` can do."""
 ONLINE_BACKENDS = ("fixed_lag", "isam2")
 """Online back ends."""
@@ -184,6 +188,12 @@ class FuseConfig:
     """For fixes with a correlation to their predecessor (the fix table's ``rho_prev``):
     the part of the fix covariance carried by the error state (`factors.fix_error`); the
     rest is white [-]."""
+    fix_view_fraction: float = 0.0
+    """For fixes that also have a view correlation (the fix table's ``rho_view_prev``):
+    the part of the fix covariance carried by a second error state, the one two views
+    share when taken from nearly the same pose (it decorrelates within centimetres of
+    motion; at rest, repeated views repeat it); the rest (at least `FIX_WHITE_MIN` of
+    it) is white, the sensor noise [-]."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.keyframe_dt_s) and self.keyframe_dt_s > 0):
@@ -198,6 +208,9 @@ class FuseConfig:
             raise ValueError(f"gate_probability must be in (0, 1), got {self.gate_probability}")
         if not self.altitude_sigma_m > 0:
             raise ValueError(f"altitude_sigma_m must be > 0, got {self.altitude_sigma_m}")
+        for name in ("fix_coloured_fraction", "fix_view_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
         if not 0.0 < self.fix_coloured_fraction < 1.0:
             raise ValueError(
                 f"fix_coloured_fraction must be in (0, 1), got {self.fix_coloured_fraction!r}"
@@ -301,6 +314,9 @@ class GrowingFixes:
         "std_z_m",
         "cov_xy_m2",
         "rho_prev",
+        "rho_view_prev",
+        "yaw_per_z_rad_per_m",
+        "yaw_z_ref_m",
     )
 
     def __init__(self, capacity: int = 1024) -> None:
@@ -333,11 +349,18 @@ class GrowingFixes:
         z_m: float = math.nan,
         std_z_m: float = math.nan,
         rho_prev: float = math.nan,
+        yaw_per_z_rad_per_m: float = math.nan,
+        yaw_z_ref_m: float = math.nan,
+        rho_view_prev: float = math.nan,
     ) -> int:
         """Add a fix; returns its row.
 
         `rho_prev`: the correlation of its error with the previous used fix's, which the
         fuser then carries as a state (`factors.fix_error`); NaN: an independent fix.
+        `rho_view_prev`: the same for the part of the error views from nearly the same
+        pose share (`FuseConfig.fix_view_fraction`); NaN: none.
+        `yaw_per_z_rad_per_m`, `yaw_z_ref_m`: the heading errs by k (z_ref - z) with the
+        body's z (`factors.kernel_pose.heading_with_altitude`); NaN: it does not.
         """
         if self._n == len(self._t):
             cap = 2 * len(self._t)
@@ -361,6 +384,9 @@ class GrowingFixes:
             "z_m": z_m,
             "std_z_m": std_z_m,
             "rho_prev": rho_prev,
+            "rho_view_prev": rho_view_prev,
+            "yaw_per_z_rad_per_m": yaw_per_z_rad_per_m,
+            "yaw_z_ref_m": yaw_z_ref_m,
         }
         for c, v in row.items():
             self._cols[c][i] = v
@@ -411,6 +437,8 @@ class _Fuser:
         # fix error states (`factors.fix_error`): the newest (keyframe, t_ns), all keys
         self._e_prev: tuple[int, int] | None = None
         self._e_keys: set[int] = set()
+        self._w_prev: tuple[int, int] | None = None  # the view error states, the same
+        self._w_keys: set[int] = set()
 
     # -- factors ---------------------------------------------------------------------------
 
@@ -460,9 +488,10 @@ class _Fuser:
             if rho is None:
                 g.add(parts[0])
             else:
-                self._error_state(g, k, kf.t_ns, fix, rho)
+                self._error_state(g, k, kf.t_ns, fix, rho, self._rho_prev(kf.fix, "rho_view_prev"))
+            heading = self._heading_with_altitude(X(k), kf.fix, robust)
             for factor in parts[1:]:  # heading
-                g.add(factor)
+                g.add(factor if heading is None else heading)
             z, sz = float(self.fixes.z_m[kf.fix]), float(self.fixes.std_z_m[kf.fix])
             if math.isfinite(z):
                 g.add(altitude_factor(X(k), z, sz))
@@ -471,40 +500,82 @@ class _Fuser:
             g.add(altitude_factor(X(k), alt, self.cfg.altitude_sigma_m))
         return g
 
-    def _rho_prev(self, i: int) -> float | None:
+    def _heading_with_altitude(self, key: int, i: int, robust: bool) -> gtsam.CustomFactor | None:
+        """Fix i's heading coupled to z when the table says it errs with the altitude."""
+        f = self.fixes
+        k_col, z_col = getattr(f, "yaw_per_z_rad_per_m", None), getattr(f, "yaw_z_ref_m", None)
+        if k_col is None or z_col is None:
+            return None
+        k, z_ref, yaw = float(k_col[i]), float(z_col[i]), float(f.yaw_rad[i])
+        if not (math.isfinite(k) and math.isfinite(z_ref) and math.isfinite(yaw)) or k == 0.0:
+            return None
+        loss = self.cfg.fix_loss if robust else None
+        sigma = float(f.std_yaw_rad[i])
+        return heading_with_altitude(key, yaw, sigma, k, z_ref, loss, self.cfg.fix_loss_k)
+
+    def _rho_prev(self, i: int, column: str = "rho_prev") -> float | None:
         """Fix i's error correlation with the previous used fix, or None (independent)."""
-        col = getattr(self.fixes, "rho_prev", None)
+        col = getattr(self.fixes, column, None)
         if col is None:
             return None
         rho = float(col[i])
         return min(1.0, max(0.0, rho)) if math.isfinite(rho) else None
 
-    def _chained(self, t_ns: int) -> bool:
+    def _chained(self, t_ns: int, prev: tuple[int, int] | None) -> bool:
         """Is there a previous error state a fix at `t_ns` chains to (inside half the lag)?"""
-        prev = self._e_prev
         return prev is not None and (t_ns - prev[1]) * 1e-9 < 0.5 * self.cfg.fixed_lag.lag_s
 
     def _error_state(
-        self, g: gtsam.NonlinearFactorGraph, k: int, t_ns: int, fix: KernelPoseFactor, rho: float
+        self,
+        g: gtsam.NonlinearFactorGraph,
+        k: int,
+        t_ns: int,
+        fix: KernelPoseFactor,
+        rho: float,
+        rho_view: float | None = None,
     ) -> None:
-        """The fix as z = t_xy + e_k + white, e_k chained to the previous error state."""
+        """The fix as z = t_xy + e_k (+ w_k) + white, each state chained to its previous one."""
         cov = np.asarray(fix.cov, dtype=np.float64)[0:2, 0:2]
         beta = self.cfg.fix_coloured_fraction
-        prev = self._e_prev
+        keys = [self._chain(g, E, k, t_ns, rho, beta * cov, "_e_prev", self._e_keys)]
+        white = 1.0 - beta
+        if rho_view is not None:
+            view = min(self.cfg.fix_view_fraction, max(0.0, white - FIX_WHITE_MIN))
+            if view > 0.0:
+                w_key = self._chain(g, W, k, t_ns, rho_view, view * cov, "_w_prev", self._w_keys)
+                keys.append(w_key)
+                white -= view
+        g.add(fix_with_error(X(k), keys, fix.x_m, fix.y_m, white * cov, fix.loss, fix.loss_k))
+
+    def _chain(
+        self,
+        g: gtsam.NonlinearFactorGraph,
+        symbol: Callable[[int], int],
+        k: int,
+        t_ns: int,
+        rho: float,
+        cov: FloatArray,
+        prev_attr: str,
+        keys: set[int],
+    ) -> int:
+        """Add the error state symbol(k), chained to the previous one (or a prior)."""
+        prev = getattr(self, prev_attr)
         # The previous error must still be in the smoother's window (half the lag: safe).
-        if prev is None or not self._chained(t_ns) or rho <= 0.0:
-            g.add(error_prior(E(k), beta * cov))
+        if prev is None or not self._chained(t_ns, prev) or rho <= 0.0:
+            g.add(error_prior(symbol(k), cov))
         else:
-            g.add(error_chain(E(k), E(prev[0]), rho, beta * cov))
-        g.add(fix_with_error(X(k), E(k), fix.x_m, fix.y_m, (1 - beta) * cov, fix.loss, fix.loss_k))
-        self._e_prev = (k, int(t_ns))
-        self._e_keys.add(k)
+            g.add(error_chain(symbol(k), symbol(prev[0]), rho, cov))
+        setattr(self, prev_attr, (k, int(t_ns)))
+        keys.add(k)
+        return int(symbol(k))
 
     def _stamps(self, k: int, t_ns: int) -> dict[int, float]:
         t = (t_ns - self.t0_ns) * 1e-9
         out = {X(k): t, V(k): t, B(k): t}
         if k in self._e_keys:
             out[E(k)] = t
+        if k in self._w_keys:
+            out[W(k)] = t
         return out
 
     def _values(
@@ -516,6 +587,8 @@ class _Fuser:
         v.insert(B(k), bias)
         if k in self._e_keys:
             v.insert(E(k), np.zeros(2))
+        if k in self._w_keys:
+            v.insert(W(k), np.zeros(2))
         return v
 
     def _new_pim(self, bias: gtsam.imuBias.ConstantBias) -> gtsam.PreintegratedCombinedMeasurements:
@@ -705,6 +778,8 @@ class _Fuser:
             values.insert(B(k), solved.atConstantBias(B(k)))
             if k in self._e_keys:
                 values.insert(E(k), solved.atVector(E(k)))
+            if k in self._w_keys:
+                values.insert(W(k), solved.atVector(W(k)))
             fk = gtsam.NonlinearFactorGraph(factors[k])
             if k == 0:
                 fk.push_back(priors)

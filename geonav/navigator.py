@@ -50,7 +50,7 @@ import numpy.typing as npt
 
 from factors.imu import ImuNoise
 from factors.noise_models import position_cov_enu, xyyaw_cov_enu
-from geonav.calibration import fix_kappa, stored_calibration, turn_factor
+from geonav.calibration import DEROTATE_SIGMA_DEG, fix_kappa, stored_calibration, turn_factor
 from geonav.errors import GeonavError
 from geonav.frame_records import FixStatus, LocalizerFix
 from geonav.fuse import FuseConfig, GrowingFixes, _Fuser, _Keyframe
@@ -68,6 +68,13 @@ NAV_RECORD_VERSION = 1
 """Version of `NavFrame.to_json`."""
 FIX_COLOURED_FRACTION = 0.9
 """Correlated part of the fix error for maps calibrated without sequences [-]."""
+Scaled = tuple[FloatArray, float, float, float, float]
+"""A fix as the graph takes it: xy cov, yaw, yaw sigma, rho_prev, rho_view."""
+DITHER_SEED = 2024
+"""Seed of the de-rotation dither (`NavigatorConfig.heading_dither_deg`)."""
+FIX_VIEW_LENGTH_M = 0.1
+"""Motion over which the view part of a fix's error decorrelates, for maps calibrated
+without view pairs [m]."""
 FIX_CORRELATION_M = 0.3
 """Fix error correlation length for maps calibrated without sequences [m] (the lag-one
 correlation of fix errors half a metre apart is 0.1-0.4 on the demo and turku flights)."""
@@ -153,6 +160,18 @@ class NavigatorConfig:
     map's calibration, else `FIX_COLOURED_FRACTION`."""
     fix_rho_max: float = 0.9
     """Largest correlation of a fix's error state with the previous one [-]."""
+    fix_view_fraction: float | None = None
+    """The part of a fix's error variance that views from nearly the same pose share
+    beyond the correlated part (what the calibration's white part is, but for
+    `FuseConfig.FIX_WHITE_MIN` of sensor noise); carried as a second error state that
+    decorrelates over `fix_view_length_m` of motion: at rest, repeated views repeat
+    their error, and taken as white they made hovers overconfident. None: the map's
+    calibration (`FixCalibration.view_fraction`), else 0 (no view state) [-]."""
+    fix_view_length_m: float | None = None
+    """Motion over which the view part decorrelates: rho = exp(-moved / this) [m]. None:
+    the map's calibration, else `FIX_VIEW_LENGTH_M`."""
+    fix_view_rho_max: float = 0.999
+    """Largest correlation of a fix's view state with the previous one [-]."""
     fix_inflation_max: float = 50.0
     """Largest factor on a fix's covariance for its correlation (`fix_error_state`) [-]."""
     fix_rest_distance_m: float = 0.0
@@ -173,6 +192,15 @@ class NavigatorConfig:
     smaller, which biases the fix. Measured on the demo map, a flight whose altitude
     wanders by up to 3 m: fused online RMSE 0.41 m and NEES 31 without, 0.12 m and 3.7
     with it [-]."""
+    heading_altitude_coupling: bool = True
+    """Take a fix's heading as erring by k (z_ref - z) with the body's altitude z, z_ref
+    the one its image was magnified to (`factors.kernel_pose.heading_with_altitude`), k
+    from the map's calibration (`FixCalibration.yaw_per_altitude_rad_per_m`; without it,
+    independent headings). The heading search reads a scale error as a turn: on turku,
+    0.7 deg per metre at 40 m, and a flight's altitude errs slowly, so its headings err
+    together. Measured over 18 turku flights (`bench/turku_nav.py --monte-carlo 18`),
+    the fused yaw NEES went from 3.59 online and 7.77 offline to 2.49 and 5.32 with the
+    coupling (1.67 and 3.68 with the dither as well)."""
     fix_error_state: bool = True
     """Carry the fixes' correlated error as a Gauss-Markov state in the graph
     (`factors.fix_error`, rho = exp(-x) to the previous used fix). Otherwise, and always
@@ -186,6 +214,16 @@ class NavigatorConfig:
     derotate: bool = True
     """Turn the live image by the predicted heading's offset from the path tangent before
     localizing (the references look along the tangent; in turns the two differ)."""
+    heading_dither_deg: float = DEROTATE_SIGMA_DEG
+    """Add N(0, this) to each de-rotation (a fresh draw per frame, seeded: runs repeat)
+    [deg]; 0: none. The heading search resolves about half a degree (the paper's
+    estimator moves in half steps of its 1 deg rotations), and a flight's predicted
+    heading errs slowly, by about 0.1 deg: de-rotated by it, consecutive views fall on
+    the same step and their headings err together. A dither larger than that error makes
+    them err independently (subtractive dither: the fix's heading includes the turn it
+    was given), as the calibration's views are taken (`DEROTATE_SIGMA_DEG`). Over 18
+    turku flights, with the coupling to the altitude: the fused yaw NEES 2.49 -> 1.67
+    online and 5.32 -> 3.68 offline, its RMSE 0.109 -> 0.095 deg online."""
     derotate_max_sigma_rad: float = math.radians(3.0)
     """... only while the predicted heading's sigma is below this [rad] ..."""
     derotate_max_rad: float = math.radians(45.0)
@@ -415,6 +453,11 @@ class Navigator:
                 ",".join(f"{a:g}" for a in cal.heading_angles_deg),
                 ",".join(f"{a:g}" for a in angles),
             )
+        self.yaw_per_z_rad_per_m = math.nan
+        if cfg.heading_altitude_coupling and cal is not None:
+            k, given = cal.yaw_per_altitude_rad_per_m, cal.yaw_var_scale_given_altitude
+            if math.isfinite(k) and math.isfinite(given):
+                self.yaw_per_z_rad_per_m, yaw_cal = k, given
         self.yaw_var_scale = cfg.yaw_var_scale or (yaw_cal if math.isfinite(yaw_cal) else 1.0)
         model = (math.nan, math.nan, math.nan)
         if cal is not None:
@@ -428,6 +471,15 @@ class Navigator:
         self.fix_decorrelation_per_m = cfg.fix_decorrelation_per_m or model[:2]
         self.fix_coloured_fraction = cfg.fix_coloured_fraction or model[2]
         self.turn_scale_rad = cal.turn_scale_rad if cal is not None else math.nan
+        view_cal = (cal.view_fraction, cal.view_length_m) if cal is not None else (0.0, math.nan)
+        self.fix_view_fraction = (
+            cfg.fix_view_fraction
+            if cfg.fix_view_fraction is not None
+            else (view_cal[0] if math.isfinite(view_cal[0]) else 0.0)
+        )
+        self.fix_view_length_m = cfg.fix_view_length_m or (
+            view_cal[1] if math.isfinite(view_cal[1]) and view_cal[1] > 0 else FIX_VIEW_LENGTH_M
+        )
         extrinsic = None
         if body_T_imu is not None:
             extrinsic = gtsam.Pose3(np.asarray(body_T_imu, dtype=np.float64).reshape(4, 4))
@@ -437,7 +489,11 @@ class Navigator:
         if altitude is None:
             self._fix_z = (float(refmap.altitude_m), cfg.fix_z_sigma_m)
         self.fixes = GrowingFixes()
-        fuse_cfg = replace(cfg.fuse, fix_coloured_fraction=self.fix_coloured_fraction)
+        fuse_cfg = replace(
+            cfg.fuse,
+            fix_coloured_fraction=self.fix_coloured_fraction,
+            fix_view_fraction=self.fix_view_fraction,
+        )
         self.fuser = _Fuser(imu, self.fixes, altitude, imu_noise, fuse_cfg, extrinsic, keep_graph)
         self.keep_graph = keep_graph
         self._keyframes: list[_Keyframe] = []  # all solved keyframes (offline only)
@@ -447,6 +503,7 @@ class Navigator:
         self._first_t_ns: int | None = None
         self._misses = 0  # frames without a usable fix since start / last fix
         self._rng = np.random.default_rng(self.faults.seed)
+        self._dither_rng = np.random.default_rng(DITHER_SEED)
         self._last_pushed_ns: int | None = None
         self._last_fix: LocalizerFix | None = None  # the newest fix given to the graph
         self._last_used_ns: int | None = None  # time of the newest fix the graph took
@@ -537,16 +594,19 @@ class Navigator:
         return min(self.config.fix_inflation_max, fix_kappa(x, self.fix_coloured_fraction))
 
     def _scaled(
-        self, fix: LocalizerFix, x: float | None = None
-    ) -> tuple[FloatArray, float, float, float] | None:
-        """The fix as the graph takes it (xy cov, yaw, yaw sigma, rho_prev), or None.
+        self, fix: LocalizerFix, x: float | None = None, moved_m: float | None = None
+    ) -> Scaled | None:
+        """The fix as the graph takes it (xy cov, yaw, yaw sigma, rho_prev, rho_view) or None.
 
         None when it cannot be used. `x` is its decorrelation from the previous used fix
-        (`_decorrelation`). The position covariance grows with the de-rotation angle
-        (`geonav.calibration.turn_factor`). With `fix_error_state` the position's
-        correlation is carried as a state (rho_prev = min(exp(-x), `fix_rho_max`), 0
-        when unknown); otherwise, and always for the heading, the variance is multiplied
-        by the sum of the correlations with its predecessors (`_kappa`; rho_prev NaN).
+        (`_decorrelation`), `moved_m` the predicted distance from it (None: unknown). The
+        view part of the error is chained with rho_view = exp(-moved / `view_length_m`)
+        (0 when unknown; NaN without the view model). The position covariance grows with
+        the de-rotation angle (`geonav.calibration.turn_factor`). With `fix_error_state`
+        the position's correlation is carried as a state (rho_prev = min(exp(-x),
+        `fix_rho_max`), 0 when unknown); otherwise, and always for the heading, the
+        variance is multiplied by the sum of the correlations with its predecessors
+        (`_kappa`; rho_prev NaN).
         """
         cfg = self.config
         kappa = self._kappa(x)
@@ -569,7 +629,12 @@ class Navigator:
             )
         else:
             yaw, std_yaw = math.nan, math.nan
-        return cov, yaw, std_yaw, rho
+        rho_view = math.nan
+        if cfg.fix_error_state and self.fix_view_fraction > 0:
+            rho_view = 0.0
+            if moved_m is not None:
+                rho_view = min(cfg.fix_view_rho_max, math.exp(-moved_m / self.fix_view_length_m))
+        return cov, yaw, std_yaw, rho, rho_view
 
     def _consistent(self, a: LocalizerFix, b: LocalizerFix) -> bool:
         """Could the vehicle have been at fix a and then at fix b?"""
@@ -623,6 +688,9 @@ class Navigator:
 
         # 2. window, 3. localize
         station, search_half, how, pred_xy, sigma_along, yaw_offset = self._window(t_ns, pred)
+        cfg = self.config
+        if pred is not None and cfg.derotate and cfg.heading_dither_deg > 0:
+            yaw_offset += math.radians(cfg.heading_dither_deg) * float(self._dither_rng.normal())
         nf.search, nf.predicted_xy, nf.predicted_sigma_along_m = how, pred_xy, sigma_along
         nf.search_half_m = search_half
         ta = time.perf_counter()
@@ -642,7 +710,8 @@ class Navigator:
         if nf.fix is not None and nf.fix.status is FixStatus.OK:
             x = self._decorrelation(t_ns, pred)
             nf.fix_inflation = self._kappa(x)
-            scaled = self._scaled(nf.fix, x)
+            motion = self._motion(t_ns, pred)
+            scaled = self._scaled(nf.fix, x, None if motion is None else math.hypot(*motion))
             if scaled is not None and self._at_rest(t_ns, pred):
                 nf.fix_at_rest, scaled = True, None
 
@@ -705,16 +774,26 @@ class Navigator:
             done.append(nf)
         return done
 
-    def _add_fix(self, fix: LocalizerFix, scaled: tuple[FloatArray, float, float, float]) -> int:
-        cov, yaw, std_yaw, rho = scaled
+    def _add_fix(self, fix: LocalizerFix, scaled: Scaled) -> int:
+        cov, yaw, std_yaw, rho, rho_view = scaled
+        k = self.yaw_per_z_rad_per_m
         return self.fixes.append(
-            fix.t_ns, fix.world_xy, cov, yaw, std_yaw, *self._fix_z, rho_prev=rho
+            fix.t_ns,
+            fix.world_xy,
+            cov,
+            yaw,
+            std_yaw,
+            *self._fix_z,
+            rho_prev=rho,
+            rho_view_prev=rho_view,
+            yaw_per_z_rad_per_m=k,
+            yaw_z_ref_m=float(fix.scale) * self.refmap.altitude_m if math.isfinite(k) else math.nan,
         )
 
     def _push(
         self,
         nf: NavFrame,
-        scaled: tuple[FloatArray, float, float, float] | None,
+        scaled: Scaled | None,
         pred: Any | None,
         odometry: tuple[float, float, float, FloatArray] | None,
     ) -> list[NavFrame]:

@@ -275,9 +275,12 @@ def _cmd_map_calibrate(args: argparse.Namespace) -> None:
     assert cal is not None  # noqa: S101 (strict)
     print(
         f"{args.map}: {cal.accepted}/{cal.views} fixes accepted, covariance scale "
-        f"{cal.cov_scale:.4g}, heading variance scale {cal.yaw_var_scale:.3g}; error model: "
+        f"{cal.cov_scale:.4g}, heading variance scale {cal.yaw_var_scale:.3g} "
+        f"({cal.yaw_var_scale_given_altitude:.3g} given the altitude error, "
+        f"{math.degrees(cal.yaw_per_altitude_rad_per_m):.2f} deg/m); error model: "
         f"beta {cal.coloured_fraction:.2f}, decorrelation {cal.decorrelation_along_per_m:.2f} "
-        f"/m along, {cal.decorrelation_cross_per_m:.1f} /m across"
+        f"/m along, {cal.decorrelation_cross_per_m:.1f} /m across, view part "
+        f"{cal.view_fraction:.2f} over {cal.view_length_m:.2f} m"
     )
 
 
@@ -618,7 +621,8 @@ def build_parser() -> argparse.ArgumentParser:
         "stations under the six lighting conditions with sensor effects, taken from up to "
         "--altitude-spread off the map's altitude; localize them as the navigator does and "
         "store in MAP's manifest the covariance scale that makes their NEES right, the "
-        "heading variance scale, and the model of how consecutive fixes' errors correlate "
+        "heading variance scale and how the heading errs with the altitude, and the model of "
+        "how consecutive fixes' errors correlate "
         "(from sequences of views as a flight sees them). geonav map train runs this at the "
         "end; run it again after changing the map's codes or to calibrate with more views.",
     )

@@ -11,7 +11,13 @@ from gtsam.utils.numerical_derivative import numericalDerivative11
 from scipy.stats import chi2
 
 from factors.errors import DegenerateCovarianceError
-from factors.kernel_pose import KernelPoseFactor, chi2_cdf, chi2_quantile, gate
+from factors.kernel_pose import (
+    KernelPoseFactor,
+    chi2_cdf,
+    chi2_quantile,
+    gate,
+    heading_with_altitude,
+)
 from factors.noise_models import wrap_angle, yaw_of
 
 KEY = gtsam.symbol("x", 7)
@@ -98,6 +104,41 @@ def test_exact_factor_jacobian_matches_numerical_derivative() -> None:
 
             num = numericalDerivative11(err, pose)
             assert np.allclose(whiten.Whiten(num), jac, atol=1e-6)
+
+
+def test_heading_with_altitude_jacobian_matches_numerical_derivative() -> None:
+    rng = np.random.default_rng(4)
+    for yaw in (math.pi - 1e-3, -math.pi + 1e-3, 0.7, -2.2):
+        pose = gtsam.Pose3(
+            gtsam.Rot3.Ypr(yaw, rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5)),
+            rng.normal(0, 20, 3),
+        )
+        factor = heading_with_altitude(KEY, -yaw, 0.01, 0.013, 41.0)
+        jac = factor.linearize(values_of(pose)).jacobian()[0]
+
+        def err(p: gtsam.Pose3, f: gtsam.CustomFactor = factor) -> np.ndarray:
+            return np.asarray(f.unwhitenedError(values_of(p)))
+
+        num = numericalDerivative11(err, pose)
+        assert np.allclose(num / 0.01, jac, atol=1e-6)
+
+
+def test_heading_with_altitude_is_the_heading_off_by_k_per_metre() -> None:
+    # The body at z = 39.5 m, the image magnified as if from 40 m: a fix erring by
+    # k * 0.5 m is exact, and the error is zero there and only there.
+    k, sigma = 0.013, 0.004
+    pose = tilted(0.3, (10.0, -5.0, 39.5))
+    exact = heading_with_altitude(KEY, 0.3 + k * 0.5, sigma, k, 40.0)
+    assert exact.error(values_of(pose)) == pytest.approx(0.0, abs=1e-18)
+    plain = heading_with_altitude(KEY, 0.3 + k * 0.5, sigma, 0.0, 40.0)
+    assert 2 * plain.error(values_of(pose)) == pytest.approx((k * 0.5 / sigma) ** 2)
+    # k = 0: the built-in yaw prior's error (roll and pitch as its reference)
+    fix = KernelPoseFactor(10.0, -5.0, 0.35, np.diag([1.0, 1.0, sigma**2]))
+    yaw_prior = fix.built_in(KEY, pose.rotation())[1]
+    none = heading_with_altitude(KEY, 0.35, sigma, 0.0, 40.0)
+    assert none.error(values_of(pose)) == pytest.approx(yaw_prior.error(values_of(pose)))
+    with pytest.raises(ValueError, match="sigma > 0"):
+        heading_with_altitude(KEY, 0.3, 0.0, k, 40.0)
 
 
 def test_position_only_fix_is_one_translation_prior() -> None:

@@ -16,7 +16,9 @@ from geonav.calibration import (
     _altitudes,
     calibrate_fix_covariance,
     fit_error_model,
+    fit_view_model,
     fix_kappa,
+    heading_scales,
     store_calibration,
     store_cross_date_scale,
     stored_calibration,
@@ -79,6 +81,48 @@ def test_stored_calibration_has_the_correlation_model(pca_map: Path) -> None:
     assert 0 < cal.coloured_fraction <= 0.95 and len(cal.sequence_rho1) == 3
     # The de-rotation growth was measured (PCA codes lose accuracy in turns).
     assert 0 < cal.turn_scale_rad
+    # and the heading's altitude coefficient, with the variance it leaves
+    assert np.isfinite(cal.yaw_per_altitude_rad_per_m)
+    assert 0 < cal.yaw_var_scale_given_altitude <= cal.yaw_var_scale
+    # and the view pairs, one correlation per distance, with the part they leave
+    assert len(cal.view_pair_corr) == 5 and all(np.isfinite(cal.view_pair_corr))
+    assert 0 <= cal.view_fraction <= 1 - cal.coloured_fraction
+
+
+def test_view_model_fit_recovers_the_view_part() -> None:
+    """Pair correlations made from a known (v, l) beside a coloured share come back."""
+    from geonav.calibration import VIEW_PAIR_DISTANCES_M
+
+    d = np.asarray(VIEW_PAIR_DISTANCES_M)
+    coloured = 0.2 * np.exp(-2.0 * d)
+    corr = coloured + 0.5 * np.exp(-d / 0.15)
+    v, ell = fit_view_model(list(corr), list(coloured), 0.2)
+    assert v == pytest.approx(0.5, abs=1e-9) and ell == pytest.approx(0.15, rel=0.03)
+    # explained by the coloured part already (turku: the pairs correlate less than beta)
+    v0, ell0 = fit_view_model(list(coloured - 0.1), list(coloured), 0.6)
+    assert v0 == 0.0 and np.isnan(ell0)
+    # never more than VIEW_SHARED_MAX with the coloured part
+    assert fit_view_model([1.0] * len(d), [0.0] * len(d), 0.3)[0] == pytest.approx(0.5)
+    assert fit_view_model([1.0] * len(d), [0.0] * len(d), 0.85)[0] == 0.0
+    assert all(np.isnan(fit_view_model([], [], 0.3)))
+
+
+def test_heading_scales_recover_the_altitude_coefficient() -> None:
+    """Heading errors k dz + n with known k and sigmas: k and both scales come back."""
+    rng = np.random.default_rng(2)
+    n, k = 4000, math.radians(0.7)
+    dz = rng.normal(0, 0.2, n)
+    sd = rng.uniform(0.002, 0.006, n)  # the fixes' own sigmas, twice the true errors
+    e = k * dz + 0.5 * sd * rng.normal(size=n)
+    scale, k_fit, given = heading_scales(list(e), list(sd), list(dz))
+    assert k_fit == pytest.approx(k, rel=0.05)
+    assert given == pytest.approx(0.25, rel=0.06)
+    expected = 0.25 + float(np.mean((k * dz / sd) ** 2))
+    assert scale == pytest.approx(expected, rel=0.06)
+    # at the map's altitude (dz = 0) and with too few fixes there is no k
+    assert np.isnan(heading_scales(list(e), list(sd), [0.0] * n)[1])
+    assert np.isnan(heading_scales(list(e[:5]), list(sd[:5]), list(dz[:5]))[1])
+    assert all(np.isnan(heading_scales([], [], [])))
 
 
 def _model_runs(

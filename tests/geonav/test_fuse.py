@@ -282,6 +282,87 @@ def test_fix_yaw_starts_at_once_and_outliers_are_gated(sim: SimFlight) -> None:
     assert np.degrees(np.sqrt(np.mean(yaw_err**2))) < 1.0
 
 
+def test_headings_erring_with_the_altitude_are_coupled_to_z(sim: SimFlight) -> None:
+    # Heading fixes off by k (z_ref - z): their images magnified as if from z_ref, which
+    # errs slowly (0.3 m + 0.4 m sin). Taken as independent, the fused yaw follows that
+    # error with a small claimed sigma; coupled to the barometer's z, it does not.
+    from geonav.fuse import GrowingFixes
+
+    t_end = 60e9
+    k, sigma = math.radians(0.7), 0.002  # rad/m, rad
+    keep = sim.fixes.t_ns < t_end
+    t = sim.fixes.t_ns[keep]
+    xy = np.column_stack([sim.fixes.x_m, sim.fixes.y_m])[keep]
+    z_true = sim.traj.world_t_body(t * 1e-9)[:, 2]
+    dz = 0.3 + 0.4 * np.sin(2 * np.pi * t * 1e-9 / 40.0)
+    rng = np.random.default_rng(5)
+    yaw = sim.traj.yaw(t * 1e-9) + k * dz + rng.normal(0, sigma, len(t))
+    imu = ImuBlock(
+        *(a[sim.imu.t_ns <= t_end] for a in (sim.imu.t_ns, sim.imu.gyro_radps, sim.imu.accel_mps2))
+    )
+
+    def fused_yaw(coupled: bool) -> tuple[float, float]:
+        fixes = GrowingFixes()
+        for i in range(len(t)):
+            fixes.append(
+                int(t[i]), xy[i], np.eye(2), float(yaw[i]), sigma,
+                yaw_per_z_rad_per_m=k if coupled else math.nan,
+                yaw_z_ref_m=float(z_true[i] + dz[i]) if coupled else math.nan,
+            )  # fmt: skip
+        res = fuse_fixes(imu, fixes, sim.altitude, sim.noise, mode="online")  # type: ignore[arg-type]
+        late = res.t_ns > 10e9  # past the start-up
+        err = np.angle(np.exp(1j * (res.yaw - sim.traj.yaw(res.t_ns * 1e-9))))[late]
+        nees = np.mean((err / res.yaw_sigma_rad[late]) ** 2)
+        return float(np.sqrt(np.mean(err**2))), float(nees)
+
+    rmse_free, nees_free = fused_yaw(False)
+    rmse_coupled, nees_coupled = fused_yaw(True)
+    logger.info(
+        "yaw: independent %.3f deg NEES %.1f, coupled %.3f deg NEES %.2f",
+        math.degrees(rmse_free), nees_free, math.degrees(rmse_coupled), nees_coupled,
+    )  # fmt: skip
+    assert nees_free > 10.0
+    assert rmse_coupled < 0.3 * rmse_free
+    assert 0.2 < nees_coupled < 3.0
+
+
+def test_repeated_views_at_rest_do_not_average_down(sim: SimFlight) -> None:
+    # 30 fixes in the 3 s hover, 1 m sigma: taken as independent the position variance
+    # falls (to 0.18 m^2 here: the IMU lets the hover drift); with 80% of the error a
+    # view state repeated at rest (rho 0.999 from fix to fix) it stays near
+    # 0.8 + 0.2 / 30 m^2, as generalised least squares of a mean under that covariance
+    # says.
+    from geonav.fuse import GrowingFixes
+
+    t_end = 2.95e9
+    keep = sim.fixes.t_ns < t_end
+    t = sim.fixes.t_ns[keep]
+    xy = np.column_stack([sim.fixes.x_m, sim.fixes.y_m])[keep]
+    yaw = sim.traj.yaw(t * 1e-9)
+    imu = ImuBlock(
+        *(a[sim.imu.t_ns <= t_end] for a in (sim.imu.t_ns, sim.imu.gyro_radps, sim.imu.accel_mps2))
+    )
+    cfg = FuseConfig(fix_coloured_fraction=0.1, fix_view_fraction=0.8)
+
+    def last_variance(view: bool) -> float:
+        fixes = GrowingFixes()
+        for i in range(len(t)):
+            fixes.append(
+                int(t[i]), xy[i], np.eye(2), float(yaw[i]), 0.02, rho_prev=0.0,
+                rho_view_prev=(0.0 if i == 0 else 0.999) if view else math.nan,
+            )  # fmt: skip
+        res = fuse_fixes(imu, fixes, sim.altitude, sim.noise, config=cfg)  # type: ignore[arg-type]
+        return float(np.mean(np.diag(res.cov_enu_m2[res.fix_index == len(t) - 1][0][:2, :2])))
+
+    n = len(t)
+    corr = 0.8 * 0.999 ** np.abs(np.subtract.outer(np.arange(n), np.arange(n))) + 0.2 * np.eye(n)
+    gls = 1.0 / float(np.sum(np.linalg.inv(corr)))
+    assert n == 30 and 0.79 < gls < 0.82
+    with_view, without = last_variance(True), last_variance(False)
+    assert with_view == pytest.approx(gls, rel=0.1)
+    assert without < 0.3 * with_view
+
+
 def test_no_motion_no_heading(sim: SimFlight) -> None:
     from geonav.fuse import AlignmentError
 

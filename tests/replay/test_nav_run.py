@@ -164,6 +164,48 @@ def test_fixes_at_rest_are_used_once_a_second(world: tuple[Path, Path], tmp_path
     assert np.all(v < 1.0)
 
 
+def _heading_errors(frames: list[NavFrame], flight: Path, root: Path) -> np.ndarray:
+    """Each frame's fix heading minus the truth and its altitude term k (z_ref - z) [rad]."""
+    gt = Flight.open(flight).read_ground_truth()
+    assert gt is not None
+    cal = json.loads((root / "manifest.json").read_text())["calibration"]
+    k, h0 = cal["yaw_per_altitude_rad_per_m"], json.loads((root / "manifest.json").read_text())
+    h0 = h0["camera"]["altitude_m"]
+    t = np.array([f.t_ns for f in frames])
+    tr = truth_at(gt, t)
+    z = np.interp(t, gt.t_ns, gt.world_t_body[:, 2])
+    e = np.full(len(frames), np.nan)
+    for i, f in enumerate(frames):
+        if f.fix is not None and f.fix.accepted and math.isfinite(f.fix.yaw_rad):
+            dz = f.fix.scale * h0 - z[i]
+            e[i] = math.remainder(f.fix.yaw_rad - tr.yaw[i] - k * dz, 2 * math.pi)
+    return e
+
+
+def test_the_heading_dither_is_subtracted(world: tuple[Path, Path], tmp_path: Path) -> None:
+    """Each frame's de-rotation is dithered by about `heading_dither_deg`, and the fix's
+    heading includes the turn it was given: its errors do not grow by the dither."""
+    m, flight = world
+    dither = NavigatorConfig().heading_dither_deg
+    runs = {}
+    for d in (0.0, dither):
+        run = tmp_path / f"dither_{d:g}"
+        nav_flight(m, flight, run, config=NavigatorConfig(heading_dither_deg=d))
+        runs[d] = read_nav_frames(run / "frames.jsonl")
+    offsets = []
+    for a, b in zip(runs[0.0], runs[dither], strict=True):
+        if a.fix is not None and b.fix is not None and a.search == b.search == "prediction":
+            offsets.append(b.fix.yaw_offset_rad - a.fix.yaw_offset_rad)
+    assert len(offsets) > 100
+    assert 0.7 * dither < math.degrees(float(np.std(offsets))) < 1.3 * dither
+    rms = {
+        d: math.degrees(float(np.sqrt(np.nanmean(_heading_errors(fr, flight, m) ** 2))))
+        for d, fr in runs.items()
+    }
+    # Not subtracted, the errors would be sqrt(rms^2 + dither^2): 0.3 deg more at least.
+    assert rms[dither] < math.hypot(rms[0.0], 0.5 * dither), rms
+
+
 def test_the_rrd_is_real(world: tuple[Path, Path], tmp_path: Path) -> None:
     from rerun.chunk import RrdReader
 
