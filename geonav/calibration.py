@@ -165,7 +165,7 @@ class FixCalibration:
     uses with the coupling) [-]."""
     view_fraction: float = math.nan
     """The part of the fix error variance beyond the coloured one that views from nearly
-    the same pose share (`view_pairs`) [-]; NaN: not measured."""
+    the same pose share (`fit_view_model`) [-]; NaN: not measured."""
     view_length_m: float = math.nan
     """Motion over which that part decorrelates, exp(-d / this) [m]."""
     view_pair_corr: tuple[float, ...] = ()

@@ -100,10 +100,10 @@ FloatArray = npt.NDArray[np.float64]
 I64Array = npt.NDArray[np.int64]
 
 MODES = ("online", "offline")
+"""What `fuse_fixes` can do."""
 FIX_WHITE_MIN = 0.02
 """Least white part of a fix's covariance beside its error states (keeps the fix factor
 regular when the states carry nearly all of it) [-]."""
-"""What `fuse_fixes` can do."""
 ONLINE_BACKENDS = ("fixed_lag", "isam2")
 """Online back ends."""
 
@@ -208,9 +208,8 @@ class FuseConfig:
             raise ValueError(f"gate_probability must be in (0, 1), got {self.gate_probability}")
         if not self.altitude_sigma_m > 0:
             raise ValueError(f"altitude_sigma_m must be > 0, got {self.altitude_sigma_m}")
-        for name in ("fix_coloured_fraction", "fix_view_fraction"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if not 0.0 <= self.fix_view_fraction < 1.0:
+            raise ValueError(f"fix_view_fraction must be in [0, 1), got {self.fix_view_fraction!r}")
         if not 0.0 < self.fix_coloured_fraction < 1.0:
             raise ValueError(
                 f"fix_coloured_fraction must be in (0, 1), got {self.fix_coloured_fraction!r}"

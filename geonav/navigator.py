@@ -162,11 +162,12 @@ class NavigatorConfig:
     """Largest correlation of a fix's error state with the previous one [-]."""
     fix_view_fraction: float | None = None
     """The part of a fix's error variance that views from nearly the same pose share
-    beyond the correlated part (what the calibration's white part is, but for
-    `FuseConfig.FIX_WHITE_MIN` of sensor noise); carried as a second error state that
-    decorrelates over `fix_view_length_m` of motion: at rest, repeated views repeat
-    their error, and taken as white they made hovers overconfident. None: the map's
-    calibration (`FixCalibration.view_fraction`), else 0 (no view state) [-]."""
+    beyond the correlated part (part of what is otherwise taken as white); carried as a
+    second error state that decorrelates over `fix_view_length_m` of motion: at rest,
+    repeated views repeat their error, and taken as white they made hovers overconfident
+    (demo: hover NEES 17 online). None: the map's calibration
+    (`FixCalibration.view_fraction`, measured on pairs of views), else 0 (no view
+    state) [-]."""
     fix_view_length_m: float | None = None
     """Motion over which the view part decorrelates: rho = exp(-moved / this) [m]. None:
     the map's calibration, else `FIX_VIEW_LENGTH_M`."""
@@ -248,10 +249,18 @@ class NavigatorConfig:
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0 or None, got {v}")
-        for name in ("fix_rest_distance_m", "fix_rest_interval_s"):
+        for name in ("fix_rest_distance_m", "fix_rest_interval_s", "heading_dither_deg"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be >= 0, got {v}")
+        if self.fix_view_length_m is not None and not (
+            math.isfinite(self.fix_view_length_m) and self.fix_view_length_m > 0
+        ):
+            raise ValueError(f"fix_view_length_m must be > 0 or None, got {self.fix_view_length_m}")
+        for name in ("fix_view_fraction", "fix_view_rho_max"):
+            v = getattr(self, name)
+            if v is not None and not 0.0 <= v < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {v}")
 
 
 @dataclass(slots=True)

@@ -73,6 +73,15 @@ def test_settings_refuse_nonsense() -> None:
         NavigatorConfig(search_sigmas=0.0)
     with pytest.raises(ValueError):
         NavigatorConfig(cov_scale=-1.0)
+    for bad in (
+        {"heading_dither_deg": -0.1},
+        {"heading_dither_deg": math.nan},
+        {"fix_view_length_m": 0.0},
+        {"fix_view_fraction": 1.0},
+        {"fix_view_rho_max": 1.0},
+    ):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            NavigatorConfig(**bad)  # type: ignore[arg-type]
     with pytest.raises(ValueError):
         Faults(wrong_fix_fraction=1.0)
     with pytest.raises(ValueError):
