@@ -26,6 +26,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -180,7 +182,8 @@ def _monte_carlo(
         nees_yaw = [float(m["nees_yaw_mean"]) for m in ms]  # type: ignore[arg-type]
         rmse_yaw = [float(m["rmse_yaw_deg"]) for m in ms]  # type: ignore[arg-type]
         band_eff = [m["nees_band_95_effective"] for m in ms]
-        pooled = sum(f * z for f, z in zip(frames, nees, strict=True)) / sum(frames)
+        w = np.asarray(frames, dtype=np.float64) / sum(frames)  # pooled over all frames
+        pooled = float(w @ nees)
         lo, hi = chi2_band_95(2, sum(n_eff))
         out[mode] = {
             "nees_mean_pooled": pooled,
@@ -191,16 +194,9 @@ def _monte_carlo(
                 bool(b[0] <= z <= b[1])  # type: ignore[index]
                 for z, b in zip(nees, band_eff, strict=True)
             ),
-            "rmse_horizontal_m_pooled": (
-                sum(f * r * r for f, r in zip(frames, rmse, strict=True)) / sum(frames)
-            )
-            ** 0.5,
-            "nees_yaw_mean_pooled": sum(f * z for f, z in zip(frames, nees_yaw, strict=True))
-            / sum(frames),
-            "rmse_yaw_deg_pooled": (
-                sum(f * r * r for f, r in zip(frames, rmse_yaw, strict=True)) / sum(frames)
-            )
-            ** 0.5,
+            "rmse_horizontal_m_pooled": float(np.sqrt(w @ np.square(rmse))),
+            "nees_yaw_mean_pooled": float(w @ nees_yaw),
+            "rmse_yaw_deg_pooled": float(np.sqrt(w @ np.square(rmse_yaw))),
             "nees_mean_per_flight": nees,
             "nees_yaw_mean_per_flight": nees_yaw,
             "n_effective_per_flight": n_eff,

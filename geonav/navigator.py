@@ -184,7 +184,8 @@ class NavigatorConfig:
     hovers to 2.0 offline, but 0.05 m cost accuracy (online RMSE 0.088 -> 0.095 m over
     the same flights) and, on the 2 m/s fault flight, the IMU's bias estimate before a
     30 s blackout (worst error in the dark 19.9 -> 23.8 m): repeated views still tell
-    the graph that the vehicle stood still."""
+    the graph that the vehicle stood still. The view error state (`fix_view_fraction`)
+    models the repeats instead, where the map's calibration finds them."""
     fix_rest_interval_s: float = 1.0
     """At rest, use a fix at least this often, to hold the IMU's drift [s]."""
     scale_to_map_altitude: bool = True

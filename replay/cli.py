@@ -273,14 +273,18 @@ def _cmd_map_calibrate(args: argparse.Namespace) -> None:
         args.map, views=views, altitude_spread_m=args.altitude_spread, threads=args.threads
     )
     assert cal is not None  # noqa: S101 (strict)
+    view = (
+        f"{cal.view_fraction:.2f} over {cal.view_length_m:.2f} m"
+        if cal.view_fraction > 0
+        else "none"
+    )
     print(
         f"{args.map}: {cal.accepted}/{cal.views} fixes accepted, covariance scale "
         f"{cal.cov_scale:.4g}, heading variance scale {cal.yaw_var_scale:.3g} "
         f"({cal.yaw_var_scale_given_altitude:.3g} given the altitude error, "
         f"{math.degrees(cal.yaw_per_altitude_rad_per_m):.2f} deg/m); error model: "
         f"beta {cal.coloured_fraction:.2f}, decorrelation {cal.decorrelation_along_per_m:.2f} "
-        f"/m along, {cal.decorrelation_cross_per_m:.1f} /m across, view part "
-        f"{cal.view_fraction:.2f} over {cal.view_length_m:.2f} m"
+        f"/m along, {cal.decorrelation_cross_per_m:.1f} /m across, view part {view}"
     )
 
 
@@ -622,8 +626,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--altitude-spread off the map's altitude; localize them as the navigator does and "
         "store in MAP's manifest the covariance scale that makes their NEES right, the "
         "heading variance scale and how the heading errs with the altitude, and the model of "
-        "how consecutive fixes' errors correlate "
-        "(from sequences of views as a flight sees them). geonav map train runs this at the "
+        "how consecutive fixes' errors correlate (from sequences of views as a flight sees "
+        "them, and from pairs of views a few centimetres apart, as at rest). geonav map "
+        "train runs this at the "
         "end; run it again after changing the map's codes or to calibrate with more views.",
     )
     cal.add_argument("map", type=Path, help="map folder with codes (geonav map train)")
@@ -631,8 +636,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--views",
         type=_count,
         default=None,
-        help="live views at random poses (plus up to 900 in sequences and 300 in turns) "
-        "(default: 1000)",
+        help="live views at random poses (plus up to 900 in sequences, 300 in turns and "
+        "750 in pairs) (default: 1000)",
     )
     cal.add_argument(
         "--altitude-spread",

@@ -277,8 +277,6 @@ def test_wrong_fixes_and_an_offset_start_are_rejected(
 def test_tolerant_flight_with_unreadable_images_falls_back_to_the_imu(
     world: tuple[Path, Path], tmp_path: Path
 ) -> None:
-    import shutil
-
     m, flight = world
     bad = tmp_path / "flight"
     shutil.copytree(flight, bad)
@@ -306,6 +304,9 @@ def test_map_calibrate_recalibrates_and_refuses_bad_input(
     assert r.returncode == 0, r.stderr
     assert "covariance scale" in r.stdout
     cal = json.loads((root / "manifest.json").read_text())["calibration"]
+    v, ell = cal["view_fraction"], cal["view_length_m"]
+    view = f"view part {v:.2f} over {ell:.2f} m" if v > 0 else "view part none"
+    assert view in r.stdout, r.stdout
     assert cal["views"] == 40 and cal["altitude_spread_m"] == 0.3
     assert cal["sequence_views"] == 120 and 0 < cal["cov_scale"] < 1
     for args, what in (
