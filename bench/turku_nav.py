@@ -49,6 +49,8 @@ KEYS = (
     "max_horizontal_error_m",
     "nees_mean",
     "nees_yaw_mean",
+    "nees_z_mean",
+    "rmse_z_m",
     "nees_band_95",
     "nees_n_effective",
     "nees_band_95_effective",
@@ -181,6 +183,7 @@ def _monte_carlo(
         rmse = [float(m["rmse_horizontal_m"]) for m in ms]  # type: ignore[arg-type]
         nees_yaw = [float(m["nees_yaw_mean"]) for m in ms]  # type: ignore[arg-type]
         rmse_yaw = [float(m["rmse_yaw_deg"]) for m in ms]  # type: ignore[arg-type]
+        nees_z = [float(m["nees_z_mean"]) for m in ms]  # type: ignore[arg-type]
         band_eff = [m["nees_band_95_effective"] for m in ms]
         w = np.asarray(frames, dtype=np.float64) / sum(frames)  # pooled over all frames
         pooled = float(w @ nees)
@@ -197,6 +200,7 @@ def _monte_carlo(
             "rmse_horizontal_m_pooled": float(np.sqrt(w @ np.square(rmse))),
             "nees_yaw_mean_pooled": float(w @ nees_yaw),
             "rmse_yaw_deg_pooled": float(np.sqrt(w @ np.square(rmse_yaw))),
+            "nees_z_mean_pooled": float(w @ nees_z),
             "nees_mean_per_flight": nees,
             "nees_yaw_mean_per_flight": nees_yaw,
             "n_effective_per_flight": n_eff,

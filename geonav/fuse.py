@@ -54,11 +54,16 @@ from dataclasses import dataclass, field, replace
 import gtsam
 import numpy as np
 import numpy.typing as npt
-from gtsam.symbol_shorthand import B, E, V, W, X
+from gtsam.symbol_shorthand import A, B, E, V, W, X
 from tqdm import tqdm
 
 from factors.alignment import imu_informative, solve_heading, track_heading
-from factors.altitude import altitude_factor
+from factors.altitude import (
+    altitude_factor,
+    altitude_offset_factor,
+    offset_prior,
+    offset_walk_factor,
+)
 from factors.backend import (
     BatchBackend,
     BatchConfig,
@@ -181,9 +186,29 @@ class FuseConfig:
     """When fixes keep coming but none passed the gate for this long, the estimate has
     drifted off: the next fix is accepted without the robust loss, to re-acquire [s]."""
     altitude_sigma_m: float = 0.5
-    """Sigma of one altitude factor (noise and drift of the source) [m]."""
+    """Sigma of one white altitude factor (noise and drift of the source) [m]: online, and
+    offline without an offset state."""
     altitude_window_s: float = 0.2
-    """Altitude samples within +-half this of a keyframe are averaged into its factor [s]."""
+    """Altitude samples within +-half this of a keyframe are averaged into its white
+    factor [s]."""
+    altitude_drift_m_per_sqrt_s: float = 0.0
+    """The altitude source's drift, a random walk [m/sqrt(s)] (a barometer's: weather,
+    temperature; `geonav nav` takes it from the flight's baro0/sensor.yaml). > 0, with
+    `altitude_offset_state`: offline, the source's offset is a state A(k) per keyframe,
+    chained by the random walk, and each keyframe's factor says z + A(k) = the mean of
+    the samples since the previous keyframe, with sigma `altitude_noise_m` /
+    sqrt(samples), so that a slow error is not averaged away over the whole flight.
+    Online (and without a drift) each factor is white with `altitude_sigma_m`, which
+    covers the drift over the lag: 0.06 m in 10 s at 0.02 m/sqrt(s). Online, the state
+    made the turku yaw more consistent (NEES 1.67 -> 0.97 over 18 flights) but on some
+    flights the smoother's marginalization then re-eliminated its window once a second
+    (update p99 4-6 -> 43-50 ms; one state per second instead: p95 33 ms)."""
+    altitude_offset_state: bool = True
+    """Offline, model the offset of a source that declares a drift (see above)."""
+    altitude_noise_m: float = 0.3
+    """White noise of one altitude sample [m], with an offset state."""
+    altitude_offset_sigma_m: float = 0.1
+    """Prior sigma of the offset at the first keyframe [m], with an offset state."""
     fix_coloured_fraction: float = 0.9
     """For fixes with a correlation to their predecessor (the fix table's ``rho_prev``):
     the part of the fix covariance carried by the error state (`factors.fix_error`); the
@@ -206,8 +231,13 @@ class FuseConfig:
             raise ValueError(f"fix_loss must be one of {ROBUST_LOSSES} or None")
         if self.gate_probability is not None and not 0 < self.gate_probability < 1:
             raise ValueError(f"gate_probability must be in (0, 1), got {self.gate_probability}")
-        if not self.altitude_sigma_m > 0:
-            raise ValueError(f"altitude_sigma_m must be > 0, got {self.altitude_sigma_m}")
+        for name in ("altitude_sigma_m", "altitude_noise_m", "altitude_offset_sigma_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v!r}")
+        drift = self.altitude_drift_m_per_sqrt_s
+        if not (math.isfinite(drift) and drift >= 0):
+            raise ValueError(f"altitude_drift_m_per_sqrt_s must be >= 0, got {drift!r}")
         if not 0.0 <= self.fix_view_fraction < 1.0:
             raise ValueError(f"fix_view_fraction must be in [0, 1), got {self.fix_view_fraction!r}")
         if not 0.0 < self.fix_coloured_fraction < 1.0:
@@ -412,7 +442,15 @@ class _Fuser:
     ) -> None:
         self.cfg = cfg
         self.fixes = fixes
+        if altitude is not None and not len(altitude.t_ns):
+            altitude = None
         self.altitude = altitude
+        # offline: the altitude source's offset A(k), a state per keyframe (`_offset_factors`)
+        self.offset = (
+            altitude is not None
+            and cfg.altitude_offset_state
+            and cfg.altitude_drift_m_per_sqrt_s > 0
+        )
         self.noise = _floored(imu_noise)
         self.stream = ImuStream(imu.t_ns, imu.gyro_radps, imu.accel_mps2)
         self.body_R_imu = np.eye(3) if body_T_imu is None else body_T_imu.rotation().matrix()
@@ -457,15 +495,39 @@ class _Fuser:
         )
 
     def _altitude(self, t_ns: int) -> float | None:
-        alt = self.altitude
-        if alt is None or not len(alt.t_ns):
-            return None
+        """The mean altitude sample within +-half `altitude_window_s` of `t_ns`, or None."""
         half = round(self.cfg.altitude_window_s * 0.5e9)
-        lo = int(np.searchsorted(alt.t_ns, t_ns - half, side="left"))
-        hi = int(np.searchsorted(alt.t_ns, t_ns + half, side="right"))
+        mean, _ = self._samples(t_ns - half, t_ns + half, closed_left=True)
+        return mean
+
+    def _samples(
+        self, lo_ns: int, hi_ns: int, closed_left: bool = False
+    ) -> tuple[float | None, int]:
+        """The mean and count of the altitude samples in (lo_ns, hi_ns] ([lo_ns, hi_ns])."""
+        alt = self.altitude
+        if alt is None:
+            return None, 0
+        lo = int(np.searchsorted(alt.t_ns, lo_ns, side="left" if closed_left else "right"))
+        hi = int(np.searchsorted(alt.t_ns, hi_ns, side="right"))
         if hi <= lo:
-            return None
-        return float(np.mean(alt.altitude_m[lo:hi]))
+            return None, 0
+        return float(np.mean(alt.altitude_m[lo:hi])), hi - lo
+
+    def _offset_factors(self, k: int, kf: _Keyframe) -> gtsam.NonlinearFactorGraph:
+        """Offline: keyframe k's altitude as z + A(k), and A(k)'s prior or random walk."""
+        cfg, g = self.cfg, gtsam.NonlinearFactorGraph()
+        if kf.pim is None:  # the first keyframe: the samples up to it
+            g.add(offset_prior(A(k), cfg.altitude_offset_sigma_m))
+            lo_ns = kf.t_ns - round(cfg.altitude_window_s * 0.5e9)
+            mean, n = self._samples(lo_ns, kf.t_ns, closed_left=True)
+        else:  # each sample once: those since the previous keyframe
+            dt_s = float(kf.pim.deltaTij())
+            g.add(offset_walk_factor(A(k - 1), A(k), dt_s, cfg.altitude_drift_m_per_sqrt_s))
+            mean, n = self._samples(kf.t_ns - round(dt_s * 1e9), kf.t_ns)
+        if mean is not None:
+            sigma = cfg.altitude_noise_m / math.sqrt(n)
+            g.add(altitude_offset_factor(X(k), A(k), mean, sigma))
+        return g
 
     def _factors(
         self, k: int, kf: _Keyframe, ref: gtsam.Rot3, with_fix: bool, robust: bool = True
@@ -494,10 +556,27 @@ class _Fuser:
             z, sz = float(self.fixes.z_m[kf.fix]), float(self.fixes.std_z_m[kf.fix])
             if math.isfinite(z):
                 g.add(altitude_factor(X(k), z, sz))
+        return g
+
+    def _stream_altitude(self, k: int, kf: _Keyframe) -> gtsam.NonlinearFactorGraph:
+        """Keyframe k's altitude factor from the stream, white (online), or none."""
+        g = gtsam.NonlinearFactorGraph()
         alt = self._altitude(kf.t_ns)
         if alt is not None:
             g.add(altitude_factor(X(k), alt, self.cfg.altitude_sigma_m))
         return g
+
+    def _keep(
+        self, k: int, kf: _Keyframe, g: gtsam.NonlinearFactorGraph, alt: gtsam.NonlinearFactorGraph
+    ) -> None:
+        """Keep keyframe k's factors for `smooth`: with the offset state, if any, for `alt`."""
+        if not self.keep_graph:
+            return
+        self.graph.push_back(g)
+        if self.offset:
+            self.graph.push_back(self._offset_factors(k, kf))
+        else:
+            self.graph.push_back(alt)
 
     def _heading_with_altitude(self, key: int, i: int, robust: bool) -> gtsam.CustomFactor | None:
         """Fix i's heading coupled to z when the table says it errs with the altitude."""
@@ -728,14 +807,16 @@ class _Fuser:
         priors.add(bias_prior_factor(B(0), self.noise, bias0))
         _, states = self._guess(kfs, rot, al, bias0)
         graph = gtsam.NonlinearFactorGraph(priors)
-        factors: list[gtsam.NonlinearFactorGraph] = []
+        factors: list[tuple[gtsam.NonlinearFactorGraph, gtsam.NonlinearFactorGraph]] = []
         for k, kf in enumerate(kfs):
             fk = self._factors(k, kf, states[k].attitude(), with_fix=True)
+            alt = self._stream_altitude(k, kf)
             kf.accepted = kf.fix >= 0
             if kf.accepted:
                 self.last_accepted_ns = kf.t_ns
-            factors.append(fk)
+            factors.append((fk, alt))
             graph.push_back(fk)
+            graph.push_back(alt)
         # The cost a consistent solution stays under: chi-square of the residual dimensions.
         dof = sum(graph.at(i).dim() for i in range(graph.size())) - 15 * len(kfs)
         consistent = 0.5 * chi2_quantile(0.9999, max(1, dof))
@@ -779,11 +860,11 @@ class _Fuser:
                 values.insert(E(k), solved.atVector(E(k)))
             if k in self._w_keys:
                 values.insert(W(k), solved.atVector(W(k)))
-            fk = gtsam.NonlinearFactorGraph(factors[k])
+            fk = gtsam.NonlinearFactorGraph(factors[k][0])
             if k == 0:
                 fk.push_back(priors)
-            if self.keep_graph:
-                self.graph.push_back(fk)
+            self._keep(k, kf, fk, factors[k][1])
+            fk.push_back(factors[k][1])
             self.backend.add(fk, values, self._stamps(k, kf.t_ns))
             self.backend.update()
             kf.step_ms = (time.perf_counter() - t_start) * 1e3
@@ -852,8 +933,9 @@ class _Fuser:
         if with_fix:
             self.last_accepted_ns = kf.t_ns
         g = self._factors(k, kf, pred.attitude(), with_fix, robust)
-        if self.keep_graph:
-            self.graph.push_back(g)
+        alt = self._stream_altitude(k, kf)
+        self._keep(k, kf, g, alt)
+        g.push_back(alt)
         self.backend.add(g, self._values(k, pred, prev.bias), self._stamps(k, kf.t_ns))
         self.backend.update()
         self._record(k, kf)
@@ -1021,6 +1103,8 @@ class _Fuser:
         for k, kf in enumerate(kfs):
             assert kf.state is not None and kf.bias is not None  # noqa: S101
             values.insert(self._values(k, kf.state, kf.bias))
+            if self.offset:
+                values.insert(A(k), 0.0)  # linear in it
         batch = BatchBackend(self.cfg.batch)
         batch.add(self.graph, values)
         batch.update()

@@ -8,7 +8,8 @@
     FLIGHT/mav0/cam0/data/<t_ns>.png
     FLIGHT/mav0/cam0/sensor.yaml     rate_hz, resolution, intrinsics [fu, fv, cu, cv], T_BS
     FLIGHT/mav0/baro0/data.csv       #timestamp [ns], altitude [m]       (geonav's addition)
-    FLIGHT/mav0/baro0/sensor.yaml    rate_hz, altitude noise
+    FLIGHT/mav0/baro0/sensor.yaml    rate_hz, altitude noise, and optionally its drift
+                                     (a random walk) and initial offset
     FLIGHT/mav0/gnss0/data.csv       #timestamp [ns], lat, lon [deg], alt [m], world p_xyz [m],
                                      std_horizontal, std_vertical [m] (geonav's addition: a
                                      reference track from GNSS, never used for navigation)
@@ -125,6 +126,10 @@ class AltitudeInfo:
     """Declared sample rate [Hz]."""
     noise_m: float = 0.0
     """Altitude white-noise standard deviation [m]."""
+    random_walk_m_per_sqrt_s: float = 0.0
+    """Drift of the altitude's offset, a random walk [m/sqrt(s)]; 0: not declared."""
+    offset_sigma_m: float = 0.0
+    """Standard deviation of the offset at the start [m]; 0: not declared."""
     kind: str = "barometer"
     """barometer or altimeter."""
     comment: str = ""
@@ -201,6 +206,8 @@ def altitude_yaml(info: AltitudeInfo) -> str:
         f"comment: {json_str(info.comment)}\n"
         f"rate_hz: {info.rate_hz!r}\n"
         f"altitude_noise_density: {info.noise_m!r}  # [ m ] white-noise std per sample\n"
+        f"altitude_random_walk: {info.random_walk_m_per_sqrt_s!r}  # [ m / sqrt(s) ] offset drift\n"
+        f"altitude_offset_sigma: {info.offset_sigma_m!r}  # [ m ] offset std at the start\n"
     )
 
 

@@ -217,7 +217,13 @@ def _t_bs(path: Path, d: dict[str, Any]) -> npt.NDArray[np.float64]:
     return m
 
 
-def _num(path: Path, d: dict[str, Any], key: str, default: float | None = None) -> float:
+def _num(
+    path: Path,
+    d: dict[str, Any],
+    key: str,
+    default: float | None = None,
+    minimum: float | None = None,
+) -> float:
     v = d.get(key, default)
     try:
         out = float(v)  # type: ignore[arg-type]
@@ -225,6 +231,8 @@ def _num(path: Path, d: dict[str, Any], key: str, default: float | None = None) 
         raise FlightLogError(f"{path}: expected a number for {key}, got {v!r}") from None
     if not math.isfinite(out):
         raise FlightLogError(f"{path}: expected a finite {key}, got {v!r}")
+    if minimum is not None and out < minimum:
+        raise FlightLogError(f"{path}: expected {key} >= {minimum:g}, got {v!r}")
     return out
 
 
@@ -303,7 +311,9 @@ class Flight:
             p = mav / BARO / "sensor.yaml"
             fl.altitude_info = AltitudeInfo(
                 rate_hz=_num(p, d, "rate_hz", 25.0),
-                noise_m=_num(p, d, "altitude_noise_density", 0.0),
+                noise_m=_num(p, d, "altitude_noise_density", 0.0, minimum=0.0),
+                random_walk_m_per_sqrt_s=_num(p, d, "altitude_random_walk", 0.0, minimum=0.0),
+                offset_sigma_m=_num(p, d, "altitude_offset_sigma", 0.0, minimum=0.0),
                 kind=str(d.get("sensor_type", "barometer")),
                 comment=str(d.get("comment", "")),
             )
@@ -499,6 +509,10 @@ class Flight:
             out["cam0"] = {"frames": len(self._cam.t_ns), "bad": len(self._cam_bad)}
         if self._alt is not None:
             out["baro0"] = {"samples": len(self._alt.t_ns)}
+            info = self.altitude_info
+            if info is not None:
+                out["baro0"]["noise_m"] = info.noise_m
+                out["baro0"]["random_walk_m_per_sqrt_s"] = info.random_walk_m_per_sqrt_s
         if self._gt is not None:
             out["ground_truth"] = {"samples": len(self._gt.t_ns)}
         out["bad"] = str(self.report)

@@ -38,6 +38,27 @@ FRAME_RECORD_VERSION = 1
 """Version of the objects in a nav run's frames.jsonl."""
 
 
+def fuse_config_for(cfg: FuseConfig, flight: Flight) -> FuseConfig:
+    """`cfg` with the flight's gravity and what its altitude source declares.
+
+    Its white noise floors `FuseConfig.altitude_sigma_m` and is `altitude_noise_m`; a
+    declared drift (``altitude_random_walk``) turns on the offset state, with the declared
+    initial offset sigma when there is one.
+    """
+    info = flight.altitude_info
+    cfg = replace(cfg, gravity_mps2=flight.meta.gravity_mps2)
+    if info is None:
+        return cfg
+    cfg = replace(cfg, altitude_sigma_m=max(cfg.altitude_sigma_m, info.noise_m))
+    if info.noise_m > 0:
+        cfg = replace(cfg, altitude_noise_m=info.noise_m)
+    if info.random_walk_m_per_sqrt_s > 0:
+        cfg = replace(cfg, altitude_drift_m_per_sqrt_s=info.random_walk_m_per_sqrt_s)
+    if info.offset_sigma_m > 0:
+        cfg = replace(cfg, altitude_offset_sigma_m=info.offset_sigma_m)
+    return cfg
+
+
 def nav_fixes(
     flight_dir: Path | str,
     fixes_csv: Path | str,
@@ -77,11 +98,7 @@ def nav_fixes(
     altitude = flight.read_altitude()
     info = flight.imu_info
     noise = flight.imu_noise()
-    cfg = config or FuseConfig()
-    alt_sigma = cfg.altitude_sigma_m
-    if flight.altitude_info is not None:
-        alt_sigma = max(alt_sigma, flight.altitude_info.noise_m)
-    cfg = replace(cfg, gravity_mps2=flight.meta.gravity_mps2, altitude_sigma_m=alt_sigma)
+    cfg = fuse_config_for(config or FuseConfig(), flight)
     if keyframe_dt_s is not None:
         cfg = replace(cfg, keyframe_dt_s=keyframe_dt_s)
     if altitude is not None and not len(altitude.t_ns):

@@ -51,6 +51,7 @@ from geonav.navigator import Faults, NavFrame, Navigator, NavigatorConfig, Start
 from geonav.records import GroundTruth, quat_wxyz_from_rotation
 from geonav.refmap import ReferenceMap
 from replay.flight_log import Flight
+from replay.nav_fixes import fuse_config_for
 from replay.tum import write_tum
 
 logger = logging.getLogger(__name__)
@@ -167,13 +168,7 @@ def _run(
     offline_out: Path | None = None,
 ) -> Path:
     cfg = config or NavigatorConfig()
-    fuse = cfg.fuse
-    alt_sigma = fuse.altitude_sigma_m
-    if flight.altitude_info is not None:
-        alt_sigma = max(alt_sigma, flight.altitude_info.noise_m)
-    cfg = replace(
-        cfg, fuse=replace(fuse, gravity_mps2=flight.meta.gravity_mps2, altitude_sigma_m=alt_sigma)
-    )
+    cfg = replace(cfg, fuse=fuse_config_for(cfg.fuse, flight))
     imu = flight.read_imu()
     gt = flight.read_ground_truth() if flight.has_ground_truth else None
     nav = Navigator(
@@ -452,9 +447,10 @@ def nav_run_metrics(
     calibrated scale). ``localizer_success_rate`` is the fraction of frames with an
     image whose fix was used (status OK and through the gate) or left out at rest
     (``fixes_at_rest``, `NavigatorConfig.fix_rest_distance_m`). Also: NEES band
-    (for independent frames, and for the NEES series' effective sample size), yaw NEES, the
-    fault-recovery counts (frames until the fused error is back under 1 m for 10 frames
-    in a row, and until the first used fix), wrong fixes injected / used.
+    (for independent frames, and for the NEES series' effective sample size), yaw and z
+    NEES (one degree of freedom each), the fault-recovery counts (frames until the fused
+    error is back under 1 m for 10 frames in a row, and until the first used fix), wrong
+    fixes injected / used.
     """
     n = len(frames)
     have = [f for f in frames if f.world_T_body is not None and f.cov_enu_m2 is not None]
@@ -495,6 +491,10 @@ def nav_run_metrics(
         out["nees_yaw_mean"] = float(np.mean((dyaw[ok] / sig[ok]) ** 2)) if ok.any() else math.nan
         z_true = np.interp(t.astype(np.float64), gt.t_ns.astype(np.float64), gt.world_t_body[:, 2])
         out["rmse_z_m"] = float(np.sqrt(np.mean((T[:, 2, 3] - z_true) ** 2)))
+        var_z = np.array([f.cov_enu_m2[2, 2] for f in have])  # type: ignore[index]
+        ok = truth.valid & (var_z > 0)
+        dz2 = (T[:, 2, 3] - z_true) ** 2
+        out["nees_z_mean"] = float(np.mean(dz2[ok] / var_z[ok])) if ok.any() else math.nan
         index = {f.t_ns: k for k, f in enumerate(frames)}
         e = np.hypot(*(T[:, :2, 3] - truth.world_xy).T)
         for f, ek in zip(have, e, strict=True):

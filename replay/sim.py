@@ -221,6 +221,8 @@ def _write(
     alt_info = AltitudeInfo(
         rate_hz=cfg.baro_rate_hz,
         noise_m=cfg.baro_noise_m,
+        random_walk_m_per_sqrt_s=cfg.baro_drift_m_per_sqrt_s,
+        offset_sigma_m=cfg.baro_drift_m_per_sqrt_s * math.sqrt(1 / cfg.baro_rate_hz),  # drift[0]
         comment="simulated barometer: true altitude + noise + drift",
     )
     with FlightWriter(

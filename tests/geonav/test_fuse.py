@@ -326,6 +326,48 @@ def test_headings_erring_with_the_altitude_are_coupled_to_z(sim: SimFlight) -> N
     assert 0.2 < nees_coupled < 3.0
 
 
+def test_a_drifting_altitude_gets_an_offset_state(sim: SimFlight) -> None:
+    # A barometer drifting 0.05 m/sqrt(s) (0.47 m sd after 90 s) over 0.3 m white noise.
+    # Taken as white with the default sigma, the smoothed z claims centimetres over the
+    # whole flight; with the offset state A(k), its z NEES is that of a consistent
+    # estimate, and the estimate itself is no worse.
+    from geonav.records import AltitudeBlock
+
+    t = sim.altitude.t_ns
+    z_true = sim.traj.world_t_body(t * 1e-9)[:, 2]
+    drift = 0.05  # m/sqrt(s)
+    nees: dict[bool, list[float]] = {False: [], True: []}
+    rmse: dict[bool, list[float]] = {False: [], True: []}
+    for seed in range(4):
+        rng = np.random.default_rng(100 + seed)
+        walk = np.cumsum(rng.normal(0.0, drift * math.sqrt(0.04), len(t)))  # 25 Hz
+        alt = AltitudeBlock(t, z_true + walk + rng.normal(0.0, 0.3, len(t)))
+        for modelled in (False, True):
+            cfg = FuseConfig(
+                altitude_drift_m_per_sqrt_s=drift if modelled else 0.0,
+                altitude_noise_m=0.3,
+                altitude_offset_sigma_m=0.01,
+            )
+            res = fuse_fixes(sim.imu, sim.fixes, alt, sim.noise, mode="offline", config=cfg)
+            dz = res.world_t_body[:, 2] - sim.traj.world_t_body(res.t_ns * 1e-9)[:, 2]
+            nees[modelled].append(float(np.mean(dz**2 / res.cov_enu_m2[:, 2, 2])))
+            rmse[modelled].append(float(np.sqrt(np.mean(dz**2))))
+    # Online the factors stay white (the drift over the 10 s lag is small): the same run.
+    online = [
+        fuse_fixes(
+            sim.imu, sim.fixes, alt, sim.noise, config=FuseConfig(altitude_drift_m_per_sqrt_s=d)
+        )
+        for d in (0.0, drift)
+    ]
+    assert np.array_equal(online[0].world_t_body, online[1].world_t_body)
+    logger.info("z NEES as white %s, with the offset state %s", nees[False], nees[True])
+    # Four flights, each a random walk worth a few independent draws: a consistent
+    # estimate's mean NEES lies well inside [0.3, 3].
+    assert 0.3 < np.mean(nees[True]) < 3.0
+    assert np.mean(nees[False]) > 10 * np.mean(nees[True])
+    assert np.mean(rmse[True]) < 1.05 * np.mean(rmse[False])
+
+
 def test_repeated_views_at_rest_do_not_average_down(sim: SimFlight) -> None:
     # 30 fixes in the 3 s hover, 1 m sigma: taken as independent the position variance
     # falls (to 0.18 m^2 here: the IMU lets the hover drift); with 80% of the error a

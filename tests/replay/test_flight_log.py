@@ -43,7 +43,9 @@ def write_flight(root: Path, seconds: float = 3.0, seed: int = 0) -> dict[str, n
         imu=ImuInfo(rate_hz=200.0, gyroscope_noise_density=1.7e-4),
         meta=FlightMeta(crs_wkt=None, altitude_source="baro0"),
         camera=cam,
-        altitude=AltitudeInfo(rate_hz=25.0, noise_m=0.2),
+        altitude=AltitudeInfo(
+            rate_hz=25.0, noise_m=0.2, random_walk_m_per_sqrt_s=0.02, offset_sigma_m=0.05
+        ),
         ground_truth=True,
     ) as w:
         w.append_imu(t[:300], gyro[:300], accel[:300])
@@ -86,9 +88,38 @@ def test_round_trip_is_equal_to_the_bit(flight: tuple[Path, dict[str, np.ndarray
     assert np.array_equal(gt.bias_accel_mps2, d["gt"][:, 13:])
     assert fl.imu_info.gyroscope_noise_density == 1.7e-4
     assert fl.meta.altitude_source == "baro0" and fl.altitude_info is not None
+    assert fl.altitude_info.noise_m == 0.2 and fl.altitude_info.offset_sigma_m == 0.05
+    assert fl.altitude_info.random_walk_m_per_sqrt_s == 0.02
     chunks = list(fl.iter_imu(chunk_rows=128))
     assert max(len(c) for c in chunks) == 128
     assert np.array_equal(np.concatenate([c.t_ns for c in chunks]), d["t"])
+
+
+def test_the_altitude_source_declares_its_drift_to_the_graph(
+    flight: tuple[Path, dict[str, np.ndarray]],
+) -> None:
+    from geonav.fuse import FuseConfig
+    from replay.nav_fixes import fuse_config_for
+
+    root, _ = flight
+    assert Flight.open(root).summary()["baro0"]["random_walk_m_per_sqrt_s"] == 0.02
+    cfg = fuse_config_for(FuseConfig(), Flight.open(root))
+    assert cfg.altitude_drift_m_per_sqrt_s == 0.02 and cfg.altitude_offset_sigma_m == 0.05
+    assert cfg.altitude_noise_m == 0.2 and cfg.altitude_sigma_m == 0.5  # 0.5 floors 0.2
+    # Without the keys (a log from before them): no offset state.
+    yaml = root / "mav0/baro0/sensor.yaml"
+    text = yaml.read_text()
+    lines = [
+        ln for ln in text.splitlines() if not ln.startswith(("altitude_random", "altitude_off"))
+    ]
+    yaml.write_text("\n".join(lines) + "\n")
+    assert fuse_config_for(FuseConfig(), Flight.open(root)).altitude_drift_m_per_sqrt_s == 0.0
+    # A negative drift is refused on one line that names the file and the key.
+    yaml.write_text(text.replace("altitude_random_walk: 0.02", "altitude_random_walk: -0.02"))
+    with pytest.raises(
+        FlightLogError, match=r"baro0/sensor.yaml: expected altitude_random_walk >= 0"
+    ):
+        Flight.open(root)
 
 
 def test_writer_error_leaves_nothing(tmp_path: Path) -> None:

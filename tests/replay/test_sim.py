@@ -78,6 +78,10 @@ def test_flight_is_valid_and_frames_are_the_true_views(
     assert baro is not None
     z = np.interp(baro.t_ns, gt.t_ns, gt.world_t_body[:, 2])
     assert np.std(baro.altitude_m - z) == pytest.approx(0.3, rel=0.35)
+    info = fl.altitude_info  # the drift it simulates, declared for the graph's offset state
+    assert info is not None and info.noise_m == 0.3
+    assert info.random_walk_m_per_sqrt_s == SimConfig().baro_drift_m_per_sqrt_s > 0
+    assert 0 < info.offset_sigma_m < 0.01
 
 
 def test_written_imu_is_the_simulated_imu_to_the_bit(
