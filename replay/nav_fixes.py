@@ -42,8 +42,9 @@ def fuse_config_for(cfg: FuseConfig, flight: Flight) -> FuseConfig:
     """`cfg` with the flight's gravity and what its altitude source declares.
 
     Its white noise floors `FuseConfig.altitude_sigma_m` and is `altitude_noise_m`; a
-    declared drift (``altitude_random_walk``) turns on the offset state, with the declared
-    initial offset sigma when there is one.
+    declared drift (``altitude_random_walk``) turns on the offline smoother's offset state
+    (`FuseConfig.altitude_drift_m_per_sqrt_s`), with the declared initial offset sigma
+    (``altitude_offset_sigma``) when there is one.
     """
     info = flight.altitude_info
     cfg = replace(cfg, gravity_mps2=flight.meta.gravity_mps2)
