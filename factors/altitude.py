@@ -91,7 +91,8 @@ def offset_walk_factor(
 
 def offset_prior(key: int, sigma_m: float, offset_m: float = 0.0) -> gtsam.PriorFactorDouble:
     """A prior on the offset `key` (the first one) [m]."""
-    _check(offset_m, sigma_m)
+    if not (math.isfinite(offset_m) and math.isfinite(sigma_m) and sigma_m > 0):
+        raise ValueError(f"offset must be finite and sigma > 0, got {offset_m!r}, {sigma_m!r}")
     return gtsam.PriorFactorDouble(key, offset_m, gtsam.noiseModel.Isotropic.Sigma(1, sigma_m))
 
 

@@ -102,8 +102,6 @@ def nav_fixes(
     cfg = fuse_config_for(config or FuseConfig(), flight)
     if keyframe_dt_s is not None:
         cfg = replace(cfg, keyframe_dt_s=keyframe_dt_s)
-    if altitude is not None and not len(altitude.t_ns):
-        altitude = None
     in_span = (fixes.t_ns >= imu.t_ns[0]) & (fixes.t_ns <= imu.t_ns[-1])
     if not in_span.any():
         raise InputError(

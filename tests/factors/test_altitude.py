@@ -84,6 +84,8 @@ def test_the_offset_walks_with_the_square_root_of_time() -> None:
     assert 2 * f.error(v) == pytest.approx((0.3 / 0.1) ** 2)
     p = offset_prior(1, 0.1)
     assert 2 * p.error(v) == pytest.approx((0.2 / 0.1) ** 2)
+    with pytest.raises(ValueError, match="offset"):
+        offset_prior(1, 0.0)
     for dt, rw in ((0.0, 0.05), (1.0, 0.0), (-1.0, 0.05)):
         with pytest.raises(ValueError):
             offset_walk_factor(1, 2, dt, rw)

@@ -360,6 +360,14 @@ def test_a_drifting_altitude_gets_an_offset_state(sim: SimFlight) -> None:
         for d in (0.0, drift)
     ]
     assert np.array_equal(online[0].world_t_body, online[1].world_t_body)
+    for bad in (
+        {"altitude_drift_m_per_sqrt_s": -0.01},
+        {"altitude_drift_m_per_sqrt_s": math.nan},
+        {"altitude_noise_m": 0.0},
+        {"altitude_offset_sigma_m": math.inf},
+    ):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            FuseConfig(**bad)  # type: ignore[arg-type]
     logger.info("z NEES as white %s, with the offset state %s", nees[False], nees[True])
     # Four flights, each a random walk worth a few independent draws: a consistent
     # estimate's mean NEES lies well inside [0.3, 3].
