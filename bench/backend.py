@@ -6,7 +6,7 @@ yaw (`KernelPoseFactor.built_in`, noisy: 1 m, 2 deg) and an altitude factor at e
 Printed as one JSON object:
 
 - update time (the back end's update plus the newest pose's marginal, what
-  `geonav.fuse` does per keyframe), median and p95 over the 500 keyframes ending at
+  `geonav.nav.fuser` does per keyframe), median and p95 over the 500 keyframes ending at
   keyframe 1,000 and at 10,000, in CPU and wall time, for full-history iSAM2 and for the
   fixed-lag smoother (10 s lag, the online default), and their 10,000 / 1,000 ratios;
   also the fixed-lag smoother marginalizing at every update, with GTSAM's relinearization

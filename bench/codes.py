@@ -26,13 +26,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from geonav.codestore import dequantise, quantise
+from geonav.geo.ortho import Orthophoto
+from geonav.geo.path import PathPolyline
+from geonav.imaging.render import Renderer
 from geonav.map_train import train_map
-from geonav.ortho import Orthophoto
-from geonav.path import PathPolyline
-from geonav.refmap import ReferenceMap, build_map
-from geonav.render import Renderer
-from geonav.retrieval import best_match, random_live_poses
+from geonav.refmap.codestore import dequantise, quantise
+from geonav.refmap.retrieval import best_match, random_live_poses
+from geonav.refmap.store import ReferenceMap, build_map
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -135,7 +135,7 @@ def main() -> int:
     try:
         if not args.skip_turku:
             turku = DATA / "turku"
-            from geonav.waypoints import read_waypoints
+            from geonav.geo.waypoints import read_waypoints
 
             with Orthophoto.open(turku / "turku_mosaic.tif") as o:
                 p = PathPolyline.from_waypoints(

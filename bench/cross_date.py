@@ -1,6 +1,6 @@
 """Across dates, the ablation: what preprocessing, augmentation and code size each buy.
 
-Each variant is one `geonav eval --pairs` (`replay.cross_date.evaluate_pairs`) over the
+Each variant is one `geonav eval --pairs` (`replay.runs.cross_date.evaluate_pairs`) over the
 LEVIR-CD pairs of the shared data (map from image A, flight from image B co-registered onto
 A, from B as it ships, and the same date beside it); printed is one JSON object with, per
 variant, the pooled and per-place success and RMSE of the accepted fixes and the NEES under
@@ -21,7 +21,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from replay.cross_date import evaluate_pairs
+from replay.runs.cross_date import evaluate_pairs
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "levir_cd"
 

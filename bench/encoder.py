@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geonav.encoder import OnnxEncoder, PcaEncoder
+from geonav.codes.encoder import OnnxEncoder, PcaEncoder
 
 EPOCH_VIEWS = 6321  # first 150 m of turku at 42 views per metre
 PER_METRE = 42
@@ -50,8 +50,8 @@ def main() -> int:
     args = ap.parse_args()
     import torch
 
-    from geonav.autoencoder import PRESETS, Autoencoder
-    from geonav.train import export_onnx
+    from geonav.codes.autoencoder import PRESETS, Autoencoder
+    from geonav.codes.train import export_onnx
 
     torch.set_num_threads(2)
     rng = np.random.default_rng(0)

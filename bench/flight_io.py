@@ -20,7 +20,7 @@ import numpy as np
 
 READER = """
 import json, resource, sys, time
-from replay.flight_log import Flight
+from replay.flight.reader import Flight
 t0 = time.perf_counter()
 fl = Flight.open(sys.argv[1])
 t_open = time.perf_counter() - t0
@@ -45,7 +45,7 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=60.0, help="flight length")
     ap.add_argument("--keep", type=Path, default=None, help="write the flight here and keep it")
     args = ap.parse_args()
-    from replay.flight_format import CameraInfo, FlightWriter, ImuInfo
+    from replay.flight.format import CameraInfo, FlightWriter, ImuInfo
 
     root = args.keep or Path(tempfile.mkdtemp()) / "flight"
     seconds = args.minutes * 60

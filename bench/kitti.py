@@ -1,4 +1,4 @@
-"""Real IMU: GTSAM's KITTI IMU + GPS log, GTSAM's own example beside `geonav.fuse`.
+"""Real IMU: GTSAM's KITTI IMU + GPS log, GTSAM's own example beside `geonav.nav.fuser`.
 
 The data ship in the gtsam wheel (``KittiEquivBiasedImu.txt``, 100 Hz, and
 ``KittiGps_converted.txt``, 1 Hz, local metres; 470 s of driving). Printed as one JSON
@@ -9,7 +9,7 @@ object:
    (precision 1/0.07 on position) on every 10th fix as it ships, and on every fix; CHOLESKY
    as it ships and QR. Errors of its causal estimate (each pose right after its update)
    and of its final (smoothed) estimate, against every GPS fix and the unused ones.
-2. `geonav.fuse.fuse_fixes` with GPS every 1 s as fixes (sigma sqrt(0.07) m on x, y, z,
+2. `geonav.nav.fuser.fuse_fixes` with GPS every 1 s as fixes (sigma sqrt(0.07) m on x, y, z,
    the example's), online (fixed-lag smoother, causal) and offline (batch), and with
    every 10th fix; the heading is found by the fuser itself.
 3. GPS withheld for 10 s and 30 s windows (one starting every 60 s): drift at the end of
@@ -20,7 +20,7 @@ object:
 
 Each of 2 and 3 runs twice: with the metadata's bias sigmas read as a random walk
 (``bias_rw_x1``) and 15 times that (``bias_rw_x15``, what the example effectively uses:
-tests.geonav.test_fuse.KITTI_BIAS_RW_SCALE).
+tests.geonav.nav.test_fuser.KITTI_BIAS_RW_SCALE).
 
 Run: `.venv/bin/python bench/kitti.py` (a few minutes on 2 cores).
 """
@@ -42,8 +42,8 @@ from gtsam.symbol_shorthand import B, V, X
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from factors.kernel_pose import chi2_quantile
-from geonav.fuse import fuse_fixes
-from tests.geonav.test_fuse import (
+from geonav.nav.fuser import fuse_fixes
+from tests.geonav.nav.test_fuser import (
     KITTI_BIAS_RW_SCALE,
     KITTI_GPS_SIGMA_M,
     Kitti,

@@ -59,18 +59,18 @@ from typing import Any  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from geonav.appearance import apply_sensor, condition_lighting, sensor_preset  # noqa: E402
-from geonav.codestore import write_codes  # noqa: E402
-from geonav.encoder import Encoder, PcaEncoder  # noqa: E402
-from geonav.frame_records import LocalizerFix  # noqa: E402
-from geonav.localizer import Localizer, LocalizerConfig, kernel_weights  # noqa: E402
-from geonav.nid import NidLocalizer, nid, nid_many  # noqa: E402
-from geonav.ortho import Orthophoto  # noqa: E402
-from geonav.path import PathPolyline  # noqa: E402
-from geonav.refmap import ReferenceMap, build_map  # noqa: E402
-from geonav.render import Renderer  # noqa: E402
-from geonav.waypoints import write_waypoints_csv  # noqa: E402
-from geonav.world import write_world  # noqa: E402
+from geonav.codes.encoder import Encoder, PcaEncoder  # noqa: E402
+from geonav.geo.ortho import Orthophoto  # noqa: E402
+from geonav.geo.path import PathPolyline  # noqa: E402
+from geonav.geo.waypoints import write_waypoints_csv  # noqa: E402
+from geonav.imaging.appearance import apply_sensor, condition_lighting, sensor_preset  # noqa: E402
+from geonav.imaging.render import Renderer  # noqa: E402
+from geonav.localize.fixes import LocalizerFix  # noqa: E402
+from geonav.localize.localizer import Localizer, LocalizerConfig, kernel_weights  # noqa: E402
+from geonav.localize.nid import NidLocalizer, nid, nid_many  # noqa: E402
+from geonav.refmap.codestore import write_codes  # noqa: E402
+from geonav.refmap.store import ReferenceMap, build_map  # noqa: E402
+from geonav.world.build import write_world  # noqa: E402
 
 PATH_M = 60.0
 

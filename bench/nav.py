@@ -2,7 +2,7 @@
 
 Two parts, one JSON object:
 
-- ``step``: `geonav.navigator.Navigator.step` over a logged flight (default: the turku noon
+- ``step``: `geonav.nav.navigator.Navigator.step` over a logged flight (default: the turku noon
   flight of bench/turku_localize.py, or any ``--map`` / ``--flight``), online (fixed-lag),
   per frame: median and p95 of the whole step and of its stages (predict, localize,
   visual odometry, update), beside the bare encoder call on the same batch the localizer
@@ -38,15 +38,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from factors.imu import ImuNoise  # noqa: E402
-from geonav.appearance import apply_sensor, condition_lighting, sensor_preset  # noqa: E402
-from geonav.localizer import LocalizerConfig, rotate_images  # noqa: E402
-from geonav.navigator import Navigator, NavigatorConfig  # noqa: E402
-from geonav.path import PathPolyline  # noqa: E402
+from geonav.geo.path import PathPolyline  # noqa: E402
+from geonav.imaging.appearance import apply_sensor, condition_lighting, sensor_preset  # noqa: E402
+from geonav.imaging.render import Renderer  # noqa: E402
+from geonav.localize.localizer import LocalizerConfig, rotate_images  # noqa: E402
+from geonav.nav.navigator import Navigator, NavigatorConfig  # noqa: E402
 from geonav.records import ImuBlock  # noqa: E402
-from geonav.refmap import ReferenceMap  # noqa: E402
-from geonav.render import Renderer  # noqa: E402
-from replay.flight_log import Flight  # noqa: E402
-from replay.sim_trajectory import IMU_PRESETS, Trajectory, TrajectoryConfig, simulate_imu  # noqa: E402
+from geonav.refmap.store import ReferenceMap  # noqa: E402
+from replay.flight.reader import Flight  # noqa: E402
+from replay.sim.trajectory import IMU_PRESETS, Trajectory, TrajectoryConfig, simulate_imu  # noqa: E402
 
 ANGLES = LocalizerConfig().heading_angles_deg  # geonav nav's default: the paper's 11
 
@@ -108,8 +108,8 @@ def bench_step(map_dir: Path, flight_dir: Path, threads: int, vo: bool) -> dict[
 
 def _hour_map(work: Path) -> Path:
     from geonav.map_train import train_map
-    from geonav.refmap import build_map
-    from geonav.world import write_world
+    from geonav.refmap.store import build_map
+    from geonav.world.build import write_world
 
     files = write_world(work / "world.tif", size_m=(600.0, 400.0), seed=0)
     m = build_map(files.ortho, files.path, work / "map")

@@ -20,11 +20,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import cv2
 import numpy as np
 
-from geonav.grid import ReferenceGrid
-from geonav.ortho import Orthophoto
-from geonav.path import PathPolyline
-from geonav.render import Renderer
-from geonav.waypoints import read_waypoints
+from geonav.geo.ortho import Orthophoto
+from geonav.geo.path import PathPolyline
+from geonav.geo.waypoints import read_waypoints
+from geonav.imaging.render import Renderer
+from geonav.refmap.grid import ReferenceGrid
 
 TURKU = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "turku"
 
@@ -32,7 +32,7 @@ TURKU = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "turku"
 def _world() -> tuple[Path, Path, str]:
     if (TURKU / "turku_mosaic.tif").is_file():
         return TURKU / "turku_mosaic.tif", TURKU / "turku_loop.geojson", "turku"
-    from geonav.world import write_world
+    from geonav.world.build import write_world
 
     files = write_world(Path(tempfile.mkdtemp()) / "world.tif")
     return files.ortho, files.path, "procedural"

@@ -19,9 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from geonav.path import PathPolyline
-from replay.sim_trajectory import IMU_PRESETS, Trajectory, TrajectoryConfig, simulate_imu
-from tests.replay.test_sim_trajectory import CORNERS_XY, preintegrate_windows
+from geonav.geo.path import PathPolyline
+from replay.sim.trajectory import IMU_PRESETS, Trajectory, TrajectoryConfig, simulate_imu
+from tests.replay.sim.test_trajectory import CORNERS_XY, preintegrate_windows
 
 
 def main() -> int:

@@ -17,18 +17,18 @@ import sys
 import time
 from pathlib import Path
 
-from geonav.appearance import CONDITIONS
 from geonav.evaluate import json_safe
-from geonav.localizer import LocalizerConfig
+from geonav.geo.ortho import Orthophoto
+from geonav.geo.path import PathPolyline
+from geonav.geo.waypoints import read_waypoints
+from geonav.imaging.appearance import CONDITIONS
+from geonav.localize.localizer import LocalizerConfig
 from geonav.map_train import train_map
-from geonav.ortho import Orthophoto
-from geonav.path import PathPolyline
-from geonav.refmap import ReferenceMap, build_map
-from geonav.waypoints import read_waypoints
-from replay.localize_run import localize_flight
-from replay.report import evaluate_runs
-from replay.sim import SimConfig, simulate_flight
-from replay.sim_trajectory import TrajectoryConfig
+from geonav.refmap.store import ReferenceMap, build_map
+from replay.runs.localize import localize_flight
+from replay.runs.report import evaluate_runs
+from replay.sim.flight import SimConfig, simulate_flight
+from replay.sim.trajectory import TrajectoryConfig
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "turku"
 KEYS = (

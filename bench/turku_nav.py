@@ -31,13 +31,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from geonav.appearance import CONDITIONS  # noqa: E402
 from geonav.evaluate import chi2_band_95, json_safe  # noqa: E402
-from geonav.navigator import Faults  # noqa: E402
-from replay.nav_run import nav_flight  # noqa: E402
-from replay.report import nav_report_markdown  # noqa: E402
-from replay.sim import SimConfig, simulate_flight  # noqa: E402
-from replay.sim_trajectory import TrajectoryConfig  # noqa: E402
+from geonav.imaging.appearance import CONDITIONS  # noqa: E402
+from geonav.nav.navigator import Faults  # noqa: E402
+from replay.runs.nav import nav_flight  # noqa: E402
+from replay.runs.report import nav_report_markdown  # noqa: E402
+from replay.sim.flight import SimConfig, simulate_flight  # noqa: E402
+from replay.sim.trajectory import TrajectoryConfig  # noqa: E402
 
 KEYS = (
     "frames",
@@ -90,8 +90,8 @@ def main() -> None:
     nav = a.work / "nav"
     rows = []
     out: dict[str, object] = {"conditions": {}}
-    from geonav.localizer import LocalizerConfig
-    from geonav.navigator import NavigatorConfig
+    from geonav.localize.localizer import LocalizerConfig
+    from geonav.nav.navigator import NavigatorConfig
 
     angles = tuple(float(x) for x in a.heading_angles.split(",")) if a.heading_angles else None
     loc = LocalizerConfig() if angles is None else LocalizerConfig(heading_angles_deg=angles)

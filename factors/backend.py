@@ -70,7 +70,7 @@ class IsamConfig:
     GTSAM's 0.1 halves the median update of the fixed-lag smoother and cuts its p95 by
     2-3x (noisy fixes keep moving positions and velocities by more than 0.1), for
     position errors within 4% on the simulated flight and equal on KITTI; large rotation
-    corrections happen at start-up, which geonav.fuse solves in batch first.
+    corrections happen at start-up, which geonav.nav.fuser solves in batch first.
     """
 
     factorization: str = "QR"

@@ -7,6 +7,7 @@ finished output gets the usual permissions (0666 / 0777 less the umask).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import shutil
 import tempfile
@@ -94,3 +95,12 @@ def write_png(path: Path | str, image: npt.NDArray[np.uint8]) -> Path:
     if not ok:
         raise RuntimeError(f"PNG encoding failed for an image of shape {image.shape}")
     return write_bytes_atomic(path, buf.tobytes())
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file, streamed."""
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()

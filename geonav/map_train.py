@@ -24,13 +24,13 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
-from geonav.calibration import CALIBRATION_VIEWS, FixCalibration, live_renderer
-from geonav.codestore import write_codes
-from geonav.encoder import INPUT_NORMS, Encoder, OnnxEncoder, PcaEncoder, fit_whitening
+from geonav.codes.encoder import INPUT_NORMS, Encoder, OnnxEncoder, PcaEncoder, fit_whitening
 from geonav.errors import InputError
-from geonav.path import PathPolyline
-from geonav.refmap import ReferenceMap
-from geonav.retrieval import HeldOutRetrieval, station_ranges
+from geonav.geo.path import PathPolyline
+from geonav.localize.calibration import CALIBRATION_VIEWS, FixCalibration, live_renderer
+from geonav.refmap.codestore import write_codes
+from geonav.refmap.retrieval import HeldOutRetrieval, station_ranges
+from geonav.refmap.store import ReferenceMap
 
 logger = logging.getLogger(__name__)
 
@@ -120,7 +120,7 @@ def train_map(
     Args:
         map_dir: A map folder (`geonav map build`).
         encoder_kind: ``ae`` (the paper's autoencoder) or ``pca`` (the baseline).
-        preset: Autoencoder preset (`geonav.autoencoder.PRESETS`).
+        preset: Autoencoder preset (`geonav.codes.autoencoder.PRESETS`).
         epochs: Override the preset's epochs.
         code_dtype: ``float16`` or ``int8``.
         workdir: Checkpoints go here (default: ``<MAP>.train`` beside the map).
@@ -133,12 +133,12 @@ def train_map(
             along the path (a quick model for a long map); every view is still encoded.
         select: How the autoencoder's epoch is chosen: ``retrieval`` (the highest best-match
             rate of live views rendered between the grid points of the held-out stations,
-            `geonav.retrieval.HeldOutRetrieval`) or ``loss`` (the lowest validation loss).
+            `geonav.refmap.retrieval.HeldOutRetrieval`) or ``loss`` (the lowest validation loss).
             Reconstruction loss keeps falling while the codes' discrimination does not, so
             the default is retrieval.
         calibration_views: Live views (held-out stations, six lighting conditions) that
-            calibrate the localizer's covariance (`geonav.calibration`); 0 skips it.
-        input_norm: The encoder's input preprocessing (`geonav.encoder.INPUT_NORMS`);
+            calibrate the localizer's covariance (`geonav.localize.calibration`); 0 skips it.
+        input_norm: The encoder's input preprocessing (`geonav.codes.encoder.INPUT_NORMS`);
             None: the preset's for ``ae``, ``unit`` for ``pca``.
         code_dim: Length of the codes; None: the preset's for ``ae``, 256 for ``pca``.
 
@@ -185,7 +185,7 @@ def calibrate_map(
     threads: int = 2,
     strict: bool = True,
 ) -> FixCalibration | None:
-    """Calibrate a trained map's fix covariance (`geonav.calibration`) and store it.
+    """Calibrate a trained map's fix covariance (`geonav.localize.calibration`) and store it.
 
     The views lie between the grid points of the held-out stations (the ones the encoder
     was not fitted on). Replaces the map's same-date calibration; a cross-date scale is
@@ -195,7 +195,7 @@ def calibrate_map(
         map_dir: A map folder with codes (`geonav map train`).
         views: Live views at random poses (sequences and turn views scale with it).
         altitude_spread_m: Take the views up to this far off the map's altitude (default
-            `geonav.calibration.ALTITUDE_SPREAD_M`) [m].
+            `geonav.localize.calibration.ALTITUDE_SPREAD_M`) [m].
         threads: Encoder threads.
         strict: Raise `InputError` when the map's path is too short to calibrate on;
             otherwise warn and store nothing.
@@ -203,7 +203,11 @@ def calibrate_map(
     Returns:
         The calibration stored, or None (not strict, path too short).
     """
-    from geonav.calibration import ALTITUDE_SPREAD_M, calibrate_fix_covariance, store_calibration
+    from geonav.localize.calibration import (
+        ALTITUDE_SPREAD_M,
+        calibrate_fix_covariance,
+        store_calibration,
+    )
 
     root = Path(map_dir)
     if views < 1:
@@ -324,8 +328,8 @@ def _train_ae(
     code_dim: int | None = None,
 ) -> tuple[Path, dict[str, Any]]:
     try:
-        from geonav.autoencoder import PRESETS, Autoencoder
-        from geonav.train import encode_torch, export_onnx, train_autoencoder
+        from geonav.codes.autoencoder import PRESETS, Autoencoder
+        from geonav.codes.train import encode_torch, export_onnx, train_autoencoder
     except ImportError as exc:  # torch is the train extra
         raise InputError(
             f"training the autoencoder needs torch: pip install 'geonav[train]' ({exc})"

@@ -304,7 +304,7 @@ def read_fixes_csv(path: Path | str) -> FixTable:
         raise InputError(f"{path}: {exc}") from None
 
 
-# -- fused estimates (geonav.fuse) -------------------------------------------------------------
+# -- fused estimates (geonav.nav.fuser) ----------------------------------------------------
 
 
 @dataclass(frozen=True, slots=True)

@@ -26,25 +26,25 @@ def test_factors_imports_neither_torch_cv2_nor_rerun() -> None:
     "module",
     [
         "geonav",
-        "geonav.geo",
-        "geonav.ortho",
-        "geonav.render",
-        "geonav.refmap",
-        "geonav.appearance",
-        "geonav.world_synth",
-        "geonav.world",
-        "geonav.grid",
-        "geonav.path",
-        "geonav.localizer",
-        "geonav.nid",
-        "geonav.frame_records",
-        "geonav.retrieval",
+        "geonav.geo.frames",
+        "geonav.geo.ortho",
+        "geonav.imaging.render",
+        "geonav.refmap.store",
+        "geonav.imaging.appearance",
+        "geonav.world.synth",
+        "geonav.world.build",
+        "geonav.refmap.grid",
+        "geonav.geo.path",
+        "geonav.localize.localizer",
+        "geonav.localize.nid",
+        "geonav.localize.fixes",
+        "geonav.refmap.retrieval",
         "geonav.evaluate",
         "geonav.map_train",
-        "geonav.calibration",
-        "geonav.visual_odometry",
-        "geonav.fuse",
-        "geonav.navigator",
+        "geonav.localize.calibration",
+        "geonav.nav.visual_odometry",
+        "geonav.nav.fuser",
+        "geonav.nav.navigator",
     ],
 )
 def test_online_path_does_not_import_torch_or_rerun(module: str) -> None:
@@ -56,20 +56,20 @@ def test_onnx_encoder_runs_without_torch(tmp_path: object) -> None:
     # Opening a map's encoder and encoding must not pull torch in.
     code = (
         "import numpy as np, sys\n"
-        "from geonav.encoder import PcaEncoder, l2_normalise, preprocess\n"
+        "from geonav.codes.encoder import PcaEncoder, l2_normalise, preprocess\n"
         "x = np.zeros((2, 160, 320), np.uint8)\n"
         "preprocess(x); PcaEncoder.fit(np.random.default_rng(0).integers(0, 255, (8, 160, 320),"
         " dtype=np.uint8), code_dim=4).encode(x)\n"
-        "import geonav.encoder as e; e.OnnxEncoder\n"
+        "import geonav.codes.encoder as e; e.OnnxEncoder\n"
         "assert 'torch' not in sys.modules\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_geonav_never_imports_replay_and_cli_loads() -> None:
-    mods = _modules_after("import geonav.refmap, geonav.render")
+    mods = _modules_after("import geonav.refmap.store, geonav.imaging.render")
     assert "replay" not in mods
-    mods = _modules_after("import replay.cli; replay.cli.build_parser()")
+    mods = _modules_after("import replay.cli.main; replay.cli.main.build_parser()")
     assert "torch" not in mods  # --help must not pay for torch
-    mods = _modules_after("import replay.nav_run")  # flying runs without torch
+    mods = _modules_after("import replay.runs.nav")  # flying runs without torch
     assert "torch" not in mods

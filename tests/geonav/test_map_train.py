@@ -9,12 +9,11 @@ import pytest
 
 pytest.importorskip("torch")
 
-from geonav.grid import GridConfig
+from geonav.geo.ortho import write_geotiff
 from geonav.map_train import train_map
-from geonav.ortho import write_geotiff
-from geonav.refmap import ReferenceMap, build_map
-
-from ..conftest import textured
+from geonav.refmap.grid import GridConfig
+from geonav.refmap.store import ReferenceMap, build_map
+from tests.conftest import textured
 
 
 def test_autoencoder_map_is_selected_by_held_out_retrieval(tmp_path: Path) -> None:

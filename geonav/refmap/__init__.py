@@ -1,0 +1,3 @@
+"""The reference grid, the map folder and its code store."""
+
+from __future__ import annotations

@@ -1,0 +1,3 @@
+"""Rerun recordings and matplotlib plots."""
+
+from __future__ import annotations

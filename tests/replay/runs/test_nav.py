@@ -1,0 +1,338 @@
+"""`geonav nav --map` end to end on a small procedural world: accuracy, faults, outputs.
+
+One map (PCA codes, calibrated) and one 60 s flight with a realistic IMU (ADIS16448);
+every assertion is against the simulator's ground truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from geonav.evaluate import METRIC_KEYS, truth_at
+from geonav.geo.ortho import Orthophoto
+from geonav.geo.path import PathPolyline
+from geonav.geo.waypoints import read_waypoints
+from geonav.map_train import train_map
+from geonav.nav.navigator import NavFrame, NavigatorConfig
+from geonav.refmap.grid import GridConfig
+from geonav.refmap.store import build_map
+from geonav.world.build import write_world
+from replay.flight.reader import Flight
+from replay.flight.tum import read_tum
+from replay.runs.nav import nav_flight
+from replay.runs.report import read_nav_frames
+from replay.sim.flight import SimConfig, simulate_flight
+from replay.sim.trajectory import TrajectoryConfig
+from replay.viz import rerun_paths as P
+
+GEONAV = [sys.executable, "-m", "replay.cli"]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    d = tmp_path_factory.mktemp("navworld")
+    files = write_world(d / "w.tif", size_m=(300.0, 200.0), seed=5)
+    with Orthophoto.open(files.ortho) as o:
+        line = PathPolyline.from_waypoints(read_waypoints(files.path), o.world)
+        length = min(130.0, line.length_m)
+        crs_xy = o.world.crs_from_world(line.point_at(np.linspace(0.0, length, 27)))
+    short = d / "path.csv"
+    short.write_text("x,y\n" + "".join(f"{x!r},{y!r}\n" for x, y in crs_xy.tolist()))
+    m = build_map(files.ortho, short, d / "map", grid_config=GridConfig(0.5, 5.0))
+    train_map(m, encoder_kind="pca", calibration_views=150)  # and the covariance scale
+    cfg = SimConfig(
+        trajectory=TrajectoryConfig(
+            cruise_speed_mps=2.0, start_station_m=6.0, end_station_m=length - 6.0
+        ),
+        imu_preset="adis16448",
+        condition="noon",
+        seed=4,
+    )
+    flight = simulate_flight(m, d / "flight", cfg)
+    return m, flight
+
+
+def _geonav(*args: str | Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*GEONAV, *map(str, args)], capture_output=True, text=True)
+
+
+def _errors(frames: list[NavFrame], flight: Path) -> tuple[np.ndarray, np.ndarray]:
+    gt = Flight.open(flight).read_ground_truth()
+    assert gt is not None
+    have = [f for f in frames if f.world_T_body is not None]
+    tr = truth_at(gt, np.array([f.t_ns for f in have]))
+    xy = np.array([f.world_T_body[:2, 3] for f in have])  # type: ignore[index]
+    return np.hypot(*(xy - tr.world_xy).T), tr.valid
+
+
+def test_online_and_offline_beat_the_fixes_and_stay_consistent(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    m, flight = world
+    online, offline = tmp_path / "online", tmp_path / "offline"
+    nav_flight(m, flight, online, rrd=online / "replay.rrd", offline_out=offline)
+    n_cam = len(Flight.open(flight).camera_t_ns)
+    on = json.loads((online / "metrics.json").read_text())
+    off = json.loads((offline / "metrics.json").read_text())
+    for key in METRIC_KEYS:
+        assert key in on and key in off, key
+    # A pose for every frame, from the first.
+    assert on["frames"] == on["frames_with_pose"] == n_cam
+    # The errors against the truth, recomputed here from the TUM file.
+    t, p, _ = read_tum(online / "trajectory.tum")
+    gt = Flight.open(flight).read_ground_truth()
+    assert gt is not None and len(t) == n_cam
+    e = np.hypot(*(p[:, :2] - truth_at(gt, t).world_xy).T)
+    assert math.isclose(float(np.sqrt(np.mean(e**2))), on["rmse_horizontal_m"], rel_tol=1e-6)
+    assert on["rmse_horizontal_m"] < 0.6 and on["rmse_yaw_deg"] < 1.0
+    # The PCA fixes of this small world are biased for metres at a time (their errors
+    # stay correlated): fusion cannot average that away, but follows them closely, and
+    # smoothing does better than filtering. Measured: 0.433 m against fixes of 0.334 m
+    # (1.30) without the magnification to the map's altitude, 0.425 m against 0.304 m
+    # (1.40) with it: it sharpens the fixes more than the fused track.
+    assert on["rmse_horizontal_m"] < 0.5
+    assert on["rmse_horizontal_m"] < 1.5 * on["localizer_rmse_horizontal_m"]
+    assert off["rmse_horizontal_m"] < on["rmse_horizontal_m"]
+    assert on["localizer_success_rate"] > 0.8
+    # NEES as reported is the NEES of the frames' own covariances.
+    fr = read_nav_frames(online / "frames.jsonl")
+    d = np.array([f.world_T_body[:2, 3] for f in fr]) - truth_at(gt, t).world_xy  # type: ignore[index]
+    cov = np.array([f.cov_enu_m2[:2, :2] for f in fr])  # type: ignore[index]
+    nees = np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov), d)
+    assert math.isclose(float(nees.mean()), on["nees_mean"], rel_tol=1e-6)
+    # Consecutive frames' NEES are far from independent: the band for the flight's
+    # effective number of frames is wider than the one for all of them.
+    lo, hi = on["nees_band_95"]
+    lo_eff, hi_eff = on["nees_band_95_effective"]
+    assert 1 <= on["nees_n_effective"] < on["frames_with_pose"] / 3
+    assert lo_eff < lo < 2 < hi < hi_eff
+    assert on["nees_in_band_effective"] == bool(lo_eff <= on["nees_mean"] <= hi_eff)
+    assert np.isfinite(on["nees_yaw_mean"]) and on["nees_yaw_mean"] > 0
+    # GeoJSON: the map is in UTM, so WGS84 lon/lat, one vertex per pose.
+    gj = json.loads((online / "track.geojson").read_text())
+    line = gj["features"][0]["geometry"]
+    assert line["type"] == "LineString" and len(line["coordinates"]) == n_cam
+    lon, lat = np.array(line["coordinates"]).T
+    assert np.all((-180 < lon) & (lon < 180) & (-90 < lat) & (lat < 90))
+    # frames.jsonl: one record per frame, read back.
+    frames = read_nav_frames(online / "frames.jsonl")
+    assert [f.frame_index for f in frames] == list(range(n_cam))
+    assert sum(f.fix_used for f in frames) == on["fixes_used"]
+    assert on["fixes_at_rest"] == 0  # every fix is used by default, hovering or not
+    # geonav eval recomputes the same metrics from the run folder.
+    (online / "metrics.json").unlink()
+    r = _geonav("eval", online, "-q")
+    assert r.returncode == 0, r.stderr
+    again = json.loads((online / "metrics.json").read_text())
+    assert again["rmse_horizontal_m"] == pytest.approx(on["rmse_horizontal_m"], rel=1e-9)
+    assert "Navigation report" in (online / "report.md").read_text()
+
+
+def test_fixes_at_rest_are_used_once_a_second(world: tuple[Path, Path], tmp_path: Path) -> None:
+    """The flight hovers at both ends: with `fix_rest_distance_m` a fix is used there about
+    once a second, the others left out "at rest", each within a second of a used one."""
+    m, flight = world
+    cfg = NavigatorConfig(fix_rest_distance_m=0.05)
+    nav_flight(m, flight, tmp_path / "rest", config=cfg)
+    metrics = json.loads((tmp_path / "rest" / "metrics.json").read_text())
+    frames = read_nav_frames(tmp_path / "rest" / "frames.jsonl")
+    rest = [f for f in frames if f.fix_at_rest]
+    assert len(rest) == metrics["fixes_at_rest"] > 10
+    assert metrics["frames_with_pose"] == len(frames)
+    used_t = np.array([f.t_ns for f in frames if f.fix_used])
+    for f in rest:
+        assert not f.fix_used
+        before = used_t[used_t < f.t_ns]
+        assert len(before) and (f.t_ns - before[-1]) * 1e-9 < 1.0
+    # Moving, every fix is used: the rest are all where the predicted motion is under
+    # 5 cm a frame (hovering, or slowing into or out of a hover: below 1 m/s; the
+    # flight cruises at 2 m/s).
+    gt = Flight.open(flight).read_ground_truth()
+    assert gt is not None
+    v = np.hypot(
+        *[np.interp([f.t_ns for f in rest], gt.t_ns, gt.velocity_world_mps[:, i]) for i in (0, 1)]
+    )
+    assert np.all(v < 1.0)
+
+
+def _heading_errors(frames: list[NavFrame], flight: Path, root: Path) -> np.ndarray:
+    """Each frame's fix heading minus the truth and its altitude term k (z_ref - z) [rad]."""
+    gt = Flight.open(flight).read_ground_truth()
+    assert gt is not None
+    cal = json.loads((root / "manifest.json").read_text())["calibration"]
+    k, h0 = cal["yaw_per_altitude_rad_per_m"], json.loads((root / "manifest.json").read_text())
+    h0 = h0["camera"]["altitude_m"]
+    t = np.array([f.t_ns for f in frames])
+    tr = truth_at(gt, t)
+    z = np.interp(t, gt.t_ns, gt.world_t_body[:, 2])
+    e = np.full(len(frames), np.nan)
+    for i, f in enumerate(frames):
+        if f.fix is not None and f.fix.accepted and math.isfinite(f.fix.yaw_rad):
+            dz = f.fix.scale * h0 - z[i]
+            e[i] = math.remainder(f.fix.yaw_rad - tr.yaw[i] - k * dz, 2 * math.pi)
+    return e
+
+
+def test_the_heading_dither_is_subtracted(world: tuple[Path, Path], tmp_path: Path) -> None:
+    """Each frame's de-rotation is dithered by about `heading_dither_deg`, and the fix's
+    heading includes the turn it was given: its errors do not grow by the dither."""
+    m, flight = world
+    dither = NavigatorConfig().heading_dither_deg
+    runs = {}
+    for d in (0.0, dither):
+        run = tmp_path / f"dither_{d:g}"
+        nav_flight(m, flight, run, config=NavigatorConfig(heading_dither_deg=d))
+        runs[d] = read_nav_frames(run / "frames.jsonl")
+    offsets = []
+    for a, b in zip(runs[0.0], runs[dither], strict=True):
+        if a.fix is not None and b.fix is not None and a.search == b.search == "prediction":
+            offsets.append(b.fix.yaw_offset_rad - a.fix.yaw_offset_rad)
+    assert len(offsets) > 100
+    assert 0.7 * dither < math.degrees(float(np.std(offsets))) < 1.3 * dither
+    rms = {
+        d: math.degrees(float(np.sqrt(np.nanmean(_heading_errors(fr, flight, m) ** 2))))
+        for d, fr in runs.items()
+    }
+    # Not subtracted, the errors would be sqrt(rms^2 + dither^2): 0.3 deg more at least.
+    assert rms[dither] < math.hypot(rms[0.0], 0.5 * dither), rms
+
+
+def test_the_rrd_is_real(world: tuple[Path, Path], tmp_path: Path) -> None:
+    from rerun.chunk import RrdReader
+
+    m, flight = world
+    run = tmp_path / "run"
+    nav_flight(m, flight, run, rrd=run / "replay.rrd", max_frames=120)
+    rows: Counter[str] = Counter()
+    static: set[str] = set()
+    for chunk in RrdReader(run / "replay.rrd").stream():
+        path = chunk.entity_path.lstrip("/")
+        (static.add(path) if chunk.is_static else rows.update({path: chunk.num_rows}))
+    for path in (P.ORTHO, P.GRID, P.PATH, P.TRUTH):
+        assert path in static, path
+    for path in (P.FUSED_POSE, P.FUSED_COV, P.FIX_CURRENT, P.FIX_ELLIPSE):
+        assert rows[path] == 120, (path, rows[path])
+    assert rows[P.FIXES_ACCEPTED] + rows[P.FIXES_REJECTED] == 120
+    for path in (P.LIVE_IMAGE, P.REFERENCE_IMAGE, P.HEATMAP_WEIGHTS):
+        assert 0 < rows[path] <= 120 // 5 + 1, (path, rows[path])  # 2 Hz of a 10 Hz camera
+    assert rows[P.timing_path("nav_total")] == 120
+    assert rows[P.IMU_GYRO] > 0
+
+
+def test_a_30_s_blackout_is_bridged_and_recovered(world: tuple[Path, Path], tmp_path: Path) -> None:
+    m, flight = world
+    r = _geonav(
+        "nav", "--map", m, "--flight", flight, "--out", tmp_path / "b", "--blackout", "15,30",
+        "-q",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    met = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert met["frames_with_pose"] == met["frames"]
+    b = met["faults"]["blackout"]
+    assert b["frames"] == 300  # 30 s of a 10 Hz camera
+    assert b["frames_to_first_fix"] is not None and b["frames_to_first_fix"] < 20
+    assert b["frames_to_recover"] is not None and b["frames_to_recover"] < 60
+    frames = read_nav_frames(tmp_path / "b" / "frames.jsonl")
+    e, _ = _errors(frames, flight)
+    dark = np.array([f.image == "blackout" for f in frames])
+    # The IMU alone drifts in the dark, and the covariance says so (3-sigma ellipse).
+    sig = np.array([math.sqrt(max(np.linalg.eigvalsh(f.cov_enu_m2[:2, :2]))) for f in frames])  # type: ignore[index]
+    assert np.mean(e[dark] <= 3 * sig[dark]) > 0.9
+    # The search widened with the prediction's sigma after the blackout.
+    after = [f for f in frames[int(np.flatnonzero(dark)[-1]) + 1 :]][:5]
+    assert after[0].search == "coarse" and after[0].search_half_m > 4.0
+    assert "blackout" in (tmp_path / "b" / "report.md").read_text()
+
+
+def test_wrong_fixes_and_an_offset_start_are_rejected(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    m, flight = world
+    r = _geonav(
+        "nav", "--map", m, "--flight", flight, "--out", tmp_path / "w", "--wrong-fixes", "0.2",
+        "--start-offset", "15", "-q",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    met = json.loads((tmp_path / "w" / "metrics.json").read_text())
+    w = met["faults"]["wrong_fixes"]
+    assert 0.12 * met["frames"] < w["injected"] < 0.28 * met["frames"]
+    # Some are confident fixes in the wrong place (the rest the localizer rejects itself)...
+    assert w["localizer_ok"] >= 20, w
+    assert w["used"] <= 0.02 * w["injected"]  # ... and the graph refused them
+    assert met["frames_with_pose"] == met["frames"]
+    assert met["rmse_horizontal_m"] < 0.6
+    s = met["faults"]["start"]
+    assert s["frames_to_first_fix"] is not None and s["frames_to_first_fix"] < 10
+
+
+def test_tolerant_flight_with_unreadable_images_falls_back_to_the_imu(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    m, flight = world
+    bad = tmp_path / "flight"
+    shutil.copytree(flight, bad)
+    images = sorted((bad / "mav0" / "cam0" / "data").iterdir(), key=lambda p: int(p.stem))
+    for img in images[50:60]:
+        img.write_bytes(b"not a png")
+    r = _geonav("nav", "--map", m, "--flight", bad, "--out", tmp_path / "strict", "-q",
+                "--max-frames", "80")  # fmt: skip
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "readable" in r.stderr and not (tmp_path / "strict").exists()
+    r = _geonav("nav", "--map", m, "--flight", bad, "--out", tmp_path / "tol", "-q", "--tolerant",
+                "--max-frames", "80")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    met = json.loads((tmp_path / "tol" / "metrics.json").read_text())
+    assert met["frames_without_image"] == 10 and met["frames_with_pose"] == 80
+
+
+def test_map_calibrate_recalibrates_and_refuses_bad_input(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    m, flight = world
+    root = tmp_path / "map"
+    shutil.copytree(m, root)
+    r = _geonav("map", "calibrate", root, "--views", "40", "--altitude-spread", "0.3", "-q")
+    assert r.returncode == 0, r.stderr
+    assert "covariance scale" in r.stdout
+    cal = json.loads((root / "manifest.json").read_text())["calibration"]
+    v, ell = cal["view_fraction"], cal["view_length_m"]
+    view = f"view part {v:.2f} over {ell:.2f} m" if v > 0 else "view part none"
+    assert view in r.stdout, r.stdout
+    assert cal["views"] == 40 and cal["altitude_spread_m"] == 0.3
+    assert cal["sequence_views"] == 120 and 0 < cal["cov_scale"] < 1
+    for args, what in (
+        ((flight,), "manifest.json"),
+        ((root, "--views", "0"), "at least 1"),
+        ((root, "--altitude-spread", "-1"), ">= 0"),
+        ((root, "--altitude-spread", "100"), "altitude spread"),
+    ):
+        r = _geonav("map", "calibrate", *args)
+        assert r.returncode == 2, (args, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and what in lines[0], (args, r.stderr)
+
+
+def test_bad_input_is_one_line_and_exit_2(world: tuple[Path, Path], tmp_path: Path) -> None:
+    m, flight = world
+    cases = [
+        (["--map", tmp_path / "nope", "--flight", flight], "nope"),
+        (["--map", m, "--flight", tmp_path / "nope"], "nope"),
+        (["--map", m, "--flight", flight, "--blackout", "x"], "START_S"),
+        (["--map", m, "--flight", flight, "--wrong-fixes", "1.5"], "fraction"),
+        (["--fixes", tmp_path / "f.csv", "--flight", flight, "--rrd"], "--rrd"),
+    ]
+    (tmp_path / "f.csv").write_text("t_ns,x_m,y_m,std_x_m,std_y_m\n1,0,0,1,1\n")
+    for args, word in cases:
+        r = _geonav("nav", *args, "--out", tmp_path / "run", "-q")
+        assert r.returncode == 2, (args, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1 and word in r.stderr, (args, r.stderr)
+        assert not (tmp_path / "run").exists()
