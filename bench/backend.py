@@ -26,14 +26,11 @@ import json
 import sys
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from factors.altitude import altitude_factor
 from factors.backend import (

@@ -20,7 +20,7 @@ object:
 
 Each of 2 and 3 runs twice: with the metadata's bias sigmas read as a random walk
 (``bias_rw_x1``) and 15 times that (``bias_rw_x15``, what the example effectively uses:
-tests.geonav.nav.test_fuser.KITTI_BIAS_RW_SCALE).
+replay.flight.kitti.KITTI_BIAS_RW_SCALE).
 
 Run: `.venv/bin/python bench/kitti.py` (a few minutes on 2 cores).
 """
@@ -32,18 +32,15 @@ import logging
 import math
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 from factors.kernel_pose import chi2_quantile
-from geonav.nav.fuser import fuse_fixes
-from tests.geonav.nav.test_fuser import (
+from geonav.nav.fix_stream import fuse_fixes
+from replay.flight.kitti import (
     KITTI_BIAS_RW_SCALE,
     KITTI_GPS_SIGMA_M,
     Kitti,

@@ -63,10 +63,13 @@ from geonav.codes.encoder import Encoder, PcaEncoder  # noqa: E402
 from geonav.geo.ortho import Orthophoto  # noqa: E402
 from geonav.geo.path import PathPolyline  # noqa: E402
 from geonav.geo.waypoints import write_waypoints_csv  # noqa: E402
-from geonav.imaging.appearance import apply_sensor, condition_lighting, sensor_preset  # noqa: E402
+from geonav.imaging.lighting import condition_lighting  # noqa: E402
 from geonav.imaging.render import Renderer  # noqa: E402
+from geonav.imaging.sensor import apply_sensor, sensor_preset  # noqa: E402
+from geonav.localize.config import LocalizerConfig  # noqa: E402
 from geonav.localize.fixes import LocalizerFix  # noqa: E402
-from geonav.localize.localizer import Localizer, LocalizerConfig, kernel_weights  # noqa: E402
+from geonav.localize.kernel import kernel_weights  # noqa: E402
+from geonav.localize.localizer import Localizer  # noqa: E402
 from geonav.localize.nid import NidLocalizer, nid, nid_many  # noqa: E402
 from geonav.refmap.codestore import write_codes  # noqa: E402
 from geonav.refmap.store import ReferenceMap, build_map  # noqa: E402

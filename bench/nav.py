@@ -2,16 +2,17 @@
 
 Two parts, one JSON object:
 
-- ``step``: `geonav.nav.navigator.Navigator.step` over a logged flight (default: the turku noon
-  flight of bench/turku_localize.py, or any ``--map`` / ``--flight``), online (fixed-lag),
-  per frame: median and p95 of the whole step and of its stages (predict, localize,
-  visual odometry, update), beside the bare encoder call on the same batch the localizer
+- ``step``: `geonav.nav.navigator.Navigator` fed a logged flight's events (default: the
+  turku noon flight of bench/turku_localize.py, or any ``--map`` / ``--flight``), online
+  (fixed-lag), per frame: median and p95 of the whole step and of its stages (predict,
+  localize, update), beside the bare encoder call on the same batch the localizer
   encodes (the floor).
 - ``hour``: a simulated one-hour flight, laps of a closed path (the procedural world's,
   built here with PCA codes unless ``--hour-map`` is given), IMU at 200 Hz (ADIS16448),
   the camera at ``--hour-camera-hz`` (1 Hz by default, to keep the run short; the graph
-  gets a keyframe every 0.2 s either way), images rendered in memory under noon light.
-  Resident memory (RSS) is sampled every simulated minute; the report gives it at 5, 30
+  gets a keyframe every 0.2 s either way), images rendered in memory under noon light,
+  fed to the navigator event by event. Resident memory (RSS) and what the core holds (IMU
+  samples, fix rows) are sampled every simulated minute; the report gives RSS at 5, 30
   and 60 minutes and the slope after the first five.
 
 Usage::
@@ -27,27 +28,31 @@ import argparse
 import json
 import math
 import resource
-import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
+from factors.imu import ImuNoise
+from geonav.geo.path import PathPolyline
+from geonav.imaging.lighting import condition_lighting
+from geonav.imaging.render import Renderer
+from geonav.imaging.sensor import apply_sensor, sensor_preset
+from geonav.localize.config import LocalizerConfig
+from geonav.localize.heading import rotate_images
+from geonav.nav.events import Event, imu_events, merge_events
+from geonav.nav.navigator import Navigator
+from geonav.nav.navigator_config import NavigatorConfig
+from geonav.records import CameraFrame, ImuBlock
+from geonav.refmap.store import ReferenceMap
+from replay.flight.events import flight_events
+from replay.flight.reader import Flight
+from replay.sim.imu import IMU_PRESETS, simulate_imu
+from replay.sim.trajectory import Trajectory, TrajectoryConfig
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from factors.imu import ImuNoise  # noqa: E402
-from geonav.geo.path import PathPolyline  # noqa: E402
-from geonav.imaging.appearance import apply_sensor, condition_lighting, sensor_preset  # noqa: E402
-from geonav.imaging.render import Renderer  # noqa: E402
-from geonav.localize.localizer import LocalizerConfig, rotate_images  # noqa: E402
-from geonav.nav.navigator import Navigator, NavigatorConfig  # noqa: E402
-from geonav.records import ImuBlock  # noqa: E402
-from geonav.refmap.store import ReferenceMap  # noqa: E402
-from replay.flight.reader import Flight  # noqa: E402
-from replay.sim.trajectory import IMU_PRESETS, Trajectory, TrajectoryConfig, simulate_imu  # noqa: E402
-
 ANGLES = LocalizerConfig().heading_angles_deg  # geonav nav's default: the paper's 11
 
 
@@ -65,20 +70,23 @@ def _stats(ms: list[float]) -> dict[str, float]:
     return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95))}
 
 
-def bench_step(map_dir: Path, flight_dir: Path, threads: int, vo: bool) -> dict[str, object]:
+def bench_step(map_dir: Path, flight_dir: Path, threads: int) -> dict[str, object]:
     flight = Flight.open(flight_dir)
     refmap = ReferenceMap.open(map_dir)
-    cfg = NavigatorConfig(localizer=LocalizerConfig(heading_angles_deg=ANGLES), visual_odometry=vo)
+    cfg = NavigatorConfig(localizer=LocalizerConfig(heading_angles_deg=ANGLES))
+    altitude = flight.read_altitude()
     nav = Navigator(
-        refmap, flight.read_imu(), flight.imu_noise(), flight.read_altitude(), cfg,
-        flight.imu_info.body_T_imu, threads=threads,
+        refmap, flight.imu_noise(), cfg, flight.imu_info.body_T_imu,
+        altitude=altitude is not None and len(altitude.t_ns) > 0, threads=threads,
     )  # fmt: skip
     frames = []
     floor = []
-    for i in range(len(flight.camera_t_ns)):
-        fr = flight.frame(i)
-        frames += nav.step(fr.t_ns, fr.image_gray_u8, i)
-        if i % 4 == 0 and fr.image_gray_u8 is not None:  # the bare encoder call, same batch
+    for e in flight_events(flight):
+        frames += nav.feed(e)
+        if not isinstance(e, CameraFrame):
+            continue
+        fr = e
+        if fr.frame_index % 4 == 0 and fr.image_gray_u8 is not None:  # the bare encoder call
             img = fr.image_gray_u8
             turns = np.array([a for a in ANGLES if a != 0.0])
             batch = np.concatenate([img[None], rotate_images(img, turns)])
@@ -91,12 +99,11 @@ def bench_step(map_dir: Path, flight_dir: Path, threads: int, vo: bool) -> dict[
         "map": str(map_dir),
         "flight": str(flight_dir),
         "frames": len(frames),
-        "visual_odometry": vo,
         "threads": threads,
         "step_ms": _stats([f.timings_ms.get("total", math.nan) for f in steady]),
         "stages_ms_median": {
             k: float(np.nanmedian([f.timings_ms.get(k, math.nan) for f in steady]))
-            for k in ("predict", "localize", "vo", "update")
+            for k in ("predict", "localize", "update")
         },
         "encoder_floor_ms": _stats(floor),
     }
@@ -145,7 +152,7 @@ def bench_hour(
         accel_random_walk_mps3_rthz=spec.accelerometer_random_walk,
     )
     cfg = NavigatorConfig(localizer=LocalizerConfig(heading_angles_deg=ANGLES))
-    nav = Navigator(refmap, block, noise, None, cfg, threads=threads)
+    nav = Navigator(refmap, noise, cfg, threads=threads)
     renderer = Renderer(
         refmap.ortho, refmap.camera, refmap.altitude_m, lighting=condition_lighting("noon")
     )
@@ -154,13 +161,20 @@ def bench_hour(
     cam_t = np.arange(0.0, traj.t1_s, 1.0 / camera_hz)
     pos, yaw = traj.world_t_body(cam_t), traj.yaw(cam_t)
     rss: list[tuple[float, float]] = []
+    held: list[tuple[float, int, int]] = []
     step_ms: list[float] = []
     errors: list[float] = []
     next_sample = 0.0
+
+    def frames() -> Iterator[CameraFrame]:
+        for i, t in enumerate(cam_t):
+            view = renderer.render((pos[i, 0], pos[i, 1], yaw[i]), altitude_m=float(pos[i, 2]))
+            yield CameraFrame(round(t * 1e9), apply_sensor(view, effects, rng), frame_index=i)
+
+    events: Iterator[Event] = merge_events(imu_events(block), frames())
     t0 = time.perf_counter()
-    for i, t in enumerate(cam_t):
-        view = renderer.render((pos[i, 0], pos[i, 1], yaw[i]), altitude_m=float(pos[i, 2]))
-        done = nav.step(round(t * 1e9), apply_sensor(view, effects, rng), i)
+    for e in events:
+        done = nav.feed(e)
         for f in done:
             step_ms.append(f.timings_ms.get("total", math.nan))
             if f.world_T_body is not None:
@@ -168,8 +182,11 @@ def bench_hour(
                 errors.append(
                     float(np.hypot(*(f.world_T_body[:2, 3] - pos[min(k, len(pos) - 1), :2])))
                 )
-        if t >= next_sample:
+        t = e.t_ns * 1e-9
+        if isinstance(e, CameraFrame) and t >= next_sample:
             rss.append((t / 60.0, _rss_mb()))
+            fixes = nav.fuser.fixes
+            held.append((t / 60.0, len(nav.fuser.stream), len(fixes) - fixes.first_row))
             next_sample += 60.0
     wall = time.perf_counter() - t0
     rss.append((cam_t[-1] / 60.0, _rss_mb()))
@@ -198,6 +215,8 @@ def bench_hour(
             "max": float(mb.max()),
         },
         "rss_slope_mb_per_hour_after_5_min": slope * 60.0,
+        "imu_samples_held_max": max(n for _, n, _ in held),
+        "fix_rows_held_max": max(n for _, _, n in held),
         "step_ms": _stats(step_ms),
         "fused_error_m": _stats(errors) if errors else None,
         "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
@@ -209,7 +228,6 @@ def main() -> None:
     p.add_argument("--map", type=Path, default=ROOT / "bench_out/turku/map_ae")
     p.add_argument("--flight", type=Path, default=ROOT / "bench_out/turku/flight_noon")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--vo", action="store_true", help="also time the step with visual odometry")
     p.add_argument("--skip-step", action="store_true")
     p.add_argument("--skip-hour", action="store_true")
     p.add_argument("--hour-map", type=Path, default=None, help="a map with a closed path")
@@ -221,9 +239,7 @@ def main() -> None:
         if not (a.map.is_dir() and a.flight.is_dir()):
             out["step"] = {"skipped": f"{a.map} or {a.flight} missing: run turku_localize.py"}
         else:
-            out["step"] = bench_step(a.map, a.flight, a.threads, False)
-            if a.vo:
-                out["step_with_vo"] = bench_step(a.map, a.flight, a.threads, True)
+            out["step"] = bench_step(a.map, a.flight, a.threads)
     if not a.skip_hour:
         out["hour"] = bench_hour(a.hour_map, a.hour_s, a.hour_camera_hz, a.threads)
     print(json.dumps(out, indent=2))

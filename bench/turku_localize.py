@@ -21,8 +21,8 @@ from geonav.evaluate import json_safe
 from geonav.geo.ortho import Orthophoto
 from geonav.geo.path import PathPolyline
 from geonav.geo.waypoints import read_waypoints
-from geonav.imaging.appearance import CONDITIONS
-from geonav.localize.localizer import LocalizerConfig
+from geonav.imaging.lighting import CONDITIONS
+from geonav.localize.config import LocalizerConfig
 from geonav.map_train import train_map
 from geonav.refmap.store import ReferenceMap, build_map
 from replay.runs.localize import localize_flight

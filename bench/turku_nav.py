@@ -22,22 +22,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from geonav.evaluate import chi2_band_95, json_safe
+from geonav.imaging.lighting import CONDITIONS
+from replay.runs.faults import Faults
+from replay.runs.nav import nav_flight
+from replay.runs.report import nav_report_markdown
+from replay.sim.flight import SimConfig, simulate_flight
+from replay.sim.trajectory import TrajectoryConfig
 
-from geonav.evaluate import chi2_band_95, json_safe  # noqa: E402
-from geonav.imaging.appearance import CONDITIONS  # noqa: E402
-from geonav.nav.navigator import Faults  # noqa: E402
-from replay.runs.nav import nav_flight  # noqa: E402
-from replay.runs.report import nav_report_markdown  # noqa: E402
-from replay.sim.flight import SimConfig, simulate_flight  # noqa: E402
-from replay.sim.trajectory import TrajectoryConfig  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 KEYS = (
     "frames",
@@ -74,7 +72,6 @@ def main() -> None:
     p.add_argument("--work", type=Path, default=ROOT / "bench_out/turku")
     p.add_argument("--conditions", default=",".join(CONDITIONS))
     p.add_argument("--skip-faults", action="store_true")
-    p.add_argument("--vo", action="store_true", help="with visual odometry factors")
     p.add_argument(
         "--heading-angles", default="", metavar="DEG,...",
         help="heading rotations (default: geonav nav's, the paper's 11)",
@@ -90,12 +87,12 @@ def main() -> None:
     nav = a.work / "nav"
     rows = []
     out: dict[str, object] = {"conditions": {}}
-    from geonav.localize.localizer import LocalizerConfig
-    from geonav.nav.navigator import NavigatorConfig
+    from geonav.localize.config import LocalizerConfig
+    from geonav.nav.navigator_config import NavigatorConfig
 
     angles = tuple(float(x) for x in a.heading_angles.split(",")) if a.heading_angles else None
     loc = LocalizerConfig() if angles is None else LocalizerConfig(heading_angles_deg=angles)
-    cfg = NavigatorConfig(localizer=loc, visual_odometry=a.vo)
+    cfg = NavigatorConfig(localizer=loc)
     for cond in [c for c in a.conditions.split(",") if c]:
         flight = a.work / f"flight_{cond}"
         t0 = time.perf_counter()

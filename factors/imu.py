@@ -15,6 +15,7 @@ gyroscope.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 from collections.abc import Mapping
@@ -174,13 +175,29 @@ def _rotate(rotvec: FloatArray, v: FloatArray) -> FloatArray:
     return out
 
 
+def _rotate_one(rotvec: list[float], v: list[float]) -> list[float]:
+    """`_rotate` of one row, in scalars (the same operations in the same order)."""
+    angle = math.sqrt(rotvec[0] * rotvec[0] + rotvec[1] * rotvec[1] + rotvec[2] * rotvec[2])
+    axis = [r / angle for r in rotvec] if angle > 1e-12 else [0.0, 0.0, 0.0]
+    cos, sin = math.cos(angle), math.sin(angle)
+    dot = axis[0] * v[0] + axis[1] * v[1] + axis[2] * v[2]
+    cross = [
+        axis[1] * v[2] - axis[2] * v[1],
+        axis[2] * v[0] - axis[0] * v[2],
+        axis[0] * v[1] - axis[1] * v[0],
+    ]
+    return [v[i] * cos + cross[i] * sin + axis[i] * dot * (1 - cos) for i in range(3)]
+
+
 class ImuStream:
-    """IMU samples ready to integrate over any span of time.
+    """IMU samples ready to integrate over any span of time, appended as they arrive.
 
     Samples are instantaneous (EuRoC); between samples k and k+1 the signal is taken as
     their mean, held over the interval (trapezoidal in the rates), with the accelerometer
     mean turned into the attitude at the interval's start (where GTSAM applies it); a span
     that starts or ends between samples integrates only the part of the interval it covers.
+    A stream fed one sample at a time (`append`) integrates as one given all samples at
+    once; `drop_before` forgets what no later span needs, so memory stays bounded.
 
     Shape:
         t_ns: (N,) int64 strictly increasing; gyro_radps, accel_mps2: (N, 3), IMU frame.
@@ -188,38 +205,98 @@ class ImuStream:
 
     def __init__(
         self,
-        t_ns: npt.ArrayLike,
-        gyro_radps: npt.ArrayLike,
-        accel_mps2: npt.ArrayLike,
+        t_ns: npt.ArrayLike = (),
+        gyro_radps: npt.ArrayLike = (),
+        accel_mps2: npt.ArrayLike = (),
     ) -> None:
+        self._t: list[int] = []
+        self._gyro: list[list[float]] = []  # interval k, [t_k, t_k+1]: mean rate
+        self._accel: list[list[float]] = []  # ... and mean specific force, turned back
+        self._newest: tuple[FloatArray, FloatArray] | None = None  # last sample's gyro, accel
+        if np.size(t_ns):
+            if np.size(t_ns) < 2:
+                raise ValueError(f"need >= 2 samples, got {np.size(t_ns)}")
+            self.extend(t_ns, gyro_radps, accel_mps2)
+
+    def extend(
+        self, t_ns: npt.ArrayLike, gyro_radps: npt.ArrayLike, accel_mps2: npt.ArrayLike
+    ) -> None:
+        """Append samples, later than the newest one.
+
+        Raises:
+            ValueError: Rows do not match, or the times do not increase strictly.
+        """
         t = np.asarray(t_ns, dtype=np.int64).ravel()
         g = np.asarray(gyro_radps, dtype=np.float64).reshape(-1, 3)
         a = np.asarray(accel_mps2, dtype=np.float64).reshape(-1, 3)
-        if len(t) < 2 or len(g) != len(t) or len(a) != len(t):
-            raise ValueError(
-                f"need >= 2 samples with matching rows, got {len(t)}, {len(g)}, {len(a)}"
-            )
-        if np.any(np.diff(t) <= 0):
+        if len(g) != len(t) or len(a) != len(t):
+            raise ValueError(f"need matching rows, got {len(t)}, {len(g)}, {len(a)}")
+        if not len(t):
+            return
+        t_all = t
+        if self._newest is not None:
+            t_all = np.concatenate([np.array([self._t[-1]], np.int64), t])
+            g = np.vstack([self._newest[0], g])
+            a = np.vstack([self._newest[1], a])
+        if np.any(np.diff(t_all) <= 0):
             raise ValueError("IMU t_ns must increase strictly")
-        self.t_ns = t
-        gyro_mid = 0.5 * (g[1:] + g[:-1])
-        accel_mid = 0.5 * (a[1:] + a[:-1])
-        # GTSAM rotates each step's reading by the attitude at the step's start; the mean
-        # reading belongs to the step's middle, so turn it back by half the step's rotation
-        # (Rodrigues). This removes GTSAM's O(dt) error for instantaneous samples.
-        half = gyro_mid * (np.diff(t) * 0.5e-9)[:, None]
-        self._gyro = gyro_mid.tolist()
-        self._accel = _rotate(half, accel_mid).tolist()
+        if len(t_all) >= 2:
+            gyro_mid = 0.5 * (g[1:] + g[:-1])
+            accel_mid = 0.5 * (a[1:] + a[:-1])
+            # GTSAM rotates each step's reading by the attitude at the step's start; the
+            # mean reading belongs to the step's middle, so turn it back by half the step's
+            # rotation (Rodrigues). This removes GTSAM's O(dt) error for instantaneous samples.
+            half = gyro_mid * (np.diff(t_all) * 0.5e-9)[:, None]
+            self._gyro.extend(gyro_mid.tolist())
+            self._accel.extend(_rotate(half, accel_mid).tolist())
+        self._t.extend(int(v) for v in t)
+        self._newest = (g[-1].copy(), a[-1].copy())
+
+    def append(self, t_ns: int, gyro_radps: npt.ArrayLike, accel_mps2: npt.ArrayLike) -> None:
+        """Append one sample, later than the newest one (`extend` of one row, in scalars).
+
+        Raises:
+            ValueError: The time does not increase.
+        """
+        g = [float(v) for v in np.asarray(gyro_radps, dtype=np.float64).reshape(3)]
+        a = [float(v) for v in np.asarray(accel_mps2, dtype=np.float64).reshape(3)]
+        t_ns = int(t_ns)
+        if self._newest is not None:
+            t_prev = self._t[-1]
+            if t_ns <= t_prev:
+                raise ValueError("IMU t_ns must increase strictly")
+            g0, a0 = self._newest
+            gm = [0.5 * (g[i] + float(g0[i])) for i in range(3)]
+            am = [0.5 * (a[i] + float(a0[i])) for i in range(3)]
+            half_s = (t_ns - t_prev) * 0.5e-9
+            self._gyro.append(gm)
+            self._accel.append(_rotate_one([v * half_s for v in gm], am))
+        self._t.append(t_ns)
+        self._newest = (np.array(g), np.array(a))
+
+    def drop_before(self, t_ns: int) -> None:
+        """Forget the samples no span from `t_ns` on needs (those before the last <= t_ns)."""
+        k = bisect.bisect_right(self._t, int(t_ns)) - 1
+        if k > 0:
+            del self._t[:k], self._gyro[:k], self._accel[:k]
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    @property
+    def t_ns(self) -> npt.NDArray[np.int64]:
+        """Times of the samples held (N,) [ns]."""
+        return np.asarray(self._t, dtype=np.int64)
 
     @property
     def t0_ns(self) -> int:
-        """First sample time [ns]."""
-        return int(self.t_ns[0])
+        """First sample time held [ns]."""
+        return self._t[0]
 
     @property
     def t1_ns(self) -> int:
         """Last sample time [ns]."""
-        return int(self.t_ns[-1])
+        return self._t[-1]
 
     def integrate(
         self, pim: gtsam.PreintegratedCombinedMeasurements, t_from_ns: int, t_to_ns: int
@@ -229,17 +306,18 @@ class ImuStream:
         Raises:
             ValueError: The span is empty, reversed or outside the samples.
         """
-        t = self.t_ns
-        if not (t[0] <= t_from_ns < t_to_ns <= t[-1]):
+        t = self._t
+        if not (t and t[0] <= t_from_ns < t_to_ns <= t[-1]):
+            held = f"[{t[0]}, {t[-1]}]" if t else "(none)"
             raise ValueError(
                 f"span [{t_from_ns}, {t_to_ns}] ns must be increasing and inside the IMU "
-                f"samples [{t[0]}, {t[-1]}]"
+                f"samples {held}"
             )
-        k = int(np.searchsorted(t, t_from_ns, side="right")) - 1
+        k = bisect.bisect_right(t, t_from_ns) - 1
         steps = 0
         while k < len(t) - 1 and t[k] < t_to_ns:
-            a = max(int(t[k]), t_from_ns)
-            b = min(int(t[k + 1]), t_to_ns)
+            a = max(t[k], t_from_ns)
+            b = min(t[k + 1], t_to_ns)
             if b > a:
                 pim.integrateMeasurement(self._accel[k], self._gyro[k], (b - a) * 1e-9)
                 steps += 1
@@ -248,9 +326,9 @@ class ImuStream:
 
     def stats(self, t_from_ns: int, t_to_ns: int) -> tuple[FloatArray, FloatArray, float]:
         """Mean accel (3,), mean gyro (3,) and accel std (norm of per-axis std) over a span."""
-        t = self.t_ns
-        i0 = int(np.searchsorted(t, t_from_ns, side="left"))
-        i1 = max(int(np.searchsorted(t, t_to_ns, side="right")) - 1, i0 + 1)
+        t = self._t
+        i0 = bisect.bisect_left(t, t_from_ns)
+        i1 = max(bisect.bisect_right(t, t_to_ns) - 1, i0 + 1)
         acc = np.asarray(self._accel[i0:i1], dtype=np.float64)
         gyr = np.asarray(self._gyro[i0:i1], dtype=np.float64)
         return acc.mean(axis=0), gyr.mean(axis=0), float(np.linalg.norm(acc.std(axis=0)))

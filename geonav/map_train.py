@@ -27,7 +27,9 @@ from tqdm import tqdm
 from geonav.codes.encoder import INPUT_NORMS, Encoder, OnnxEncoder, PcaEncoder, fit_whitening
 from geonav.errors import InputError
 from geonav.geo.path import PathPolyline
-from geonav.localize.calibration import CALIBRATION_VIEWS, FixCalibration, live_renderer
+from geonav.localize.calibration import CALIBRATION_VIEWS
+from geonav.localize.calibration_store import FixCalibration
+from geonav.localize.calibration_views import live_renderer
 from geonav.refmap.codestore import write_codes
 from geonav.refmap.retrieval import HeldOutRetrieval, station_ranges
 from geonav.refmap.store import ReferenceMap
@@ -203,11 +205,8 @@ def calibrate_map(
     Returns:
         The calibration stored, or None (not strict, path too short).
     """
-    from geonav.localize.calibration import (
-        ALTITUDE_SPREAD_M,
-        calibrate_fix_covariance,
-        store_calibration,
-    )
+    from geonav.localize.calibration import ALTITUDE_SPREAD_M, calibrate_fix_covariance
+    from geonav.localize.calibration_store import store_calibration
 
     root = Path(map_dir)
     if views < 1:

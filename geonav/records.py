@@ -63,6 +63,8 @@ class CameraFrame:
     """Greyscale image (H, W), or None for a bad frame."""
     bad_reason: str = ""
     """Why the frame is bad (empty when it is good)."""
+    frame_index: int = -1
+    """Index of the frame in its camera stream; -1: the consumer counts arrivals."""
 
     @property
     def ok(self) -> bool:

@@ -74,10 +74,10 @@ class AutoencoderConfig:
     the locally normalised gradient magnitude, which keeps edges and drops tone."""
     augment: bool = False
     """Denoising: feed each training view relit under a random lighting condition with
-    sensor effects (`geonav.imaging.appearance.augment_views`) and reconstruct the clean view."""
+    sensor effects (`geonav.imaging.augment.augment_views`) and reconstruct the clean view."""
     augment_tilt_deg: float = 0.0
     """With `augment`, also tilt each training view by up to this roll and pitch
-    (`geonav.imaging.appearance.geometric_jitter`) [deg]."""
+    (`geonav.imaging.augment.geometric_jitter`) [deg]."""
     augment_scale: float = 0.0
     """With `augment`, also change each training view's ground scale by up to this fraction
     (an altitude error) [-]."""

@@ -30,7 +30,7 @@ from torch import nn
 
 from geonav.codes.autoencoder import Autoencoder, AutoencoderConfig, loss_terms
 from geonav.codes.encoder import ONNX_NORM_KEY, l2_normalise, preprocess
-from geonav.imaging.appearance import augment_views
+from geonav.imaging.augment import augment_views
 
 logger = logging.getLogger(__name__)
 

@@ -250,12 +250,6 @@ class RasterGeoref:
         w = self.world_from_px(np.array([c, c + [1.0, 0.0], c + [0.0, 1.0]]))
         return float((np.linalg.norm(w[1] - w[0]) + np.linalg.norm(w[2] - w[0])) / 2)
 
-    def extent_world(self) -> FloatArray:
-        """World coordinates of the four outer corners (pixel edges), (4, 2): TL, TR, BR, BL."""
-        w, h = self.width_px, self.height_px
-        corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
-        return self.world_from_px(corners)
-
     def contains_px(self, px: npt.ArrayLike) -> npt.NDArray[np.bool_]:
         """True for pixel coordinates inside the raster's outer edge, (N,)."""
         uv = np.atleast_2d(np.asarray(px, dtype=np.float64))

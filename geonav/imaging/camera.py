@@ -120,18 +120,6 @@ class NadirCamera:
         H: FloatArray = self.K @ np.column_stack([cam_R_world[:, 0], cam_R_world[:, 1], t])
         return H / H[2, 2]
 
-    def project_ground(
-        self,
-        world_xy: npt.ArrayLike,
-        world_t_body: npt.ArrayLike,
-        yaw: float,
-        pitch: float = 0.0,
-        roll: float = 0.0,
-    ) -> FloatArray:
-        """Pixel (u, v) of ground points (x, y, 0), (N, 2) -> (N, 2); see `view_H_ground`."""
-        H = self.view_H_ground(world_t_body, yaw, pitch, roll)
-        return apply_h(H, world_xy)
-
     def ground_of_px(
         self,
         px: npt.ArrayLike,

@@ -26,14 +26,9 @@ from tqdm import tqdm
 from geonav.errors import InputError
 from geonav.files import write_png
 from geonav.geo.ortho import Orthophoto, PxWindow
-from geonav.imaging.appearance import (
-    Lighting,
-    apply_sensor,
-    condition_lighting,
-    relight,
-    sensor_preset,
-)
 from geonav.imaging.camera import NadirCamera
+from geonav.imaging.lighting import Lighting, condition_lighting, relight
+from geonav.imaging.sensor import apply_sensor, sensor_preset
 
 logger = logging.getLogger(__name__)
 
@@ -105,19 +100,6 @@ class Renderer:
         self._cache_chunks = cache_chunks
 
     # -- public API ---------------------------------------------------------------------------
-
-    def map_px_H_view(
-        self,
-        world_xyyaw: npt.ArrayLike,
-        altitude_m: float | None = None,
-        pitch: float = 0.0,
-        roll: float = 0.0,
-    ) -> FloatArray:
-        """Homography from view pixels to raster pixels for one pose (x, y, yaw) [m, m, rad]."""
-        pose = np.atleast_2d(np.asarray(world_xyyaw, dtype=np.float64))
-        if pitch == 0.0 and roll == 0.0:
-            return self._level_homographies(pose, altitude_m)[0][0]
-        return self._map_px_H_views(pose, altitude_m, pitch, roll)[0]
 
     def render(
         self,
@@ -382,6 +364,16 @@ def render_view(
         lighting = condition_lighting(condition) if condition else None
         renderer = Renderer(ortho, camera, altitude_m, lighting=lighting)
         view, valid = renderer.render_masked((world_xy[0], world_xy[1], math.radians(yaw_deg)))
+        if not valid.any():
+            (x0, y0), (x1, y1) = ortho.georef.crs_from_px(
+                [[-0.5, -0.5], [ortho.width_px - 0.5, ortho.height_px - 0.5]]
+            )  # the raster's outer edges (pixel centres are at integers)
+            raise InputError(
+                f"--at: the view at x={at_crs[0]:.2f}, y={at_crs[1]:.2f} lies wholly off the "
+                f"orthophoto {ortho_path} (expected a position within x {min(x0, x1):.2f}.."
+                f"{max(x0, x1):.2f}, y {min(y0, y1):.2f}..{max(y0, y1):.2f} in its CRS, on "
+                "its valid area)"
+            )
     if not valid.all():
         logger.warning(
             "%.0f%% of the view has no map data (outside %s or masked)",

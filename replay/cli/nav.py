@@ -1,122 +1,124 @@
-"""CLI of `geonav nav` (registered by `replay.cli.main.build_parser`).
+"""`geonav nav`: navigate a flight with the localizer in the loop, or fuse given fixes.
 
 ``geonav nav --map MAP --flight FLIGHT --out RUN`` navigates with the localizer in the
 loop (`replay.runs.nav.nav_flight`); ``geonav nav --fixes FIXES.csv --flight FLIGHT --out
 RUN`` fuses fixes from any source with the IMU (`replay.runs.nav_fixes.nav_fixes`).
+Takes ``--config FILE`` (its ``[nav]`` table, `replay.cli.nav_settings.NavSettings`: mode,
+start, faults and every navigator setting) and writes the resolved settings as
+RUN/config.toml: ``--config RUN/config.toml`` with the same inputs runs it again.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from geonav.errors import GeonavError, InputError
+from geonav.errors import InputError
+from replay.cli.args import angles, numbers, positive, positive_int, progress
+from replay.cli.configfile import CONFIG_TOML, Section
+
+if TYPE_CHECKING:
+    from replay.cli.nav_settings import NavSettings
 
 
-def _numbers(text: str, n_min: int, n_max: int, what: str) -> list[float]:
-    try:
-        values = [float(p) for p in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-    if not n_min <= len(values) <= n_max or not all(math.isfinite(v) for v in values):
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
-    return values
+def _settings() -> type[NavSettings]:
+    from replay.cli.nav_settings import NavSettings
+
+    return NavSettings
+
+
+NAV = Section("nav", _settings)
+
+
+# -- argument types -----------------------------------------------------------------------------
 
 
 def _start(text: str) -> list[float]:
-    v = _numbers(text, 2, 3, "X,Y[,SIGMA_M] (CRS units of the map's orthophoto)")
+    v = numbers(text, 2, 3, "X,Y[,SIGMA_M] (CRS units of the map's orthophoto)")
     if len(v) == 3 and v[2] <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive SIGMA_M, got {text!r}")
     return v
 
 
 def _blackout(text: str) -> list[float]:
-    v = _numbers(text, 1, 2, "START_S[,LENGTH_S] (seconds after the first frame)")
+    v = numbers(text, 1, 2, "START_S[,LENGTH_S] (seconds after the first frame)")
     if v[0] < 0 or (len(v) == 2 and v[1] <= 0):
         raise argparse.ArgumentTypeError(f"expected START_S >= 0 and LENGTH_S > 0, got {text!r}")
     return v
 
 
 def _fraction(text: str) -> float:
-    v = _numbers(text, 1, 1, "a fraction in [0, 1)")[0]
+    v = numbers(text, 1, 1, "a fraction in [0, 1)")[0]
     if not 0 <= v < 1:
         raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {text!r}")
     return v
 
 
+def _start_keys(v: list[float]) -> dict[str, Any]:
+    return {"start_xy": (v[0], v[1]), **({"start_sigma_m": v[2]} if len(v) == 3 else {})}
+
+
+def _blackout_keys(v: list[float]) -> dict[str, Any]:
+    return {"faults.blackout_start_s": v[0], **({"faults.blackout_s": v[1]} if len(v) == 2 else {})}
+
+
+# -- the command --------------------------------------------------------------------------------
+
+
 def _cmd_nav(args: argparse.Namespace) -> None:
-    from factors.errors import FactorsError
-
-    progress = not getattr(args, "quiet", False)
-    if args.fixes is not None:
-        from replay.runs.nav_fixes import nav_fixes
-
-        for flag in ("rrd", "start", "blackout", "wrong_fixes", "start_offset"):
-            if getattr(args, flag) is not None:
-                raise InputError(f"--{flag.replace('_', '-')} needs --map, not --fixes")
-        try:
-            out = nav_fixes(
-                args.flight,
-                args.fixes,
-                args.out,
-                args.mode,
-                args.keyframe_dt,
-                overwrite=args.overwrite,
-                tolerant=args.tolerant,
-                progress=progress,
-            )
-        except FactorsError as exc:  # the graph could not be solved, even after recovery
-            raise GeonavError(str(exc)) from None
-        print(out)
-        return
-    print(_nav_map(args, progress))
+    s = NAV.resolve(args)
+    out = _nav_fixes(args, s) if args.fixes is not None else _nav_map(args, s)
+    NAV.write(Path(out) / CONFIG_TOML, s)
+    print(out)
 
 
-def _nav_map(args: argparse.Namespace, progress: bool) -> Path:
-    from dataclasses import replace
+def _nav_fixes(args: argparse.Namespace, s: NavSettings) -> Path:
+    from replay.runs.nav_fixes import nav_fixes
 
-    from geonav.localize.calibration import cross_date_cov_scale
-    from geonav.localize.localizer import LocalizerConfig
-    from geonav.nav.fuser import FuseConfig
-    from geonav.nav.navigator import Faults, NavigatorConfig, StartPose
+    needs_map = [
+        name
+        for name, given in (
+            ("--rrd", args.rrd is not None),
+            ("--start", s.start_xy is not None),
+            ("--start-offset", s.start_offset_m is not None),
+            ("--blackout/--wrong-fixes/--seed ([nav.faults])", s.faults != type(s.faults)()),
+        )
+        if given
+    ]
+    if needs_map:
+        raise InputError(f"{', '.join(needs_map)} needs --map, not --fixes")
+    return nav_fixes(
+        args.flight,
+        args.fixes,
+        args.out,
+        s.mode,
+        s.navigator.fuse.keyframe_dt_s,
+        config=s.navigator.fuse,
+        overwrite=args.overwrite,
+        tolerant=s.tolerant,
+        progress=progress(args),
+    )
+
+
+def _nav_map(args: argparse.Namespace, s: NavSettings) -> Path:
+    from geonav.localize.calibration_store import cross_date_cov_scale
+    from geonav.nav.navigator_config import StartPose
     from geonav.refmap.store import ReferenceMap
     from replay.runs.nav import nav_flight
 
-    try:
-        loc = LocalizerConfig()
-        if args.heading_angles is not None:
-            angles = tuple(float(a) for a in args.heading_angles.split(","))
-            loc = LocalizerConfig(heading_angles_deg=angles)
-        fuse = FuseConfig()
-        if args.keyframe_dt is not None:
-            fuse = replace(fuse, keyframe_dt_s=args.keyframe_dt)
-        cov_scale = None
-        if args.calibration == "cross-date" and args.map is not None:
-            cov_scale = cross_date_cov_scale(args.map)
-        cfg = NavigatorConfig(
-            fuse=fuse, localizer=loc, visual_odometry=args.vo, cov_scale=cov_scale
-        )
-        faults = Faults(
-            blackout_start_s=None if args.blackout is None else args.blackout[0],
-            blackout_s=30.0
-            if args.blackout is None or len(args.blackout) < 2
-            else args.blackout[1],
-            wrong_fix_fraction=args.wrong_fixes or 0.0,
-            seed=args.seed,
-        )
-    except ValueError as exc:
-        raise InputError(f"geonav nav: {exc}") from None
+    cfg = s.navigator
+    if s.calibration == "cross-date":
+        cfg = replace(cfg, cov_scale=cross_date_cov_scale(args.map))
     start = None
-    if args.start is not None:
+    if s.start_xy is not None:
         refmap = ReferenceMap.open(args.map)
         try:
-            xy = refmap.ortho.world.world_from_crs([args.start[:2]])[0]
+            xy = refmap.ortho.world.world_from_crs([s.start_xy])[0]
         finally:
             refmap.close()
-        sigma = args.start[2] if len(args.start) == 3 else 10.0
-        start = StartPose((float(xy[0]), float(xy[1])), sigma)
+        start = StartPose((float(xy[0]), float(xy[1])), s.start_sigma_m)
     rrd = args.rrd
     if rrd == "":
         rrd = args.out / "replay.rrd"
@@ -124,24 +126,25 @@ def _nav_map(args: argparse.Namespace, progress: bool) -> Path:
         args.map,
         args.flight,
         args.out,
-        mode=args.mode,
+        mode=s.mode,
         rrd=rrd,
         config=cfg,
         start=start,
-        faults=faults,
-        start_offset_m=args.start_offset,
-        threads=args.threads,
-        max_frames=args.max_frames,
-        tolerant=args.tolerant,
+        faults=s.faults,
+        start_offset_m=s.start_offset_m,
+        threads=s.threads,
+        max_frames=s.max_frames,
+        tolerant=s.tolerant,
         overwrite=args.overwrite,
-        progress=progress,
+        progress=progress(args),
     )
 
 
-def add_nav_command(sub: Any, common: argparse.ArgumentParser) -> None:
-    """Add `nav` to the `geonav` subcommands."""
-    from replay.cli.main import _positive
+# -- the parser ---------------------------------------------------------------------------------
 
+
+def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add `nav` to the `geonav` subcommands."""
     nav = sub.add_parser(
         "nav",
         parents=[common],
@@ -153,23 +156,122 @@ def add_nav_command(sub: Any, common: argparse.ArgumentParser) -> None:
         "whole log. "
         "With --fixes FIXES.csv (t_ns,x_m,y_m,std_x_m,std_y_m[,yaw_rad,std_yaw_rad,z_m,"
         "std_z_m,cov_xy_m2], world ENU): fuse fixes from any source with the IMU. Writes "
-        "RUN/trajectory.tum, frames.jsonl, track.geojson (--map) and, with ground truth, "
-        "metrics.json.",
+        "RUN/trajectory.tum, frames.jsonl, track.geojson (--map), config.toml (the settings: "
+        "--config RUN/config.toml runs it again) and, with ground truth, metrics.json.",
     )
-    source = nav.add_mutually_exclusive_group(required=True)
+    inputs = nav.add_argument_group("inputs")
+    source = inputs.add_mutually_exclusive_group(required=True)
     source.add_argument("--map", type=Path, help="map folder with codes (geonav map train)")
     source.add_argument(
         "--fixes", type=Path, help="fixes CSV in the flight's world frame and clock"
     )
-    nav.add_argument("--flight", type=Path, required=True, help="flight folder (holds mav0/)")
-    nav.add_argument("--out", type=Path, required=True, help="run folder to write")
-    nav.add_argument(
+    inputs.add_argument("--flight", type=Path, required=True, help="flight folder (holds mav0/)")
+    NAV.option(
+        inputs,
+        "--tolerant",
+        key="tolerant",
+        action="store_true",
+        help="accept a flight with bad rows or unreadable images (those frames fall back "
+        "to the IMU; metrics.json counts them)",
+    )
+
+    algo = nav.add_argument_group("algorithm")
+    NAV.add_config_option(algo)
+    NAV.option(
+        algo,
         "--mode",
+        key="mode",
         choices=["online", "offline"],
-        default="online",
         help="online: fixed-lag smoother, causal; offline: batch smoothing (default: %(default)s)",
     )
-    nav.add_argument(
+    NAV.option(
+        algo,
+        "--start",
+        to=_start_keys,
+        type=_start,
+        metavar="X,Y[,SIGMA_M]",
+        help="search for the first fix around this position (the orthophoto's CRS units; "
+        "sigma default 10 m); default: search the whole map",
+    )
+    NAV.option(
+        algo,
+        "--keyframe-dt",
+        key="navigator.fuse.keyframe_dt_s",
+        type=positive("seconds"),
+        help="longest time between keyframes, s (default: %(default)s)",
+    )
+    NAV.option(
+        algo,
+        "--heading-angles",
+        key="navigator.localizer.heading_angles_deg",
+        type=angles,
+        metavar="DEG,...",
+        help="rotations tried by the heading search, deg (default: the paper's -5,-4,...,5, "
+        "as the map's heading covariance was calibrated; -4,-2,0,2,4 is about 30%% faster but "
+        "mostly returns the predicted heading)",
+    )
+    NAV.option(
+        algo,
+        "--calibration",
+        key="calibration",
+        choices=("same-date", "cross-date"),
+        help="fix covariance scale: the map's own (relit views of its orthophoto), or the "
+        "cross-date one `geonav eval --pairs` stored with it, for imagery years older "
+        "than the flight (default: %(default)s)",
+    )
+    NAV.option(
+        algo,
+        "--max-frames",
+        key="max_frames",
+        type=positive_int,
+        help="stop after this many frames",
+    )
+    NAV.option(
+        algo,
+        "--threads",
+        key="threads",
+        type=positive_int,
+        help="encoder threads (default: %(default)s)",
+    )
+
+    faults = nav.add_argument_group("faults", "fault injection, to test recovery (needs --map)")
+    NAV.option(
+        faults,
+        "--blackout",
+        to=_blackout_keys,
+        type=_blackout,
+        metavar="START_S[,LENGTH_S]",
+        help="drop the camera images from START_S after the first frame for LENGTH_S "
+        "(default 30 s)",
+    )
+    NAV.option(
+        faults,
+        "--wrong-fixes",
+        key="faults.wrong_fix_fraction",
+        type=_fraction,
+        metavar="FRACTION",
+        help="localize this fraction of the frames in a window 40 m away from the prediction",
+    )
+    NAV.option(
+        faults,
+        "--start-offset",
+        key="start_offset_m",
+        type=positive("metres"),
+        metavar="M",
+        help="start the search M metres to the left of the true start (needs ground truth; "
+        "claimed sigma 5 m)",
+    )
+    NAV.option(
+        faults,
+        "--seed",
+        key="faults.seed",
+        type=int,
+        help="seed of the wrong-fix choice (default: %(default)s)",
+    )
+
+    output = nav.add_argument_group("output")
+    output.add_argument("--out", type=Path, required=True, help="run folder to write")
+    output.add_argument(
         "--rrd",
         nargs="?",
         const="",
@@ -178,74 +280,5 @@ def add_nav_command(sub: Any, common: argparse.ArgumentParser) -> None:
         help="write a Rerun recording (FILE, or RUN/replay.rrd without one; open it with "
         "geonav replay RUN)",
     )
-    nav.add_argument(
-        "--start",
-        type=_start,
-        default=None,
-        metavar="X,Y[,SIGMA_M]",
-        help="search for the first fix around this position (the orthophoto's CRS units; "
-        "sigma default 10 m); default: search the whole map",
-    )
-    nav.add_argument(
-        "--keyframe-dt",
-        type=_positive("seconds"),
-        default=None,
-        help="longest time between keyframes, s (default: 0.2)",
-    )
-    nav.add_argument(
-        "--heading-angles",
-        default=None,
-        metavar="DEG,...",
-        help="rotations tried by the heading search, deg (default: the paper's -5,-4,...,5, "
-        "as the map's heading covariance was calibrated; -4,-2,0,2,4 is about 30%% faster but "
-        "mostly returns the predicted heading)",
-    )
-    nav.add_argument(
-        "--calibration",
-        choices=("same-date", "cross-date"),
-        default="same-date",
-        help="fix covariance scale: the map's own (relit views of its orthophoto), or the "
-        "cross-date one `geonav eval --pairs` stored with it, for imagery years older "
-        "than the flight (default: %(default)s)",
-    )
-    nav.add_argument(
-        "--vo",
-        action="store_true",
-        help="add visual odometry factors between consecutive frames (off by default: "
-        "their covariance is overconfident, see the README)",
-    )
-    faults = nav.add_argument_group("fault injection (to test recovery; needs --map)")
-    faults.add_argument(
-        "--blackout",
-        type=_blackout,
-        default=None,
-        metavar="START_S[,LENGTH_S]",
-        help="drop the camera images from START_S after the first frame for LENGTH_S "
-        "(default 30 s)",
-    )
-    faults.add_argument(
-        "--wrong-fixes",
-        type=_fraction,
-        default=None,
-        metavar="FRACTION",
-        help="localize this fraction of the frames in a window 40 m away from the prediction",
-    )
-    faults.add_argument(
-        "--start-offset",
-        type=_positive("metres"),
-        default=None,
-        metavar="M",
-        help="start the search M metres to the left of the true start (needs ground truth; "
-        "claimed sigma 5 m)",
-    )
-    faults.add_argument("--seed", type=int, default=0, help="seed of the wrong-fix choice")
-    nav.add_argument("--threads", type=int, default=2, help="encoder threads (default: 2)")
-    nav.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
-    nav.add_argument(
-        "--tolerant",
-        action="store_true",
-        help="accept a flight with bad rows or unreadable images (those frames fall back "
-        "to the IMU; metrics.json counts them)",
-    )
-    nav.add_argument("--overwrite", action="store_true", help="replace an existing RUN")
+    output.add_argument("--overwrite", action="store_true", help="replace an existing RUN")
     nav.set_defaults(func=_cmd_nav)

@@ -1,4 +1,4 @@
-"""CLI of `geonav replay` (to be registered by `replay.cli.main.build_parser`).
+"""`geonav replay RUN`: open (or save) a run's Rerun recording.
 
 ``geonav replay RUN`` opens RUN/replay.rrd in the Rerun viewer where there is a display;
 ``--save FILE`` copies it instead, ``--spawn`` starts the viewer even without one.
@@ -12,12 +12,12 @@ from typing import Any
 
 
 def _cmd_replay(args: argparse.Namespace) -> None:
-    from replay.viz.rerun_log import open_replay
+    from replay.viz.rerun_viewer import open_replay
 
     print(open_replay(args.run, save=args.save, spawn=args.spawn))
 
 
-def add_replay_command(sub: Any, common: argparse.ArgumentParser) -> None:
+def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
     """Add `replay` to the `geonav` subcommands."""
     rp = sub.add_parser(
         "replay",
@@ -29,11 +29,17 @@ def add_replay_command(sub: Any, common: argparse.ArgumentParser) -> None:
         "and the timings. Without a display, --save FILE writes a copy to open elsewhere "
         "with `rerun FILE`.",
     )
-    rp.add_argument("run", type=Path, metavar="RUN", help="run folder (or an .rrd file)")
-    rp.add_argument(
+    inputs = rp.add_argument_group("inputs")
+    inputs.add_argument("run", type=Path, metavar="RUN", help="run folder (or an .rrd file)")
+    output = rp.add_argument_group("output")
+    output.add_argument(
         "--save", type=Path, default=None, metavar="FILE", help="copy the recording to FILE.rrd"
     )
-    rp.add_argument(
+    output.add_argument(
         "--spawn", action="store_true", help="start the viewer even when no display is found"
     )
     rp.set_defaults(func=_cmd_replay)
+
+
+add_replay_command = add_command
+"""The name tests/replay/viz/test_rerun_log.py registers the command by."""

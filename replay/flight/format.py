@@ -400,15 +400,6 @@ class FlightWriter:
             raise OSError(f"{path}: could not write the image")
         self._files[CAM].write(f"{int(t_ns)},{name}\n")
 
-    def add_frame_bytes(self, t_ns: int, data: bytes, suffix: str = ".png") -> None:
-        """Add one already-encoded frame (PNG or JPEG bytes), as an importer does."""
-        if self._tmp is None:
-            raise ValueError("add_frame_bytes needs an open writer")
-        self._check_times(CAM, np.array([t_ns]))
-        name = f"{int(t_ns)}{suffix}"
-        (self._tmp / MAV / CAM / "data" / name).write_bytes(data)
-        self._files[CAM].write(f"{int(t_ns)},{name}\n")
-
 
 def _write_rows(f: IO[str], t_ns: npt.NDArray[np.int64], values: npt.NDArray[np.float64]) -> None:
     """Rows of `t_ns, values...`; floats in repr form, so a re-read is equal to the bit."""

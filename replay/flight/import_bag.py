@@ -19,12 +19,12 @@ from replay.flight.format import CameraInfo, FlightLogError
 from replay.flight.import_common import (
     DEFAULT_GNSS_STD_H_V_M,
     U8,
-    _check_source,
-    _drop,
-    _first_line,
-    _Streams,
-    _write_flight,
+    ImportStreams,
+    check_source,
+    count_dropped,
+    first_line,
     pressure_altitude_m,
+    write_flight,
 )
 
 logger = logging.getLogger(__name__)
@@ -148,7 +148,7 @@ class _Bag:
             self.reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
             self.reader.open()
         except Exception as exc:  # AnyReaderError, FileNotFoundError, sqlite3 errors, ...
-            raise FlightLogError(f"{path}: not a readable ROS bag ({_first_line(exc)})") from exc
+            raise FlightLogError(f"{path}: not a readable ROS bag ({first_line(exc)})") from exc
         self.ros2 = bool(self.reader.is2)
 
     def close(self) -> None:
@@ -176,7 +176,7 @@ class _Bag:
                     return
                 except Exception as exc:
                     raise FlightLogError(
-                        f"{self.path}: unreadable message ({_first_line(exc)})"
+                        f"{self.path}: unreadable message ({first_line(exc)})"
                     ) from exc
                 bar.update(1)
                 yield conn.topic, conn.msgtype, msg
@@ -217,7 +217,7 @@ def import_bag(
         FlightLogError: A missing or unreadable bag, no or several IMU topics (or several of
             another stream) and none chosen, an unsupported image encoding, no IMU messages.
     """
-    path, out = _check_source(source, "bag"), Path(out)
+    path, out = check_source(source, "bag"), Path(out)
     if imu_topic == "":
         raise ValueError("imu_topic must name a topic or be None, got ''")
     bag = _Bag(path)
@@ -314,7 +314,7 @@ def _import_bag(
             raise FlightLogError(f"{path}: {chosen[name]}: every header stamp is zero")
 
     v = np.asarray(imu_v, np.float64)
-    s = _Streams(
+    s = ImportStreams(
         file=path,
         imu_t_ns=np.asarray(imu_t, np.int64),
         gyro_radps=v[:, :3],
@@ -326,7 +326,7 @@ def _import_bag(
             "topics": {k: t for k, t in chosen.items() if t is not None},
         },
     )
-    _drop(s.dropped, "gnss_no_fix", no_fix, path)
+    count_dropped(s.dropped, "gnss_no_fix", no_fix, path)
     if alt_t:
         p = np.asarray(pres_pa, np.float64)
         s.alt_t_ns, s.alt_abs_m = np.asarray(alt_t, np.int64), pressure_altitude_m(p)
@@ -347,7 +347,7 @@ def _import_bag(
         logger.warning("%s: %s: no decodable frame; no camera stream", path, img)
     # Frame times to write: first of each exact duplicate, sorted.
     order = sorted(set(frame_t))
-    _drop(s.dropped, "frame_duplicate", len(frame_t) - len(order), path)
+    count_dropped(s.dropped, "frame_duplicate", len(frame_t) - len(order), path)
 
     def frames(expected: list[int]) -> Iterator[tuple[int, U8 | None]]:
         """Pass 2: decode the `expected` frames and yield them in time order (reorder buffer)."""
@@ -362,4 +362,4 @@ def _import_bag(
                 yield expected[i], pending.pop(expected[i])
                 i += 1
 
-    return _write_flight(out, s, overwrite, progress, camera, order, frames)
+    return write_flight(out, s, overwrite, progress, camera, order, frames)

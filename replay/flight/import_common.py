@@ -1,15 +1,16 @@
 """Shared stage of the importers: clean the streams an importer read and write the flight.
 
-`import_ulog` (replay.flight.import_ulog) and `import_bag` (replay.flight.import_bag) fill a
-`_Streams` and hand it to `_write_flight`, which writes through `replay.flight.format.FlightWriter`,
-so the output appears atomically and opens with `replay.flight.reader.Flight.open` (strict)
-for a healthy log. On the way every stream is sorted by time, rows with NaN/inf and exact
-duplicate timestamps are dropped (counted, logged, and recorded under ``source.dropped``
-in geonav.yaml), and the declared IMU rate is the measured median rate. Camera frames
-before the first IMU sample are dropped. An IMU fragment shorter than `TRIM_FRAGMENT_S`
-at either end, cut off from the rest by a gap longer than the reader's
-`ValidationLimits.max_imu_gap_s` (a start-up glitch), is dropped too; gaps inside the
-flight are kept and logged (open such a flight with ``tolerant=True``).
+`import_ulog` (replay.flight.import_ulog) and `import_bag` (replay.flight.import_bag) fill
+an `ImportStreams` and hand it to `write_flight`, which writes through
+`replay.flight.format.FlightWriter`, so the output appears atomically and opens with
+`replay.flight.reader.Flight.open` (strict) for a healthy log. On the way every stream is
+sorted by time, rows with NaN/inf and exact duplicate timestamps are dropped (counted,
+logged, and recorded under ``source.dropped`` in geonav.yaml), and the declared IMU rate
+is the measured median rate. Camera frames before the first IMU sample are dropped. An IMU
+fragment shorter than `TRIM_FRAGMENT_S` at either end, cut off from the rest by a gap
+longer than the reader's `ValidationLimits.max_imu_gap_s` (a start-up glitch), is dropped
+too; gaps inside the flight are kept and logged (open such a flight with
+``tolerant=True``).
 
 Frames and units: IMU data arrive in the FLU body frame in rad/s and m/s^2 (specific
 force, +9.81 on z at rest). GNSS fixes give the world frame, ENU at the first valid fix on
@@ -39,7 +40,7 @@ from replay.flight.format import (
     FlightWriter,
     ImuInfo,
 )
-from replay.flight.reader import ValidationLimits
+from replay.flight.streams import ValidationLimits
 
 logger = logging.getLogger(__name__)
 
@@ -63,7 +64,7 @@ def pressure_altitude_m(pressure_pa: npt.ArrayLike) -> F64:
 
 
 @dataclass
-class _Streams:
+class ImportStreams:
     """Everything an importer read, before cleaning."""
 
     file: Path
@@ -90,7 +91,7 @@ def _clean(
     v = np.asarray(values, dtype=np.float64).reshape(len(t), -1)
     finite = np.all(np.isfinite(v), axis=1)
     if not finite.all():
-        _drop(dropped, f"{name}_nonfinite", int((~finite).sum()), file)
+        count_dropped(dropped, f"{name}_nonfinite", int((~finite).sum()), file)
         t, v = t[finite], v[finite]
     if len(t) > 1 and np.any(np.diff(t) < 0):
         logger.info(
@@ -101,12 +102,13 @@ def _clean(
     if len(t) > 1:
         keep = np.concatenate([[True], np.diff(t) != 0])
         if not keep.all():
-            _drop(dropped, f"{name}_duplicate", int((~keep).sum()), file)
+            count_dropped(dropped, f"{name}_duplicate", int((~keep).sum()), file)
             t, v = t[keep], v[keep]
     return t, v
 
 
-def _drop(dropped: dict[str, int], key: str, n: int, file: Path) -> None:
+def count_dropped(dropped: dict[str, int], key: str, n: int, file: Path) -> None:
+    """Add `n` samples dropped for reason `key` to the tally, and warn naming the file."""
     if n:
         dropped[key] = dropped.get(key, 0) + n
         logger.warning("%s: dropped %d samples (%s)", file, n, key.replace("_", " "))
@@ -124,8 +126,8 @@ def _trim_imu(t: I64, file: Path, dropped: dict[str, int]) -> slice:
     while hi - lo > 1 and t[bounds[hi] - 1] - t[bounds[hi - 1]] < short:
         hi -= 1
     keep = slice(bounds[lo], bounds[hi])
-    _drop(dropped, "imu_start_fragment", bounds[lo], file)
-    _drop(dropped, "imu_end_fragment", len(t) - bounds[hi], file)
+    count_dropped(dropped, "imu_start_fragment", bounds[lo], file)
+    count_dropped(dropped, "imu_end_fragment", len(t) - bounds[hi], file)
     inner = hi - lo - 1
     if inner:
         logger.warning(
@@ -157,9 +159,9 @@ Frames = Callable[[list[int]], Iterator[tuple[int, U8 | None]]]
 """Yields (t_ns, grey image, or None when undecodable) for the given sorted frame times."""
 
 
-def _write_flight(
+def write_flight(
     out: Path,
-    s: _Streams,
+    s: ImportStreams,
     overwrite: bool,
     progress: bool,
     camera: CameraInfo | None = None,
@@ -197,7 +199,7 @@ def _write_flight(
             meta_kw = {"crs_wkt": world.crs_wkt, "origin_crs_xy": world.origin_crs_xy}
     if frame_t_ns is not None and len(frame_t_ns):
         before = sum(1 for ft in frame_t_ns if ft < t[0])
-        _drop(d, "frames_before_imu", before, s.file)
+        count_dropped(d, "frames_before_imu", before, s.file)
         frame_t_ns = [ft for ft in frame_t_ns if ft >= t[0]]
     if camera is not None and not frame_t_ns:
         camera = None
@@ -237,18 +239,20 @@ def _write_flight(
                     bad += 1
                     continue
                 w.add_frame(ft, img)
-            _drop(d, "frames_unreadable_or_resized", bad, s.file)
+            count_dropped(d, "frames_unreadable_or_resized", bad, s.file)
     logger.info("%s: wrote %s", s.file, out)
     return out
 
 
-def _check_source(source: Path | str, kind: str) -> Path:
+def check_source(source: Path | str, kind: str) -> Path:
+    """The source log as a path; `FlightLogError` naming it when it does not exist."""
     path = Path(source)
     if not path.exists():
         raise FlightLogError(f"{path}: no such {kind}")
     return path
 
 
-def _first_line(exc: BaseException) -> str:
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (its type name when it has none)."""
     text = str(exc).strip() or type(exc).__name__
     return text.splitlines()[0]

@@ -17,12 +17,12 @@ from replay.flight.import_common import (
     DEFAULT_GNSS_STD_H_V_M,
     F64,
     I64,
-    _check_source,
-    _drop,
-    _first_line,
-    _Streams,
-    _write_flight,
+    ImportStreams,
+    check_source,
+    count_dropped,
+    first_line,
     pressure_altitude_m,
+    write_flight,
 )
 
 logger = logging.getLogger(__name__)
@@ -76,7 +76,7 @@ def import_ulog(
     """
     from pyulog import ULog
 
-    path, out = _check_source(source, "file"), Path(out)
+    path, out = check_source(source, "file"), Path(out)
     if not path.is_file():
         raise FlightLogError(f"{path}: expected a ULog file (.ulg), got a folder")
     topics = [
@@ -90,7 +90,7 @@ def import_ulog(
         with path.open("rb") as f:  # our handle: pyulog leaks its own when parsing fails
             ulog = ULog(f, topics)
     except Exception as exc:  # pyulog raises ULogException, struct.error, IndexError, ...
-        raise FlightLogError(f"{path}: not a readable ULog file ({_first_line(exc)})") from exc
+        raise FlightLogError(f"{path}: not a readable ULog file ({first_line(exc)})") from exc
     sc = _ulog_topic(ulog, "sensor_combined")
     gyro = None if sc is None else _vec3(sc, "gyro_rad", "gyro_rad_s")
     accel = None if sc is None else _vec3(sc, "accelerometer_m_s2")
@@ -108,7 +108,7 @@ def import_ulog(
         for k, v in ulog.msg_info_dict.items()
         if k in ("sys_name", "ver_hw", "ver_sw", "ver_sw_branch", "ver_sw_release")
     }
-    s = _Streams(
+    s = ImportStreams(
         file=path,
         imu_t_ns=imu_t,
         gyro_radps=gyro * _FRD_TO_FLU,
@@ -118,10 +118,10 @@ def import_ulog(
     )
     _ulog_baro(ulog, sc, s)
     _ulog_gnss(ulog, s)
-    return _write_flight(out, s, overwrite, progress)
+    return write_flight(out, s, overwrite, progress)
 
 
-def _ulog_baro(ulog: Any, sc: dict[str, np.ndarray], s: _Streams) -> None:
+def _ulog_baro(ulog: Any, sc: dict[str, np.ndarray], s: ImportStreams) -> None:
     air = _ulog_topic(ulog, "vehicle_air_data")
     if air is not None and "baro_alt_meter" in air:
         s.alt_t_ns, s.alt_abs_m = _sample_time_ns(air), np.asarray(air["baro_alt_meter"], float)
@@ -146,7 +146,7 @@ def _ulog_baro(ulog: Any, sc: dict[str, np.ndarray], s: _Streams) -> None:
     s.alt_comment = "PX4 barometer, ISA altitude relative to the first sample"
 
 
-def _ulog_gnss(ulog: Any, s: _Streams) -> None:
+def _ulog_gnss(ulog: Any, s: ImportStreams) -> None:
     name = "vehicle_gps_position"
     gps = _ulog_topic(ulog, name)
     if gps is None:
@@ -168,7 +168,7 @@ def _ulog_gnss(ulog: Any, s: _Streams) -> None:
     alt = np.asarray(alt_ell if use_ell else alt_msl, float) * scale
     fix = np.asarray(gps.get("fix_type", np.full(len(lat), 3)))
     valid = (fix >= 3) & (np.asarray(lat) != 0) & (np.asarray(lon) != 0)
-    _drop(s.dropped, "gnss_no_3d_fix", int((~valid).sum()), s.file)
+    count_dropped(s.dropped, "gnss_no_3d_fix", int((~valid).sum()), s.file)
     std = np.column_stack(
         [
             gps.get("eph", np.full(len(lat), DEFAULT_GNSS_STD_H_V_M[0])),

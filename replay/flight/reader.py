@@ -1,9 +1,9 @@
 """Reading and validating flight folders (the EuRoC/ASL layout of `flight_format`).
 
 `Flight.open` checks every stream line by line without keeping the samples in
-memory (only their timestamps): out-of-order or duplicate timestamps, gaps
-longer than a bound, NaN/inf and malformed rows, missing or unreadable images
-and wrong image sizes, an IMU rate far from the declared one, and a camera that
+memory (only their timestamps; `replay.flight.streams`): out-of-order or duplicate
+timestamps, gaps longer than a bound, NaN/inf and malformed rows, missing or unreadable
+images and wrong image sizes, an IMU rate far from the declared one, and a camera that
 starts before the IMU. Each problem is a one-line `FlightLogError` naming the
 file and line. With ``tolerant=True`` bad rows and frames are marked bad and
 skipped instead, and `Flight.report` says how many.
@@ -17,11 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
-import struct
-from array import array
-from collections import Counter
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -46,151 +42,18 @@ from replay.flight.format import (
     FlightMeta,
     ImuInfo,
 )
+from replay.flight.streams import (
+    CsvScan,
+    ValidationLimits,
+    ValidationReport,
+    iter_rows,
+    png_size,
+    scan_csv,
+)
 
 logger = logging.getLogger(__name__)
 
 I64Array = npt.NDArray[np.int64]
-
-
-@dataclass(frozen=True, slots=True)
-class ValidationLimits:
-    """Bounds the validation enforces."""
-
-    max_imu_gap_s: float = 0.1
-    """Longest allowed gap between IMU samples [s]."""
-    max_altitude_gap_s: float = 2.0
-    """Longest allowed gap between altitude samples [s]."""
-    imu_rate_tolerance: float = 0.2
-    """Largest relative difference of the measured from the declared IMU rate."""
-
-
-@dataclass
-class ValidationReport:
-    """What tolerant opening marked bad, per stream and reason."""
-
-    bad: dict[str, Counter[str]] = field(default_factory=dict)
-
-    def add(self, stream: str, reason: str) -> None:
-        """Count one bad row or frame."""
-        self.bad.setdefault(stream, Counter())[reason] += 1
-
-    @property
-    def total_bad(self) -> int:
-        """All bad rows and frames."""
-        return sum(sum(c.values()) for c in self.bad.values())
-
-    def __str__(self) -> str:
-        if not self.bad:
-            return "no bad rows or frames"
-        parts = [
-            f"{stream}: " + ", ".join(f"{n} {why}" for why, n in c.items())
-            for stream, c in self.bad.items()
-        ]
-        return f"{self.total_bad} bad rows/frames marked and skipped ({'; '.join(parts)})"
-
-
-@dataclass
-class _Scan:
-    """One CSV stream, scanned: the good rows' timestamps and line numbers."""
-
-    path: Path
-    t_ns: I64Array
-    line_no: npt.NDArray[np.int64]
-    extra: list[str] = field(default_factory=list)  # the filename column of cam0
-    bad_lines: set[int] = field(default_factory=set)  # data lines marked bad (tolerant)
-
-
-class _Problem(Exception):
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(detail)
-        self.reason = reason
-
-
-def _is_data(no: int, line: str) -> bool:
-    """A data row: not blank, not a # comment, not a first-line header without '#'."""
-    return bool(line) and not line.startswith("#") and not (no == 1 and not line[0].isdigit())
-
-
-def _scan_csv(
-    path: Path,
-    n_values: int,
-    stream: str,
-    report: ValidationReport | None,
-    max_gap_s: float | None,
-    text_column: bool = False,
-) -> _Scan:
-    """Check a `#timestamp, values...` CSV line by line; raise or mark bad (tolerant).
-
-    Only timestamps are kept (compact arrays), so a long log scans in little memory.
-    """
-    if not path.is_file():
-        raise FlightLogError(f"{path}: missing")
-    ts, lines = array("q"), array("q")
-    extra: list[str] = []
-    bad_lines: set[int] = set()
-    prev: int | None = None
-    max_gap_ns = None if max_gap_s is None else int(max_gap_s * 1e9)
-    with path.open(newline="") as f:
-        for no, raw in enumerate(f, start=1):
-            line = raw.strip()
-            if not _is_data(no, line):
-                continue
-            cells = [c.strip() for c in line.split(",")]
-            try:
-                t = _parse_row(cells, n_values, text_column)
-                if prev is not None and t == prev:
-                    raise _Problem("duplicate timestamp", f"duplicate timestamp {t}")
-                if prev is not None and t < prev:
-                    raise _Problem(
-                        "timestamp out of order", f"timestamp {t} is before the previous one {prev}"
-                    )
-                if prev is not None and max_gap_ns is not None and t - prev > max_gap_ns:
-                    gap = (t - prev) / 1e9
-                    if report is None:
-                        raise _Problem(
-                            "gap",
-                            f"gap of {gap:.3f} s before timestamp {t} is longer than {max_gap_s} s",
-                        )
-                    report.add(stream, "gaps")  # tolerated: the row itself is fine
-            except _Problem as p:
-                if report is None:
-                    raise FlightLogError(f"{path}:{no}: {p}") from None
-                report.add(stream, p.reason)
-                bad_lines.add(no)
-                continue
-            ts.append(t)
-            lines.append(no)
-            if text_column:
-                extra.append(cells[1])
-            prev = t
-    return _Scan(
-        path,
-        np.frombuffer(ts, dtype=np.int64).copy() if ts else np.zeros(0, np.int64),
-        np.frombuffer(lines, dtype=np.int64).copy() if lines else np.zeros(0, np.int64),
-        extra,
-        bad_lines,
-    )
-
-
-def _parse_row(cells: list[str], n_values: int, text_column: bool) -> int:
-    if len(cells) != n_values + 1:
-        raise _Problem("malformed row", f"expected {n_values + 1} columns, got {len(cells)}")
-    try:
-        t = int(cells[0])
-    except ValueError:
-        raise _Problem(
-            "malformed row", f"expected an integer timestamp in ns, got {cells[0]!r}"
-        ) from None
-    if text_column:
-        return t
-    for c in cells[1:]:
-        try:
-            v = float(c)
-        except ValueError:
-            raise _Problem("malformed row", f"expected a number, got {c!r}") from None
-        if not math.isfinite(v):
-            raise _Problem("NaN/inf", f"expected finite numbers, got {c!r}")
-    return t
 
 
 def _load_yaml(path: Path) -> dict[str, Any]:
@@ -236,16 +99,6 @@ def _num(
     return out
 
 
-def _image_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG header without decoding; None when it is not a PNG."""
-    with path.open("rb") as f:
-        head = f.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n":
-        return None
-    w, h = struct.unpack(">II", head[16:24])
-    return int(w), int(h)
-
-
 class Flight:
     """An opened, validated flight folder. Use `Flight.open`."""
 
@@ -257,12 +110,11 @@ class Flight:
         self.camera_info: CameraInfo | None = None
         self.altitude_info: AltitudeInfo | None = None
         self.meta = FlightMeta()
-        self._imu: _Scan | None = None
-        self._cam: _Scan | None = None
+        self._imu: CsvScan | None = None
+        self._cam: CsvScan | None = None
         self._cam_bad: dict[int, str] = {}
-        self._alt: _Scan | None = None
-        self._gt: _Scan | None = None
-        self._gnss: _Scan | None = None
+        self._alt: CsvScan | None = None
+        self._gt: CsvScan | None = None
 
     # -- opening ----------------------------------------------------------------------------
 
@@ -292,7 +144,7 @@ class Flight:
         fl = cls(root, tolerant)
         rep = fl.report if tolerant else None
         fl.imu_info = _read_imu_info(mav / IMU / "sensor.yaml")
-        fl._imu = _scan_csv(mav / IMU / "data.csv", 6, IMU, rep, lim.max_imu_gap_s)
+        fl._imu = scan_csv(mav / IMU / "data.csv", 6, IMU, rep, lim.max_imu_gap_s)
         imu_t = fl._imu.t_ns
         if len(imu_t) < 2:
             raise FlightLogError(f"{fl._imu.path}: expected at least 2 IMU samples")
@@ -317,11 +169,11 @@ class Flight:
                 kind=str(d.get("sensor_type", "barometer")),
                 comment=str(d.get("comment", "")),
             )
-            fl._alt = _scan_csv(mav / BARO / "data.csv", 1, BARO, rep, lim.max_altitude_gap_s)
+            fl._alt = scan_csv(mav / BARO / "data.csv", 1, BARO, rep, lim.max_altitude_gap_s)
         if (mav / GT / "data.csv").is_file():
-            fl._gt = _scan_csv(mav / GT / "data.csv", 16, GT, rep, None)
+            fl._gt = scan_csv(mav / GT / "data.csv", 16, GT, rep, None)
         if (mav / GNSS / "data.csv").is_file():
-            fl._gnss = _scan_csv(mav / GNSS / "data.csv", 8, GNSS, rep, None)
+            scan_csv(mav / GNSS / "data.csv", 8, GNSS, rep, None)  # checked, not read here
         if rep is not None and rep.total_bad:
             logger.warning("%s: %s", root, rep)
         return fl
@@ -346,7 +198,7 @@ class Flight:
             distortion_coefficients=tuple(float(v) for v in d.get("distortion_coefficients", [])),
             comment=str(d.get("comment", "")),
         )
-        scan = _scan_csv(cam_dir / "data.csv", 1, CAM, rep, None, text_column=True)
+        scan = scan_csv(cam_dir / "data.csv", 1, CAM, rep, None, text_column=True)
         bad: dict[int, str] = {}
         for i, (t, name, no) in enumerate(
             zip(scan.t_ns.tolist(), scan.extra, scan.line_no.tolist(), strict=True)
@@ -361,7 +213,7 @@ class Flight:
             elif not img.is_file():
                 problem = ("missing image", f"image {img} is missing")
             else:
-                size = _image_size(img)
+                size = png_size(img)
                 if img.suffix.lower() == ".png" and size is None:
                     problem = ("unreadable image", f"image {img} is not a readable PNG")
                 elif size is not None and size != (w, h):
@@ -403,7 +255,7 @@ class Flight:
     def iter_imu(self, chunk_rows: int = 20_000) -> Iterator[ImuBlock]:
         """Good IMU samples in chunks of at most `chunk_rows`, in time order."""
         assert self._imu is not None  # noqa: S101
-        for t, v in _iter_rows(self._imu, 6, chunk_rows):
+        for t, v in iter_rows(self._imu, 6, chunk_rows):
             yield ImuBlock(t, np.ascontiguousarray(v[:, :3]), np.ascontiguousarray(v[:, 3:]))
 
     def read_imu(self) -> ImuBlock:
@@ -431,7 +283,7 @@ class Flight:
         """The altitude stream, or None."""
         if self._alt is None:
             return None
-        parts = list(_iter_rows(self._alt, 1, 1 << 30))
+        parts = list(iter_rows(self._alt, 1, 1 << 30))
         if not parts:
             return AltitudeBlock(np.zeros(0, np.int64), np.zeros(0))
         return AltitudeBlock(parts[0][0], parts[0][1][:, 0].copy())
@@ -440,7 +292,7 @@ class Flight:
         """The ground-truth stream, or None."""
         if self._gt is None:
             return None
-        parts = list(_iter_rows(self._gt, 16, 1 << 30))
+        parts = list(iter_rows(self._gt, 16, 1 << 30))
         t, v = parts[0] if parts else (np.zeros(0, np.int64), np.zeros((0, 16)))
         return GroundTruth(
             t,
@@ -450,17 +302,6 @@ class Flight:
             v[:, 10:13].copy(),
             v[:, 13:16].copy(),
         )
-
-    def read_gnss(self) -> tuple[I64Array, npt.NDArray[np.float64]] | None:
-        """GNSS fixes, or None.
-
-        Returns:
-            t (N,) [ns] and (N, 8): lat, lon [deg], alt, p_x, p_y, p_z, std_h, std_v [m].
-        """
-        if self._gnss is None:
-            return None
-        parts = list(_iter_rows(self._gnss, 8, 1 << 30))
-        return parts[0] if parts else (np.zeros(0, np.int64), np.zeros((0, 8)))
 
     def frame(self, index: int) -> CameraFrame:
         """Camera frame `index` (of all listed frames), read now."""
@@ -517,28 +358,6 @@ class Flight:
             out["ground_truth"] = {"samples": len(self._gt.t_ns)}
         out["bad"] = str(self.report)
         return out
-
-
-def _iter_rows(
-    scan: _Scan, n_values: int, chunk_rows: int
-) -> Iterator[tuple[I64Array, npt.NDArray[np.float64]]]:
-    """Re-read the good rows of a scanned CSV, `chunk_rows` at a time."""
-    bad = scan.bad_lines
-    ts: list[int] = []
-    vals: list[list[float]] = []
-    with scan.path.open(newline="") as f:
-        for no, raw in enumerate(f, start=1):
-            line = raw.strip()
-            if not _is_data(no, line) or no in bad:
-                continue
-            cells = line.split(",")
-            ts.append(int(cells[0]))
-            vals.append([float(c) for c in cells[1:]])
-            if len(ts) >= chunk_rows:
-                yield np.asarray(ts, np.int64), np.asarray(vals, np.float64).reshape(-1, n_values)
-                ts, vals = [], []
-    if ts:
-        yield np.asarray(ts, np.int64), np.asarray(vals, np.float64).reshape(-1, n_values)
 
 
 def _read_imu_info(path: Path) -> ImuInfo:

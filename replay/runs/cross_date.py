@@ -56,7 +56,7 @@ import numpy as np
 from geonav.errors import InputError
 from geonav.evaluate import chi2_band_95, json_safe
 from geonav.files import atomic_file
-from geonav.localize.localizer import LocalizerConfig
+from geonav.localize.config import LocalizerConfig
 
 logger = logging.getLogger(__name__)
 
@@ -322,7 +322,7 @@ def evaluate_pairs(
     from tqdm import tqdm
 
     from geonav.imaging.camera import NadirCamera
-    from geonav.localize.calibration import store_cross_date_scale, stored_calibration
+    from geonav.localize.calibration_store import store_cross_date_scale, stored_calibration
     from geonav.map_train import train_map
     from geonav.refmap.store import ReferenceMap, build_map
     from replay.sim.flight import SimConfig, simulate_flight

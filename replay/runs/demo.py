@@ -24,8 +24,9 @@ import numpy.typing as npt
 
 from geonav.files import write_png
 from geonav.geo.ortho import Orthophoto
-from geonav.imaging.appearance import CONDITIONS, apply_sensor, condition_lighting, sensor_preset
+from geonav.imaging.lighting import CONDITIONS, condition_lighting
 from geonav.imaging.render import Renderer
+from geonav.imaging.sensor import apply_sensor, sensor_preset
 from geonav.localize.calibration import CALIBRATION_VIEWS
 from geonav.map_train import train_map
 from geonav.refmap.store import ReferenceMap, build_map

@@ -31,8 +31,9 @@ from geonav.errors import InputError
 from geonav.evaluate import json_safe
 from geonav.files import atomic_dir
 from geonav.geo.path import PathPolyline
+from geonav.localize.config import LocalizerConfig
 from geonav.localize.fixes import LocalizerFix, write_fixes_jsonl
-from geonav.localize.localizer import Localizer, LocalizerConfig
+from geonav.localize.localizer import Localizer
 from geonav.localize.nid import NidLocalizer
 from geonav.refmap.store import ReferenceMap
 from replay.flight.reader import Flight

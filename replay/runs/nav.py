@@ -35,31 +35,28 @@ from tqdm import tqdm
 from factors.errors import FactorsError
 from geonav.errors import GeonavError, InputError
 from geonav.evaluate import (
-    chi2_band_95,
-    effective_sample_size,
-    error_metrics,
     json_safe,
-    nees_values,
-    timing_metrics,
     truth_at,
-    wrap,
 )
 from geonav.files import atomic_dir
 from geonav.localize.fixes import FixStatus
-from geonav.nav.fuser import MODES
-from geonav.nav.navigator import Faults, NavFrame, Navigator, NavigatorConfig, StartPose
-from geonav.records import GroundTruth, quat_wxyz_from_rotation
+from geonav.localize.localizer import Localizer
+from geonav.nav.config import MODES
+from geonav.nav.nav_frame import NavFrame
+from geonav.nav.navigator import Navigator
+from geonav.nav.navigator_config import NavigatorConfig, StartPose
+from geonav.records import CameraFrame, GroundTruth, quat_wxyz_from_rotation
 from geonav.refmap.store import ReferenceMap
+from replay.flight.events import flight_events
 from replay.flight.reader import Flight
 from replay.flight.tum import write_tum
+from replay.runs.faults import Faults, WrongFixLocalizer, blackout
 from replay.runs.nav_fixes import fuse_config_for
+from replay.runs.nav_metrics import nav_run_metrics
+from replay.runs.report import condition_of, nav_report_markdown
 
 logger = logging.getLogger(__name__)
 
-RECOVERED_M = 1.0
-"""A fault is recovered from when the fused horizontal error is back below this [m]..."""
-RECOVERED_FRAMES = 10
-"""... for this many frames in a row."""
 START_OFFSET_SIGMA_M = 5.0
 """The sigma claimed for an offset start (`nav_flight(start_offset_m=...)`) [m]."""
 
@@ -169,19 +166,25 @@ def _run(
 ) -> Path:
     cfg = config or NavigatorConfig()
     cfg = replace(cfg, fuse=fuse_config_for(cfg.fuse, flight))
+    faults = faults or Faults()
     imu = flight.read_imu()
+    altitude = flight.read_altitude()
     gt = flight.read_ground_truth() if flight.has_ground_truth else None
+    localizer: Localizer | WrongFixLocalizer = Localizer(
+        refmap, config=cfg.localizer, threads=threads
+    )
+    if faults.wrong_fix_fraction > 0:
+        stations = refmap.grid.station_m
+        localizer = WrongFixLocalizer(localizer, faults, (float(stations[0]), float(stations[-1])))
     nav = Navigator(
         refmap,
-        imu,
         flight.imu_noise(),
-        flight.read_altitude(),
         cfg,
         flight.imu_info.body_T_imu,
+        altitude=altitude is not None and len(altitude.t_ns) > 0,
         start=start,
-        faults=faults,
         keep_graph=mode == "offline" or offline_out is not None,
-        threads=threads,
+        localizer=localizer,
     )
     recorder = None
     rrd_part: Path | None = None
@@ -198,21 +201,33 @@ def _run(
     n_frames = (
         len(flight.camera_t_ns) if max_frames is None else min(max_frames, len(flight.camera_t_ns))
     )
+    events = flight_events(flight, imu, altitude, n_frames)
+    if faults.blackout_start_s is not None:
+        events = blackout(events, faults)
     frames: list[NavFrame] = []
+    images: dict[int, npt.NDArray[np.uint8] | None] = {}  # arrived, not returned yet
+    wrong = localizer.wrong_t_ns if isinstance(localizer, WrongFixLocalizer) else set()
+
+    def take(done: list[NavFrame]) -> None:
+        for nf in done:
+            image = images.pop(nf.t_ns, None)
+            if nf.t_ns in wrong:
+                nf.fault = "wrong_fix"
+            if recorder is not None:
+                _log(recorder, nav, nf, image if nf.t_ns == nav.last_frame_ns else None,
+                     mode == "online", truth_fn)  # fmt: skip
+        frames.extend(done)
+
     try:
-        for i in tqdm(range(n_frames), desc=f"nav ({mode})", unit="frame", disable=not progress):
-            fr = flight.frame(i)
-            done = nav.step(fr.t_ns, fr.image_gray_u8, i, why=fr.bad_reason)
-            for nf in done:
-                if recorder is not None:
-                    _log(recorder, nav, nf, fr.image_gray_u8 if nf.t_ns == fr.t_ns else None,
-                         mode == "online", truth_fn)  # fmt: skip
-            frames += done
-        rest = nav.finish()
-        frames += rest
-        if recorder is not None:
-            for nf in rest:
-                _log(recorder, nav, nf, None, mode == "online", truth_fn)
+        bar = tqdm(total=n_frames, desc=f"nav ({mode})", unit="frame", disable=not progress)
+        for event in events:
+            if isinstance(event, CameraFrame):
+                images[event.t_ns] = event.image_gray_u8
+                bar.update(1)
+            take(nav.feed(event))
+        bar.close()
+        images.clear()
+        take(nav.finish())
         smoothing_s = 0.0
         if mode == "offline":
             smoothing_s = _smooth(nav, frames)
@@ -240,7 +255,7 @@ def _run(
         "fix_cov_scale": nav.cov_scale,
         "fix_yaw_var_scale": nav.yaw_var_scale,
         "start": None if start is None else asdict(start),
-        "faults": asdict(nav.faults),
+        "faults": asdict(faults),
         "config": asdict(cfg),
         "alignment": None
         if nav.fuser.alignment is None
@@ -257,7 +272,7 @@ def _run(
         write_nav_outputs(tmp, frames, refmap, mode, str(flight_dir))
         (tmp / "run.json").write_text(json.dumps(json_safe(run_info), indent=2) + "\n")
         if gt is not None and len(gt):
-            metrics = nav_run_metrics(frames, gt, nav.cov_scale, nav.faults, mode)
+            metrics = nav_run_metrics(frames, gt, nav.cov_scale, faults, mode)
             metrics["smoothing_s"] = smoothing_s
             metrics["condition"] = _condition(flight)
             _write_metrics(tmp, out.name, metrics)
@@ -272,7 +287,7 @@ def _run(
             write_nav_outputs(tmp, frames, refmap, "offline", str(flight_dir))
             (tmp / "run.json").write_text(json.dumps(json_safe(info), indent=2) + "\n")
             if gt is not None and len(gt):
-                metrics = nav_run_metrics(frames, gt, nav.cov_scale, nav.faults, "offline")
+                metrics = nav_run_metrics(frames, gt, nav.cov_scale, faults, "offline")
                 metrics["smoothing_s"] = seconds
                 metrics["condition"] = _condition(flight)
                 _write_metrics(tmp, Path(offline_out).name, metrics)
@@ -294,14 +309,10 @@ def _smooth(nav: Navigator, frames: list[NavFrame]) -> float:
 
 
 def _condition(flight: Flight) -> str:
-    from replay.runs.report import condition_of
-
     return condition_of(flight)
 
 
 def _write_metrics(folder: Path, name: str, metrics: dict[str, Any]) -> None:
-    from replay.runs.report import nav_report_markdown
-
     (folder / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2) + "\n")
     (folder / "report.md").write_text(nav_report_markdown([(name, metrics)]))
 
@@ -339,7 +350,7 @@ def _log(
     if fix is not None:
         if image is not None and len(nav.localizer.last_weights) == fix.window[1] - fix.window[0]:
             weights = nav.localizer.last_weights
-        if fix.accepted and not nf.fix_used and not nf.fix_at_rest:
+        if fix.accepted and not nf.fix_used:
             fix = replace(fix, status=FixStatus.REJECTED_GATE)
         if np.all(np.isfinite(fix.cov_xy_m2)):  # show the covariance the graph used
             fix = replace(fix, cov_xy_m2=nav.cov_scale * fix.cov_xy_m2)
@@ -421,127 +432,3 @@ def track_geojson(
 
 
 # -- metrics -------------------------------------------------------------------------------
-
-
-def _without_count(metrics: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    return {k: v for k, v in metrics.items() if k != prefix + "count"}
-
-
-def _recovery_frames(err_m: npt.NDArray[np.float64], start: int) -> int | None:
-    """Frames from `start` until the error is below RECOVERED_M for RECOVERED_FRAMES in a row."""
-    run = 0
-    for j in range(start, len(err_m)):
-        run = run + 1 if err_m[j] < RECOVERED_M else 0
-        if run >= RECOVERED_FRAMES:
-            return j - RECOVERED_FRAMES + 1 - start
-    return None
-
-
-def nav_run_metrics(
-    frames: list[NavFrame], gt: GroundTruth, cov_scale: float, faults: Faults, mode: str
-) -> dict[str, Any]:
-    """metrics.json of a ``nav --map`` run.
-
-    The DESIGN keys over the frames with a pose (fused) and over the used fixes
-    (``localizer_*``, with the covariance the graph used: the paper's times the map's
-    calibrated scale). ``localizer_success_rate`` is the fraction of frames with an
-    image whose fix was used (status OK and through the gate) or left out at rest
-    (``fixes_at_rest``, `NavigatorConfig.fix_rest_distance_m`). Also: NEES band
-    (for independent frames, and for the NEES series' effective sample size), yaw and z
-    NEES (one degree of freedom each), the fault-recovery counts (frames until the fused
-    error is back under 1 m for 10 frames in a row, and until the first used fix), wrong
-    fixes injected / used.
-    """
-    n = len(frames)
-    have = [f for f in frames if f.world_T_body is not None and f.cov_enu_m2 is not None]
-    out: dict[str, Any] = {"mode": mode, "frames": n, "frames_with_pose": len(have)}
-    with_image = [f for f in frames if f.image == "ok"]
-    used = [f for f in frames if f.fix_used and f.fix is not None]
-    out["frames_without_image"] = sum(f.image not in ("ok", "blackout") for f in frames)
-    out["frames_blackout"] = sum(f.image == "blackout" for f in frames)
-    out["localizer_ok"] = sum(f.fix is not None and f.fix.accepted for f in frames)
-    out["fixes_used"] = len(used)
-    out["fixes_gated_out"] = sum(
-        f.fix is not None and f.fix.accepted and not f.fix_used and not f.fix_at_rest
-        for f in frames
-    )
-    at_rest = sum(f.fix_at_rest for f in frames)
-    out["fixes_at_rest"] = at_rest
-    out["localizer_success_rate"] = (len(used) + at_rest) / max(1, len(with_image))
-    err = np.full(n, np.nan)
-    if have:
-        t = np.array([f.t_ns for f in have], dtype=np.int64)
-        truth = truth_at(gt, t)
-        T = np.array([f.world_T_body for f in have])
-        yaw = np.arctan2(T[:, 1, 0], T[:, 0, 0])
-        cov = np.array([f.cov_enu_m2[:2, :2] for f in have])  # type: ignore[index]
-        out.update(_without_count(error_metrics(truth, T[:, :2, 3], yaw, cov)))
-        lo, hi = chi2_band_95(2, len(have))
-        out["nees_band_95"] = [lo, hi]
-        out["nees_in_band"] = bool(lo <= out["nees_mean"] <= hi)
-        z = nees_values(T[:, :2, 3] - truth.world_xy, cov)
-        n_eff = effective_sample_size(z[truth.valid])
-        lo, hi = chi2_band_95(2, n_eff)
-        out["nees_n_effective"] = n_eff
-        out["nees_band_95_effective"] = [lo, hi]
-        out["nees_in_band_effective"] = bool(lo <= out["nees_mean"] <= hi)
-        sig = np.array([f.yaw_sigma_rad for f in have], dtype=np.float64)
-        dyaw = wrap(yaw - truth.yaw)
-        ok = truth.valid & np.isfinite(sig) & (sig > 0)
-        out["nees_yaw_mean"] = float(np.mean((dyaw[ok] / sig[ok]) ** 2)) if ok.any() else math.nan
-        z_true = np.interp(t.astype(np.float64), gt.t_ns.astype(np.float64), gt.world_t_body[:, 2])
-        out["rmse_z_m"] = float(np.sqrt(np.mean((T[:, 2, 3] - z_true) ** 2)))
-        var_z = np.array([f.cov_enu_m2[2, 2] for f in have])  # type: ignore[index]
-        ok = truth.valid & (var_z > 0)
-        dz2 = (T[:, 2, 3] - z_true) ** 2
-        out["nees_z_mean"] = float(np.mean(dz2[ok] / var_z[ok])) if ok.any() else math.nan
-        index = {f.t_ns: k for k, f in enumerate(frames)}
-        e = np.hypot(*(T[:, :2, 3] - truth.world_xy).T)
-        for f, ek in zip(have, e, strict=True):
-            err[index[f.t_ns]] = ek
-    out.update(timing_metrics([f.timings_ms.get("total", math.nan) for f in frames]))
-    for stage in ("predict", "localize", "vo", "update"):
-        ms = np.array([f.timings_ms.get(stage, math.nan) for f in frames], dtype=np.float64)
-        ms = ms[np.isfinite(ms)]
-        out[f"stage_ms_median_{stage}"] = float(np.median(ms)) if len(ms) else math.nan
-    if used:
-        t = np.array([f.t_ns for f in used], dtype=np.int64)
-        xy = np.array([f.fix.world_xy for f in used])  # type: ignore[union-attr]
-        yaw = np.array([f.fix.yaw_rad for f in used])  # type: ignore[union-attr]
-        cov = cov_scale * np.array([f.fix.cov_xy_m2 for f in used])  # type: ignore[union-attr]
-        fx = error_metrics(
-            truth_at(gt, t), xy, yaw if np.isfinite(yaw).any() else None, cov, prefix="localizer_"
-        )
-        out.update(_without_count(fx, "localizer_"))
-    # fault recovery
-    used_idx = np.array([k for k, f in enumerate(frames) if f.fix_used], dtype=np.int64)
-    faults_out: dict[str, Any] = {}
-    black = [k for k, f in enumerate(frames) if f.image == "blackout"]
-    if black:
-        end = black[-1] + 1
-        after = used_idx[used_idx >= end]
-        faults_out["blackout"] = {
-            "frames": len(black),
-            "start_frame": black[0],
-            "max_error_m": float(np.nanmax(err[black[0] : end])) if end > black[0] else math.nan,
-            "frames_to_first_fix": int(after[0] - end) if len(after) else None,
-            "frames_to_recover": _recovery_frames(err, end),
-        }
-    wrong = [k for k, f in enumerate(frames) if f.fault == "wrong_fix"]
-    if wrong:
-        wrong_ok = [k for k in wrong if frames[k].fix is not None and frames[k].fix.accepted]  # type: ignore[union-attr]
-        wrong_used = [k for k in wrong if frames[k].fix_used]
-        faults_out["wrong_fixes"] = {
-            "injected": len(wrong),
-            "localizer_ok": len(wrong_ok),
-            "used": len(wrong_used),
-            "rejected_fraction": 1.0 - len(wrong_used) / max(1, len(wrong)),
-        }
-    first_used = int(used_idx[0]) if len(used_idx) else None
-    faults_out["start"] = {
-        "frames_to_first_fix": first_used,
-        "frames_to_recover": _recovery_frames(err, 0),
-        "initial_error_m": float(err[0]) if n and math.isfinite(err[0]) else None,
-    }
-    out["faults"] = faults_out
-    return out

@@ -27,8 +27,9 @@ import numpy as np
 from geonav.errors import InputError
 from geonav.evaluate import error_metrics, json_safe, timing_metrics, truth_at
 from geonav.files import atomic_dir
-from geonav.nav.fuser import MODES, FuseConfig, FusionResult, fuse_fixes
-from geonav.records import FixTable, GroundTruth, read_fixes_csv
+from geonav.nav.config import MODES, FuseConfig
+from geonav.nav.fix_stream import fuse_fixes
+from geonav.records import FixTable, FusionResult, GroundTruth, read_fixes_csv
 from replay.flight.reader import Flight
 from replay.flight.tum import write_tum
 

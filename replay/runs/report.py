@@ -25,8 +25,10 @@ from geonav.errors import InputError
 from geonav.evaluate import chi2_band_95, error_metrics, json_safe, timing_metrics, truth_at
 from geonav.files import atomic_file
 from geonav.localize.fixes import LocalizerFix, read_fixes_jsonl
-from geonav.nav.navigator import NavFrame
+from geonav.nav.nav_frame import NavFrame
 from replay.flight.reader import Flight
+from replay.runs.faults import Faults
+from replay.runs.nav_metrics import nav_run_metrics
 
 logger = logging.getLogger(__name__)
 
@@ -184,9 +186,6 @@ def evaluate_nav_run(
     run: Path, info: dict[str, Any], flight_dir: Path | str | None, plots: bool
 ) -> dict[str, Any]:
     """metrics.json and report.md of a ``geonav nav --map`` run."""
-    from geonav.nav.navigator import Faults
-    from replay.runs.nav import nav_run_metrics
-
     frames_file = run / "frames.jsonl"
     if not frames_file.is_file():
         raise InputError(f"{frames_file}: missing (expected a run folder from geonav nav)")

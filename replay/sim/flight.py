@@ -25,24 +25,14 @@ from tqdm import tqdm
 from geonav.errors import InputError
 from geonav.geo.ortho import Orthophoto
 from geonav.geo.path import PathPolyline
-from geonav.imaging.appearance import (
-    CONDITIONS,
-    apply_sensor,
-    condition_lighting,
-    no_effects,
-    sensor_preset,
-)
 from geonav.imaging.camera import BODY_R_CAM
+from geonav.imaging.lighting import CONDITIONS, condition_lighting
 from geonav.imaging.render import Renderer
+from geonav.imaging.sensor import apply_sensor, no_effects, sensor_preset
 from geonav.refmap.store import ReferenceMap
 from replay.flight.format import AltitudeInfo, CameraInfo, FlightMeta, FlightWriter, ImuInfo
-from replay.sim.trajectory import (
-    GRAVITY_MPS2,
-    IMU_PRESETS,
-    Trajectory,
-    TrajectoryConfig,
-    simulate_imu,
-)
+from replay.sim.imu import IMU_PRESETS, simulate_imu
+from replay.sim.trajectory import GRAVITY_MPS2, Trajectory, TrajectoryConfig
 
 logger = logging.getLogger(__name__)
 

@@ -1,11 +1,10 @@
-"""A smooth multirotor trajectory along a planned path, and the exact IMU it produces.
+"""A smooth multirotor trajectory along a planned path, with exact rates and specific force.
 
 The vehicle hovers, ramps up to cruise speed, follows the path with rounded turns (slowing
 down in tight ones), a seeded lateral wander, altitude and yaw wobble, ramps down and hovers
 again. Position and yaw are quintic splines in time, so velocity, acceleration and jerk are
 exact and continuous; attitude and body angular rate follow analytically from differential
-flatness of a multirotor (thrust along body z). The IMU samples those exact values and adds
-white noise and a random-walk bias with EuRoC's continuous-time parameters.
+flatness of a multirotor (thrust along body z); `replay.sim.imu` samples them as an IMU.
 
 Frames: world = ENU [m], body = FLU; ``world_R_body`` maps body vectors into the world.
 """
@@ -14,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -28,16 +27,31 @@ FloatArray = npt.NDArray[np.float64]
 
 GRAVITY_MPS2: float = 9.81
 """Must match ``gtsam.PreintegrationParams.MakeSharedU(9.81)``; gravity is (0, 0, -9.81)."""
+
+
 GRID_LATERAL_EXTENT_M: float = 5.0
 """Lateral half-width of the reference grid; the wander must stay inside it [m]."""
+
+
 MAX_TURN_DEG: float = 170.0
 """Sharper path corners (near U-turns) cannot be rounded tangent-to-tangent."""
 
+
 _SAMPLE_STEP_S = 0.25  # spacing of the spline's interpolation points [s]
+
+
 _WOBBLE_PERIODS_S = (20.0, 80.0)  # range of the wobble sinusoids' periods at cruise speed
+
+
 _TAPER_S = 6.0  # wander fades in/out over this many seconds of cruise distance
+
+
 _CUT_MARGIN_M = 0.25  # a turn may cut the corner by at most lateral_wander_m + this
+
+
 _WANDER_TURN_DEG = 15.0  # the wander fades out around turns of at least this much; a real
+
+
 # path (turku's) bends by a few degrees every few metres, where it would never wander
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(24)
 
@@ -347,14 +361,6 @@ class Trajectory:
         """World-frame velocity (N, 3) [m/s]."""
         return self._eval(t_s, 1)[:, :3]
 
-    def accel_world(self, t_s: npt.ArrayLike) -> FloatArray:
-        """World-frame acceleration, without gravity, (N, 3) [m/s^2]."""
-        return self._eval(t_s, 2)[:, :3]
-
-    def jerk_world(self, t_s: npt.ArrayLike) -> FloatArray:
-        """World-frame jerk (N, 3) [m/s^3]."""
-        return self._eval(t_s, 3)[:, :3]
-
     def yaw(self, t_s: npt.ArrayLike) -> FloatArray:
         """Flat-output yaw, CCW from east, unwrapped (continuous, not wrapped to pi) (N,) [rad]."""
         return self._eval(t_s, 0)[:, 3]
@@ -395,122 +401,3 @@ class Trajectory:
         """What an ideal accelerometer reads: R^T (a - g_vec), in the body frame (N, 3) [m/s^2]."""
         rot, _, thrust = self._attitude(t_s)
         return np.einsum("nki,nk->ni", rot, thrust)
-
-    def station_lateral(self, t_s: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """Along-track station (N,) [m] and lateral offset (N,) [m, + left] on the planned path."""
-        xy = self.world_t_body(t_s)[:, :2]
-        parts = [self.path.project(xy[i : i + 1024]) for i in range(0, len(xy), 1024)]
-        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
-
-
-@dataclass(frozen=True, slots=True)
-class ImuSpec:
-    """Continuous-time IMU noise, with EuRoC's ``sensor.yaml`` key names and units."""
-
-    gyroscope_noise_density: float
-    """White gyro noise [rad/s/sqrt(Hz)]."""
-    gyroscope_random_walk: float
-    """Gyro bias random walk [rad/s^2/sqrt(Hz)]."""
-    accelerometer_noise_density: float
-    """White accelerometer noise [m/s^2/sqrt(Hz)]."""
-    accelerometer_random_walk: float
-    """Accelerometer bias random walk [m/s^3/sqrt(Hz)]."""
-    gyro_bias_init_radps: float = 0.0
-    """Standard deviation of the turn-on gyro bias, per axis [rad/s]."""
-    accel_bias_init_mps2: float = 0.0
-    """Standard deviation of the turn-on accelerometer bias, per axis [m/s^2]."""
-
-    def __post_init__(self) -> None:
-        for item in fields(self):
-            value = getattr(self, item.name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{item.name} must be finite and >= 0, got {value!r}")
-
-
-_G0 = 9.80665  # standard gravity, for datasheet values in g
-IMU_PRESETS: dict[str, ImuSpec] = {
-    "none": ImuSpec(0.0, 0.0, 0.0, 0.0),
-    # ADIS16448, the EuRoC MAV IMU: densities and random walks from EuRoC's imu0/sensor.yaml.
-    # Turn-on biases are our assumption (residual after factory calibration).
-    "adis16448": ImuSpec(1.6968e-04, 1.9393e-05, 2.0000e-3, 3.0000e-3, 1e-3, 0.03),
-    # ICM-20602 (PX4 flight controllers): densities from the datasheet (DS-000176), gyro
-    # 4 mdps/sqrt(Hz), accel 100 ug/sqrt(Hz). Random walks are not in datasheets: assumed
-    # about twice ADIS16448's. Turn-on biases: datasheet tolerances (gyro +-1 dps, accel
-    # +-25 mg, read as ~3 sigma after soldering) are our assumption.
-    "icm20602": ImuSpec(
-        math.radians(0.004), 4.0e-5, 100e-6 * _G0, 6.0e-3, math.radians(1.0) / 3, 0.025 * _G0 / 3
-    ),
-    # BMI088 (Pixhawk 4/6 class): gyro 0.014 dps/sqrt(Hz) per its datasheet; accel
-    # 175 ug/sqrt(Hz) as we recall the datasheet (unverified). Random walks and turn-on
-    # biases assumed like icm20602.
-    "bmi088": ImuSpec(
-        math.radians(0.014), 4.0e-5, 175e-6 * _G0, 6.0e-3, math.radians(1.0) / 3, 0.02 * _G0 / 3
-    ),
-}
-
-
-@dataclass(frozen=True, slots=True)
-class ImuSamples:
-    """Simulated IMU samples in the body frame (FLU) and the true biases at each sample.
-
-    Attributes:
-        t_ns: Sample times (N,) [ns], int64.
-        gyro_radps: Angular rate (N, 3) [rad/s].
-        accel_mps2: Specific force (N, 3) [m/s^2].
-        bias_gyro_radps: True gyro bias (N, 3) [rad/s].
-        bias_accel_mps2: True accelerometer bias (N, 3) [m/s^2].
-    """
-
-    t_ns: npt.NDArray[np.int64]
-    gyro_radps: FloatArray
-    accel_mps2: FloatArray
-    bias_gyro_radps: FloatArray
-    bias_accel_mps2: FloatArray
-
-    def __post_init__(self) -> None:
-        n = len(self.t_ns)
-        if self.t_ns.dtype != np.int64 or np.any(np.diff(self.t_ns) <= 0):
-            raise ValueError("t_ns must be strictly increasing int64")
-        for name in ("gyro_radps", "accel_mps2", "bias_gyro_radps", "bias_accel_mps2"):
-            if getattr(self, name).shape != (n, 3):
-                raise ValueError(f"{name} must be ({n}, 3), got {getattr(self, name).shape}")
-
-
-def simulate_imu(
-    traj: Trajectory,
-    rate_hz: float = 200.0,
-    spec: ImuSpec = IMU_PRESETS["none"],
-    seed: int = 0,
-) -> ImuSamples:
-    """Sample the trajectory's exact angular rate and specific force, plus bias and noise.
-
-    Sample k is at t_k = k / rate_hz (rounded to integer ns), instantaneous (no averaging
-    over the interval). Discrete white noise std is density * sqrt(rate_hz); the bias starts
-    at N(0, bias_init) and walks b_{k+1} = b_k + random_walk * sqrt(1 / rate_hz) * N(0, 1).
-
-    Args:
-        traj: The trajectory.
-        rate_hz: Sample rate [Hz].
-        spec: Noise model; the default is noise-free.
-        seed: Seed of numpy's default_rng for bias and noise.
-    """
-    if not (math.isfinite(rate_hz) and rate_hz > 0):
-        raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
-    n = math.floor((traj.t1_s - traj.t0_s) * rate_hz + 1e-9) + 1
-    t_ns = np.round(np.arange(n) * (1e9 / rate_hz)).astype(np.int64)
-    t_s = t_ns * 1e-9
-    rng = np.random.default_rng(seed)
-    step = math.sqrt(1.0 / rate_hz)
-
-    def walk(init_std: float, rw: float) -> FloatArray:
-        b0 = rng.normal(0.0, 1.0, 3) * init_std
-        inc = rng.normal(0.0, 1.0, (n - 1, 3)) * (rw * step)
-        return b0 + np.concatenate([np.zeros((1, 3)), np.cumsum(inc, axis=0)])
-
-    bias_g = walk(spec.gyro_bias_init_radps, spec.gyroscope_random_walk)
-    bias_a = walk(spec.accel_bias_init_mps2, spec.accelerometer_random_walk)
-    noise_g = rng.normal(0.0, 1.0, (n, 3)) * (spec.gyroscope_noise_density * math.sqrt(rate_hz))
-    noise_a = rng.normal(0.0, 1.0, (n, 3)) * (spec.accelerometer_noise_density * math.sqrt(rate_hz))
-    gyro = traj.omega_body(t_s) + bias_g + noise_g
-    accel = traj.specific_force_body(t_s) + bias_a + noise_a
-    return ImuSamples(t_ns, gyro, accel, bias_g, bias_a)

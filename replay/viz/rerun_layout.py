@@ -3,7 +3,8 @@
 `default_blueprint` lays the viewer out: the world (ENU, top-down) on the left; on the right
 the live image over its best reference, beside the kernel-weight heat map, and below them
 the time series (errors, timings, IMU) in tabs. The helpers turn a covariance into its
-3-sigma ring and kernel weights into colours and a heat-map image.
+3-sigma ring and kernel weights into colours and a heat-map image; the constants are the
+drawing heights and colours of the world view's layers.
 """
 
 from __future__ import annotations
@@ -20,6 +21,34 @@ from rerun.encodings import EntityPathLike
 from replay.viz import rerun_paths as P
 
 FloatArray = npt.NDArray[np.float64]
+
+
+# Drawing heights above the orthophoto [m], bottom to top, so that layers never z-fight.
+Z_GRID, Z_PATH, Z_TRUTH, Z_WINDOW, Z_FIX, Z_FUSED = 0.05, 0.1, 0.2, 0.3, 0.4, 0.5
+
+
+GREEN, RED, BLUE, MAGENTA = (40, 200, 60), (230, 40, 40), (30, 140, 255), (230, 60, 230)
+
+
+PATH_COLOUR, GRID_COLOUR = (255, 210, 0), (190, 190, 200)
+
+
+def xyz(xy: npt.ArrayLike, z: float) -> FloatArray:
+    """Points (N, 3) [m] of horizontal positions (N, 2) [m] drawn at height `z` [m]."""
+    a = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    return np.column_stack([a, np.full(len(a), z)])
+
+
+def decimate(n: int, max_n: int) -> npt.NDArray[np.intp]:
+    """Indices of at most max_n of n items, evenly spread, first and last kept."""
+    if n <= max_n:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, max_n).round().astype(np.intp))
+
+
+def timestamps(t_ns: npt.ArrayLike) -> npt.NDArray[np.datetime64]:
+    """Times [ns] as numpy datetimes, for Rerun's timestamp timelines."""
+    return np.asarray(t_ns, dtype=np.int64).astype("datetime64[ns]")
 
 
 def ellipse_xy(

@@ -1,4 +1,4 @@
-"""Rerun recording of a navigation run: `RerunRecorder`, and `open_replay` for `geonav replay`.
+"""Rerun recording of a navigation run: `RerunRecorder` (`replay.viz.rerun_viewer` opens it).
 
 The recording shows, in the world frame (ENU, metres; `rr.ViewCoordinates.RIGHT_HAND_Z_UP`):
 the orthophoto as a textured quad on the ground, the reference grid, the planned path, the
@@ -24,10 +24,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
-import shutil
-import subprocess
-import sys
 import uuid
 from collections.abc import Mapping
 from pathlib import Path
@@ -38,42 +34,37 @@ import numpy as np
 import numpy.typing as npt
 import rerun as rr
 
-from geonav.errors import InputError
 from geonav.localize.fixes import LocalizerFix
 from geonav.records import GroundTruth, ImuBlock
 from geonav.refmap.store import ReferenceMap
 from replay.viz import rerun_paths as P
 from replay.viz.rerun_layout import (
+    BLUE,
+    GREEN,
+    GRID_COLOUR,
+    MAGENTA,
+    PATH_COLOUR,
+    RED,
+    Z_FIX,
+    Z_FUSED,
+    Z_GRID,
+    Z_PATH,
+    Z_TRUTH,
+    Z_WINDOW,
+    decimate,
     default_blueprint,
     ellipse_xy,
     sigma3,
+    timestamps,
     viridis_rgb,
     weight_heatmap,
+    xyz,
 )
+from replay.viz.rerun_viewer import has_display, rerun_command
 
 logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
-
-REPLAY_RRD = "replay.rrd"
-"""The recording inside a run folder, written by the navigator."""
-
-# Drawing heights above the orthophoto [m], bottom to top, so that layers never z-fight.
-Z_GRID, Z_PATH, Z_TRUTH, Z_WINDOW, Z_FIX, Z_FUSED = 0.05, 0.1, 0.2, 0.3, 0.4, 0.5
-GREEN, RED, BLUE, MAGENTA = (40, 200, 60), (230, 40, 40), (30, 140, 255), (230, 60, 230)
-PATH_COLOUR, GRID_COLOUR = (255, 210, 0), (190, 190, 200)
-
-
-def _xyz(xy: npt.ArrayLike, z: float) -> FloatArray:
-    a = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    return np.column_stack([a, np.full(len(a), z)])
-
-
-def _decimate(n: int, max_n: int) -> npt.NDArray[np.intp]:
-    """Indices of at most max_n of n items, evenly spread, first and last kept."""
-    if n <= max_n:
-        return np.arange(n)
-    return np.unique(np.linspace(0, n - 1, max_n).round().astype(np.intp))
 
 
 class RerunRecorder:
@@ -191,18 +182,18 @@ class RerunRecorder:
                 ),
                 static=True,
             )
-        keep = _decimate(len(grid_xy), 50_000)
+        keep = decimate(len(grid_xy), 50_000)
         self.rec.log(
             P.GRID,
             rr.Points3D(
-                _xyz(grid_xy[keep], Z_GRID), radii=rr.Radius.ui_points(0.6), colors=GRID_COLOUR
+                xyz(grid_xy[keep], Z_GRID), radii=rr.Radius.ui_points(0.6), colors=GRID_COLOUR
             ),
             static=True,
         )
         self.rec.log(
             P.PATH,
             rr.LineStrips3D(
-                [_xyz(path_xy, Z_PATH)], radii=rr.Radius.ui_points(1.5), colors=PATH_COLOUR
+                [xyz(path_xy, Z_PATH)], radii=rr.Radius.ui_points(1.5), colors=PATH_COLOUR
             ),
             static=True,
         )
@@ -210,7 +201,7 @@ class RerunRecorder:
         self.rec.log(
             P.FUSED_FOOTPRINT,
             rr.LineStrips3D(
-                [_xyz(np.vstack([corners, corners[:1]]), 0.0)],
+                [xyz(np.vstack([corners, corners[:1]]), 0.0)],
                 radii=rr.Radius.ui_points(0.75),
                 colors=(*BLUE, 150),
             ),
@@ -225,19 +216,19 @@ class RerunRecorder:
         """The true track: a static line strip, and the true position over time as columns."""
         if len(gt) == 0:
             return
-        keep = _decimate(len(gt), max_points)
+        keep = decimate(len(gt), max_points)
         xy = gt.world_t_body[keep, :2]
         self.rec.log(
             P.TRUTH,
-            rr.LineStrips3D([_xyz(xy, Z_TRUTH)], radii=rr.Radius.ui_points(3.0), colors=MAGENTA),
+            rr.LineStrips3D([xyz(xy, Z_TRUTH)], radii=rr.Radius.ui_points(3.0), colors=MAGENTA),
             static=True,
         )
         self.rec.log(P.TRUTH_POSE, rr.Points3D.from_fields(colors=MAGENTA), static=True)
         self.rec.send_columns(
             P.TRUTH_POSE,
-            indexes=[rr.TimeColumn(P.TIMELINE_TIME, timestamp=_stamps(gt.t_ns[keep]))],
+            indexes=[rr.TimeColumn(P.TIMELINE_TIME, timestamp=timestamps(gt.t_ns[keep]))],
             columns=rr.Points3D.columns(
-                positions=_xyz(xy, Z_TRUTH), radii=np.full(len(xy), -4.0, np.float32)
+                positions=xyz(xy, Z_TRUTH), radii=np.full(len(xy), -4.0, np.float32)
             ),
         )
 
@@ -255,7 +246,7 @@ class RerunRecorder:
         def blocks(a: npt.NDArray[Any]) -> FloatArray:
             return np.asarray(a[: m * k], dtype=np.float64).reshape(m, k, -1).mean(axis=1)
 
-        times = _stamps(blocks(t[:, None])[:, 0].round().astype(np.int64))
+        times = timestamps(blocks(t[:, None])[:, 0].round().astype(np.int64))
         for path, values in ((P.IMU_GYRO, imu.gyro_radps), (P.IMU_ACCEL, imu.accel_mps2)):
             self.rec.send_columns(
                 path,
@@ -308,7 +299,7 @@ class RerunRecorder:
         rec.set_time(P.TIMELINE_TIME, timestamp=np.datetime64(int(t_ns), "ns"))
         truth = None if truth_xy is None else np.asarray(truth_xy, dtype=np.float64).reshape(2)
         if truth is not None:  # also on the frame timeline, which the IMU-rate columns lack
-            rec.log(P.TRUTH_POSE, rr.Points3D(_xyz(truth, Z_TRUTH), radii=-4.0))
+            rec.log(P.TRUTH_POSE, rr.Points3D(xyz(truth, Z_TRUTH), radii=-4.0))
 
         self._log_fused(fused_world_T_body, fused_cov_xy_m2, truth)
         self._log_fix(fix, truth)
@@ -366,7 +357,7 @@ class RerunRecorder:
                 rec.log(
                     P.FUSED_TRACK,
                     rr.LineStrips3D(
-                        [_xyz(segment, Z_FUSED)], radii=rr.Radius.ui_points(1.5), colors=BLUE
+                        [xyz(segment, Z_FUSED)], radii=rr.Radius.ui_points(1.5), colors=BLUE
                     ),
                 )
             self._last_fused_xy = xy.copy()
@@ -379,7 +370,7 @@ class RerunRecorder:
                 rec.log(
                     P.FUSED_COV,
                     rr.LineStrips3D(
-                        [_xyz(ring, Z_FUSED)], radii=rr.Radius.ui_points(1.5), colors=BLUE
+                        [xyz(ring, Z_FUSED)], radii=rr.Radius.ui_points(1.5), colors=BLUE
                     ),
                 )
                 rec.log(P.FUSED_SIGMA3, rr.Scalars(sigma3(cov)))
@@ -395,7 +386,7 @@ class RerunRecorder:
         rec.log(
             P.FIX_CURRENT,
             rr.Points3D(
-                _xyz(fix.world_xy, Z_FIX),
+                xyz(fix.world_xy, Z_FIX),
                 radii=rr.Radius.ui_points(4.0),
                 colors=colour,
                 labels=label,
@@ -408,12 +399,12 @@ class RerunRecorder:
         else:
             rec.log(
                 P.FIX_ELLIPSE,
-                rr.LineStrips3D([_xyz(ring, Z_FIX)], radii=rr.Radius.ui_points(1.0), colors=colour),
+                rr.LineStrips3D([xyz(ring, Z_FIX)], radii=rr.Radius.ui_points(1.0), colors=colour),
             )
             rec.log(P.FIX_SIGMA3, rr.Scalars(sigma3(fix.cov_xy_m2)))
         rec.log(
             P.FIXES_ACCEPTED if fix.accepted else P.FIXES_REJECTED,
-            rr.Points3D(_xyz(fix.world_xy, Z_FIX), radii=rr.Radius.ui_points(1.5), colors=colour),
+            rr.Points3D(xyz(fix.world_xy, Z_FIX), radii=rr.Radius.ui_points(1.5), colors=colour),
         )
         if truth is not None:
             rec.log(P.ERROR_FIX, rr.Scalars(float(np.hypot(*(fix.world_xy - truth)))))
@@ -470,7 +461,7 @@ class RerunRecorder:
                 self.rec.log(
                     P.WINDOW,
                     rr.Points3D(
-                        _xyz(xy[sel], Z_WINDOW),
+                        xyz(xy[sel], Z_WINDOW),
                         radii=-(1.0 + 2.0 * norm[sel]),  # UI points
                         colors=viridis_rgb(norm[sel]),
                     ),
@@ -511,66 +502,3 @@ class RerunRecorder:
         tb: TracebackType | None,
     ) -> None:
         self.close()
-
-
-def _stamps(t_ns: npt.ArrayLike) -> npt.NDArray[np.datetime64]:
-    return np.asarray(t_ns, dtype=np.int64).astype("datetime64[ns]")
-
-
-# -- geonav replay ------------------------------------------------------------------------
-
-
-def rerun_command() -> list[str]:
-    """The command that starts the Rerun viewer of this environment."""
-    exe = Path(sys.executable).parent / ("rerun.exe" if os.name == "nt" else "rerun")
-    if exe.is_file():
-        return [str(exe)]
-    found = shutil.which("rerun")
-    return [found] if found else [sys.executable, "-m", "rerun"]
-
-
-def has_display() -> bool:
-    """True where a viewer window can open (a desktop OS, or X11 / Wayland)."""
-    if sys.platform in ("darwin", "win32"):
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
-def open_replay(run_dir: Path | str, save: Path | str | None = None, spawn: bool = False) -> Path:
-    """Open a run's Rerun recording in the viewer, or save a copy of it.
-
-    Args:
-        run_dir: A run folder holding ``replay.rrd`` (or the .rrd file itself).
-        save: Copy the recording to this file instead of opening a viewer.
-        spawn: Start the viewer even when no display is detected.
-
-    Returns:
-        The file saved, or the recording opened (or found, when there is no display).
-
-    Raises:
-        InputError: No recording in the run folder (the message names the file).
-    """
-    run = Path(run_dir)
-    rrd = run if run.suffix == ".rrd" and not run.is_dir() else run / REPLAY_RRD
-    if not rrd.is_file():
-        raise InputError(
-            f"{rrd}: no Rerun recording (expected the run folder of `geonav nav ... --out RUN`, "
-            "which writes RUN/replay.rrd)"
-        )
-    if save is not None:
-        out = Path(save)
-        if out.suffix != ".rrd":
-            raise InputError(f"{out}: expected a file name ending in .rrd")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        if out.resolve() != rrd.resolve():
-            shutil.copyfile(rrd, out)
-        return out
-    if spawn or has_display():
-        cmd = [*rerun_command(), str(rrd)]
-        logger.info("starting %s", " ".join(cmd))
-        subprocess.Popen(cmd, start_new_session=True)  # noqa: S603 - our own viewer binary
-    else:
-        logger.warning(
-            "no display: open %s with `rerun %s`, or pass --save FILE / --spawn", rrd, rrd
-        )
-    return rrd

@@ -1,9 +1,9 @@
 """Entity paths and timelines of geonav's Rerun recordings: the one place they are spelled.
 
 Everything under `WORLD` is in the world frame (ENU, metres: x east, y north, z up) and
-is drawn in the 3-D view; `IMAGES` and `HEATMAP` are 2-D images in pixels; `PLOTS` are
-scalar time series. A script that reads a recording back (tests, notebooks) should use
-these names rather than string literals.
+is drawn in the 3-D view; ``images/...`` and `HEATMAP` are 2-D images in pixels;
+``plots/...`` are scalar time series. A script that reads a recording back (tests,
+notebooks) should use these names rather than string literals.
 """
 
 from __future__ import annotations
@@ -44,7 +44,6 @@ FUSED_COV = "world/fused/cov"
 WINDOW = "world/window"
 """Reference poses compared this frame, coloured by kernel weight (temporal, rate-limited)."""
 
-IMAGES = "images"
 LIVE_IMAGE = "images/live"
 """The live camera image (rate-limited)."""
 REFERENCE_IMAGE = "images/reference"
@@ -55,8 +54,6 @@ HEATMAP_WEIGHTS = "heatmap/weights"
 """Kernel weights over the window, an RGB image: rows are stations (ahead on top),
 columns lateral offsets (left on the left), brighter is heavier (rate-limited)."""
 
-PLOTS = "plots"
-IMU = "plots/imu"
 IMU_GYRO = "plots/imu/gyro"
 """Angular rate, body frame [rad/s], x/y/z series."""
 IMU_ACCEL = "plots/imu/accel"

@@ -145,3 +145,27 @@ def _zero_values() -> gtsam.Values:
     for k in (3, 6):
         v.insert(k, gtsam.imuBias.ConstantBias())
     return v
+
+
+def test_a_stream_fed_sample_by_sample_integrates_as_one_given_all_at_once() -> None:
+    rng = np.random.default_rng(2)
+    t = np.cumsum(rng.integers(4_000_000, 6_000_000, 300)).astype(np.int64)
+    gyro, accel = rng.normal(0, 0.5, (300, 3)), rng.normal(0, 1, (300, 3)) + [0, 0, 9.81]
+    whole = ImuStream(t, gyro, accel)
+    fed = ImuStream()
+    for i in range(300):
+        fed.append(int(t[i]), gyro[i], accel[i])
+    params = preintegration_params(ImuNoise(1e-3, 1e-4, 1e-2, 1e-3))
+    pims = []
+    for s in (whole, fed):
+        pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias())
+        s.integrate(pim, int(t[3]) + 1_000, int(t[-5]) - 7)
+        pims.append(pim)
+    assert np.allclose(pims[0].deltaRij().matrix(), pims[1].deltaRij().matrix(), atol=1e-14)
+    assert np.allclose(pims[0].deltaVij(), pims[1].deltaVij(), atol=1e-12)
+    fed.drop_before(int(t[100]) + 1)  # keeps the sample at or before the span's start
+    assert fed.t0_ns == t[100] and len(fed) == 200
+    with pytest.raises(ValueError, match="inside"):
+        fed.integrate(pims[1], int(t[99]), int(t[120]))
+    with pytest.raises(ValueError, match="increase"):
+        fed.append(int(t[-1]), gyro[0], accel[0])

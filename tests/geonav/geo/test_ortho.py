@@ -9,6 +9,7 @@ import pytest
 import rasterio
 
 from geonav.errors import InputError
+from geonav.geo.frames import RasterGeoref
 from geonav.geo.ortho import Orthophoto, PxWindow, write_geotiff
 from tests.conftest import textured
 
@@ -18,13 +19,20 @@ REAL = [
 ]
 
 
+def extent_world(georef: RasterGeoref) -> np.ndarray:
+    """World coordinates of a raster's four outer corners (pixel edges), (4, 2): TL, TR, BR, BL."""
+    w, h = georef.width_px, georef.height_px
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+    return georef.world_from_px(corners)
+
+
 @pytest.mark.parametrize(("name", "w", "h", "res", "masked"), REAL)
 def test_real_geotiffs_have_the_right_metric_extent(
     shared_data: Path, name: str, w: int, h: int, res: float, masked: bool
 ) -> None:
     with Orthophoto.open(shared_data / "geotiff" / name) as ortho:
         assert (ortho.width_px, ortho.height_px) == (w, h)
-        tl, tr, _br, bl = ortho.georef.extent_world()
+        tl, tr, _br, bl = extent_world(ortho.georef)
         # Independent truth: geodesic lengths of the raster's edges on the ellipsoid.
         lonlat = ortho.world.lonlat_from_world(np.array([tl, tr, bl]))
         geod = pyproj.Geod(ellps="WGS84")

@@ -3,9 +3,22 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 
-from geonav.imaging.camera import BODY_R_CAM, NadirCamera
+from geonav.imaging.camera import BODY_R_CAM, NadirCamera, apply_h
+
+
+def project_ground(
+    cam: NadirCamera,
+    world_xy: npt.ArrayLike,
+    world_t_body: npt.ArrayLike,
+    yaw: float,
+    pitch: float = 0.0,
+    roll: float = 0.0,
+) -> np.ndarray:
+    """Pixel (u, v) of ground points (x, y, 0), (N, 2) -> (N, 2): the pinhole model's truth."""
+    return apply_h(cam.view_H_ground(world_t_body, yaw, pitch, roll), world_xy)
 
 
 def test_default_intrinsics() -> None:
@@ -23,7 +36,7 @@ def test_image_up_is_body_forward_and_left_is_left(yaw_deg: float) -> None:
     pos = np.array([12.0, -7.0, 40.0])
     fwd = pos[:2] + 10.0 * np.array([math.cos(yaw), math.sin(yaw)])
     left = pos[:2] + 10.0 * np.array([-math.sin(yaw), math.cos(yaw)])
-    uv = cam.project_ground(np.array([fwd, left, pos[:2]]), pos, yaw)
+    uv = project_ground(cam, np.array([fwd, left, pos[:2]]), pos, yaw)
     cx, cy = 159.5, 79.5
     # 10 m at 40 m altitude with f = 160 px is 40 px.
     assert uv[0] == pytest.approx([cx, cy - 40.0])  # forward is up the image
@@ -36,7 +49,7 @@ def test_ground_of_px_inverts_projection_with_tilt() -> None:
     pos = np.array([3.0, 4.0, 55.0])
     px = np.random.default_rng(0).uniform([0, 0], [319, 159], size=(30, 2))
     g = cam.ground_of_px(px, pos, 0.7, pitch=0.05, roll=-0.03)
-    assert np.allclose(cam.project_ground(g, pos, 0.7, pitch=0.05, roll=-0.03), px)
+    assert np.allclose(project_ground(cam, g, pos, 0.7, pitch=0.05, roll=-0.03), px)
 
 
 def test_footprint_matches_the_homography() -> None:

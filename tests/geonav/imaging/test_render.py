@@ -7,12 +7,15 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 import pyproj
 import pytest
 
+from geonav.geo.frames import RasterGeoref
 from geonav.geo.ortho import Orthophoto, write_geotiff
-from geonav.imaging.appearance import condition_lighting, tilt_homography
-from geonav.imaging.camera import NadirCamera
+from geonav.imaging.augment import tilt_homography
+from geonav.imaging.camera import NadirCamera, apply_h
+from geonav.imaging.lighting import condition_lighting
 from geonav.imaging.render import Renderer
 
 GSD = 0.15
@@ -21,6 +24,25 @@ MARKERS_WORLD = np.array(
     [(x, y) for x in np.arange(-48.0, 49.0, 12.0) for y in np.arange(-48.0, 49.0, 12.0)]
 )
 SIGMA_PX = 3.0  # marker blob std on the orthophoto, 0.45 m
+
+
+def project_ground(
+    cam: NadirCamera,
+    world_xy: npt.ArrayLike,
+    world_t_body: npt.ArrayLike,
+    yaw: float,
+    pitch: float = 0.0,
+    roll: float = 0.0,
+) -> np.ndarray:
+    """Pixel (u, v) of ground points (x, y, 0), (N, 2) -> (N, 2): the pinhole model's truth."""
+    return apply_h(cam.view_H_ground(world_t_body, yaw, pitch, roll), world_xy)
+
+
+def extent_world(georef: RasterGeoref) -> np.ndarray:
+    """World coordinates of a raster's four outer corners (pixel edges), (4, 2): TL, TR, BR, BL."""
+    w, h = georef.width_px, georef.height_px
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+    return georef.world_from_px(corners)
 
 
 def _blobs(shape: tuple[int, int], centres_px: np.ndarray) -> np.ndarray:
@@ -86,7 +108,7 @@ def test_markers_land_where_the_pinhole_model_puts_them(
     cam = NadirCamera()
     with Orthophoto.open(utm_markers if which == "utm" else local_markers) as ortho:
         view = Renderer(ortho, cam, alt).render((x, y, math.radians(yaw_deg)))
-    expected = cam.project_ground(MARKERS_WORLD, (x, y, alt), math.radians(yaw_deg))
+    expected = project_ground(cam, MARKERS_WORLD, (x, y, alt), math.radians(yaw_deg))
     inside = (
         (expected[:, 0] > 8)
         & (expected[:, 0] < 311)
@@ -153,7 +175,7 @@ def test_tilted_view_moves_the_centre_marker(local_markers: Path) -> None:
     pitch = math.radians(3.0)
     with Orthophoto.open(local_markers) as ortho:
         view = Renderer(ortho, cam, 40.0).render((0.0, 0.0, 0.0), pitch=pitch)
-    expected = cam.project_ground([[0.0, 0.0]], (0.0, 0.0, 40.0), 0.0, pitch=pitch)[0]
+    expected = project_ground(cam, [[0.0, 0.0]], (0.0, 0.0, 40.0), 0.0, pitch=pitch)[0]
     # Pitch about body y (FLU) by +3 deg tilts the optical axis: the marker leaves the centre.
     assert abs(expected[1] - 79.5) > 5
     assert np.linalg.norm(_centroid(view, expected) - expected) < 0.5
@@ -170,7 +192,7 @@ def test_nodata_is_masked_in_views(shared_data: Path) -> None:
         r = Renderer(ortho, cam, 40.0)
         # Corners of the raster: each footprint straddles nodata or the raster edge.
         fracs = []
-        for corner in ortho.georef.extent_world():
+        for corner in extent_world(ortho.georef):
             pose = (*(0.8 * corner), 0.4)
             view, valid = r.render_masked(pose)
             assert np.all(view[~valid] == 0)

@@ -4,140 +4,26 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, replace
 from typing import Any
 
-import gtsam
 import numpy as np
 import pytest
 
 from factors.imu import ImuNoise
 from factors.kernel_pose import chi2_quantile
-from geonav.nav.fuser import FuseConfig, FusionResult, fuse_fixes, keyframe_schedule
-from geonav.records import FixTable, ImuBlock
+from geonav.nav.config import FuseConfig
+from geonav.nav.fix_stream import fuse_fixes
+from geonav.records import FixTable, FusionResult, ImuBlock
+from replay.flight.kitti import (
+    KITTI_GPS_SIGMA_M,
+    errors_at_gps,
+    kitti_fixes,
+    kitti_noise,
+    load_kitti,
+)
 
 logger = logging.getLogger(__name__)
-
-KITTI_GPS_SIGMA_M = math.sqrt(0.07)
-"""GTSAM's KITTI example gives GPS a precision of 1/0.07 per axis."""
-
-
-# -- KITTI (also used by bench/kitti.py) --------------------------------------------------------
-
-
-@dataclass
-class Kitti:
-    metadata: dict[str, float]
-    gps_t_s: np.ndarray
-    gps_xyz: np.ndarray
-    imu_t_s_raw: np.ndarray
-    imu_dt_s_raw: np.ndarray
-    imu_accel_raw: np.ndarray
-    imu_gyro_raw: np.ndarray
-    imu: ImuBlock
-    config: FuseConfig
-
-
-def load_kitti(max_s: float | None = None) -> Kitti:
-    """GTSAM's KITTI IMU (100 Hz) and GPS (1 Hz); the lone first IMU sample is dropped.
-
-    That sample sits 1.9 s before the next one (its dt column is its own timestamp);
-    GTSAM's example skips it too by starting at the second GPS fix.
-    """
-    try:
-        imu_path = gtsam.findExampleDataFile("KittiEquivBiasedImu.txt")
-        gps_path = gtsam.findExampleDataFile("KittiGps_converted.txt")
-        meta_path = gtsam.findExampleDataFile("KittiEquivBiasedImu_metadata.txt")
-    except (RuntimeError, IndexError):
-        pytest.skip("the KITTI example data is not in this gtsam wheel")
-    if not all(Path(p).is_file() for p in (imu_path, gps_path, meta_path)):
-        pytest.skip("the KITTI example data is not in this gtsam wheel")
-    lines = Path(meta_path).read_text().splitlines()
-    meta = dict(zip(lines[0].split(), map(float, lines[1].split()), strict=True))
-    raw = np.loadtxt(imu_path, skiprows=1)
-    gps = np.loadtxt(gps_path, skiprows=1, delimiter=",")
-    if max_s is not None:
-        t_end = raw[0, 0] + max_s
-        raw, gps = raw[raw[:, 0] <= t_end], gps[gps[:, 0] <= t_end]
-    body = raw[1:]
-    imu = ImuBlock(
-        np.round(body[:, 0] * 1e9).astype(np.int64),
-        np.ascontiguousarray(body[:, 5:8]),
-        np.ascontiguousarray(body[:, 2:5]),
-    )
-    cfg = FuseConfig(gravity_mps2=9.8)
-    return Kitti(
-        meta, gps[:, 0], gps[:, 1:4], raw[:, 0], raw[:, 1], raw[:, 2:5], raw[:, 5:8], imu, cfg
-    )
-
-
-KITTI_BIAS_RW_SCALE = 15.0
-"""GTSAM's example grows its bias BetweenFactor sigma with the square root of the IMU
-samples counted since the start (its counter is never reset), not of those in the
-interval: over the 470 s log that averages about sqrt(235) = 15 times the metadata's
-per-sample sigma as a continuous random walk. This is that average."""
-
-
-def kitti_noise(kitti: Kitti, bias_rw_scale: float = KITTI_BIAS_RW_SCALE) -> ImuNoise:
-    """The metadata's sigmas; its bias sigmas are per 100 Hz sample (x10 per sqrt(Hz)),
-    times `bias_rw_scale` (1: the metadata as a random walk)."""
-    m = kitti.metadata
-    rate = 1.0 / m["AverageDeltaT"]
-    rw = math.sqrt(rate) * bias_rw_scale
-    return ImuNoise(
-        gyro_noise_density_radps_rthz=m["GyroscopeSigma"],
-        gyro_random_walk_radps2_rthz=m["GyroscopeBiasSigma"] * rw,
-        accel_noise_density_mps2_rthz=m["AccelerometerSigma"],
-        accel_random_walk_mps3_rthz=m["AccelerometerBiasSigma"] * rw,
-        gyro_bias_init_sigma_radps=5e-5,  # the example's bias prior
-        accel_bias_init_sigma_mps2=0.1,
-    )
-
-
-def kitti_fixes(
-    kitti: Kitti, every: int = 1, gaps: list[tuple[float, float]] | None = None
-) -> tuple[FixTable, np.ndarray]:
-    """GPS from the second fix on as fixes (every `every`th), withheld inside `gaps` [s, abs].
-
-    Returns:
-        The fixes and a mask over all GPS rows: True where the row is not a fix.
-    """
-    n = len(kitti.gps_t_s)
-    use = np.zeros(n, bool)
-    use[1:] = True
-    if every > 1:
-        use &= np.arange(n) % every == 0
-    for a, b in gaps or []:
-        use &= ~((kitti.gps_t_s > a) & (kitti.gps_t_s < b))
-    idx = np.flatnonzero(use)
-    fixes = FixTable.from_xy(
-        np.round(kitti.gps_t_s[idx] * 1e9).astype(np.int64),
-        kitti.gps_xyz[idx, :2],
-        KITTI_GPS_SIGMA_M,
-        z_m=kitti.gps_xyz[idx, 2],
-        std_z_m=KITTI_GPS_SIGMA_M,
-    )
-    return fixes, ~use
-
-
-def errors_at_gps(kitti: Kitti, res: FusionResult) -> dict[str, np.ndarray]:
-    """Estimate minus GPS at every GPS time inside the run (the nearest keyframe, moved to the
-    GPS time with its own velocity), and the estimate's horizontal covariance there."""
-    t_kf = res.t_ns * 1e-9
-    t = kitti.gps_t_s
-    inside = np.flatnonzero((t >= t_kf[0]) & (t <= t_kf[-1]))
-    k = np.clip(np.searchsorted(t_kf, t[inside]), 1, len(t_kf) - 1)
-    k = np.where(np.abs(t_kf[k - 1] - t[inside]) < np.abs(t_kf[k] - t[inside]), k - 1, k)
-    dt = t[inside] - t_kf[k]
-    est = res.world_t_body[k, :2] + res.velocity_world_mps[k, :2] * dt[:, None]
-    return {
-        "t_s": t[inside],
-        "gps_index": inside,
-        "err": est - kitti.gps_xyz[inside, :2],
-        "cov": res.cov_enu_m2[k][:, :2, :2],
-    }
-
 
 # -- simulated flight ------------------------------------------------------------------------
 
@@ -162,7 +48,8 @@ def sim() -> SimFlight:
     IMU at 200 Hz, barometer at 25 Hz (0.3 m), fixes at 10 Hz with sigma 1 m."""
     from geonav.geo.path import PathPolyline
     from geonav.records import AltitudeBlock
-    from replay.sim.trajectory import IMU_PRESETS, Trajectory, TrajectoryConfig, simulate_imu
+    from replay.sim.imu import IMU_PRESETS, simulate_imu
+    from replay.sim.trajectory import Trajectory, TrajectoryConfig
 
     traj = Trajectory.along(
         PathPolyline.from_world_xy(CORNERS_XY), TrajectoryConfig(duration_s=90.0)
@@ -206,14 +93,22 @@ def withheld(fixes: FixTable, gap_s: tuple[float, float]) -> FixTable:
     return FixTable.from_xy(fixes.t_ns[keep], np.column_stack([fixes.x_m, fixes.y_m])[keep], 1.0)
 
 
-def test_keyframes_at_fixes_and_through_gaps() -> None:
+def test_keyframes_at_fixes_and_evenly_through_gaps_to_the_imu_end(sim: SimFlight) -> None:
+    # Fixes at 1.0, 1.1, 2.0 and 2.05 s, the IMU to 2.5 s, keyframes at most 0.2 s apart:
+    # each fix is a keyframe; the 0.9 s gap gets 4 evenly spaced IMU-only keyframes (0.18 s
+    # apart) and the 0.45 s after the last fix 2 (0.15 s apart), the last at the IMU's end.
     fix_t = np.array([1_000, 1_100, 2_000, 2_050], np.int64) * 1_000_000
-    t, rows = keyframe_schedule(fix_t, 0, 2_500_000_000, 0.2)
-    assert set(fix_t.tolist()) <= set(t.tolist())
-    assert t[0] == fix_t[0] and t[-1] == 2_500_000_000
-    assert np.all(np.diff(t) > 0) and np.diff(t).max() <= 200_000_000
-    assert list(rows[np.isin(t, fix_t)]) == [0, 1, 2, 3]
-    assert np.all(rows[~np.isin(t, fix_t)] == -1)
+    fixes = FixTable.from_xy(fix_t, sim.traj.world_t_body(fix_t * 1e-9)[:, :2], 1.0)
+    upto = sim.imu.t_ns <= 2_500_000_000
+    imu = ImuBlock(sim.imu.t_ns[upto], sim.imu.gyro_radps[upto], sim.imu.accel_mps2[upto])
+    fixes_yaw = replace(fixes, yaw_rad=sim.traj.yaw(fix_t * 1e-9), std_yaw_rad=np.full(4, 0.1))
+    res = fuse_fixes(imu, fixes_yaw, None, sim.noise)
+    gap = [1_100 + 180 * i for i in range(1, 5)]
+    tail = [2_050 + 150 * i for i in range(1, 4)]
+    expected = [1_000, 1_100, *gap, 2_000, 2_050, *tail]
+    assert res.t_ns.tolist() == [t * 1_000_000 for t in expected]
+    assert res.t_ns[-1] == imu.t_ns[-1]
+    assert res.fix_index.tolist() == [0, 1, -1, -1, -1, -1, 2, 3, -1, -1, -1]
 
 
 def test_fused_error_is_below_the_fixes_own(sim: SimFlight) -> None:
@@ -286,7 +181,7 @@ def test_headings_erring_with_the_altitude_are_coupled_to_z(sim: SimFlight) -> N
     # Heading fixes off by k (z_ref - z): their images magnified as if from z_ref, which
     # errs slowly (0.3 m + 0.4 m sin). Taken as independent, the fused yaw follows that
     # error with a small claimed sigma; coupled to the barometer's z, it does not.
-    from geonav.nav.fuser import GrowingFixes
+    from geonav.nav.fix_table import GrowingFixes
 
     t_end = 60e9
     k, sigma = math.radians(0.7), 0.002  # rad/m, rad
@@ -382,7 +277,7 @@ def test_repeated_views_at_rest_do_not_average_down(sim: SimFlight) -> None:
     # view state repeated at rest (rho 0.999 from fix to fix) it stays near
     # 0.8 + 0.2 / 30 m^2, as generalised least squares of a mean under that covariance
     # says.
-    from geonav.nav.fuser import GrowingFixes
+    from geonav.nav.fix_table import GrowingFixes
 
     t_end = 2.95e9
     keep = sim.fixes.t_ns < t_end
@@ -414,7 +309,7 @@ def test_repeated_views_at_rest_do_not_average_down(sim: SimFlight) -> None:
 
 
 def test_no_motion_no_heading(sim: SimFlight) -> None:
-    from geonav.nav.fuser import AlignmentError
+    from geonav.nav.startup import AlignmentError
 
     t = sim.fixes.t_ns[sim.fixes.t_ns < 2.5e9]  # hovering: the fixes never spread
     fixes = FixTable.from_xy(t, np.zeros((len(t), 2)), 1.0)
@@ -428,27 +323,37 @@ def test_no_motion_no_heading(sim: SimFlight) -> None:
 # -- KITTI -------------------------------------------------------------------------------------
 
 
-def test_kitti_gps_every_second_and_a_10_s_gap() -> None:
-    kitti = load_kitti(max_s=150.0)
+def test_kitti_track_meets_the_withheld_gps_between_fixes_and_through_a_10_s_gap() -> None:
+    # Every other GPS fix is fused; the track is scored against the ones it never saw
+    # (and those in a 10 s gap), each within the 3-sigma ellipse of the estimate's
+    # covariance plus the GPS's own.
+    try:
+        kitti = load_kitti(max_s=150.0)
+    except FileNotFoundError as exc:
+        pytest.skip(str(exc))
     gap = (kitti.gps_t_s[1] + 90.0, kitti.gps_t_s[1] + 100.0)
-    fixes, held = kitti_fixes(kitti, gaps=[gap])
+    fixes, held = kitti_fixes(kitti, every=2, gaps=[gap])
     res = fuse_fixes(kitti.imu, fixes, None, kitti_noise(kitti), config=kitti.config)
     assert res.alignment.method == "track" and not res.alignment.static  # a moving car
     e = errors_at_gps(kitti, res)
     horiz = np.hypot(*e["err"].T)
-    used = ~held[e["gps_index"]]
+    withheld = held[e["gps_index"]]
     in_gap = (e["t_s"] > gap[0]) & (e["t_s"] < gap[1])
-    cov = e["cov"][in_gap] + np.eye(2) * KITTI_GPS_SIGMA_M**2
-    d2 = np.einsum("ni,nij,nj->n", e["err"][in_gap], np.linalg.inv(cov), e["err"][in_gap])
+    between = withheld & ~in_gap
+    cov = e["cov"] + np.eye(2) * KITTI_GPS_SIGMA_M**2
+    d2 = np.einsum("ni,nij,nj->n", e["err"], np.linalg.inv(cov), e["err"])
     logger.info(
-        "KITTI: %.2f m vs used GPS, %.1f m at the end of the gap, NEES %.2f",
-        float(np.sqrt(np.mean(horiz[used] ** 2))),
+        "KITTI: %.2f m vs withheld GPS, %.1f m at the end of the gap, NEES %.2f / %.2f",
+        float(np.sqrt(np.mean(horiz[between] ** 2))),
         horiz[in_gap][-1],
-        d2.mean(),
+        d2[between].mean(),
+        d2[in_gap].mean(),
     )
-    assert np.sqrt(np.mean(horiz[used] ** 2)) < 0.5
+    assert between.sum() > 50
+    assert np.sqrt(np.mean(horiz[between] ** 2)) < 0.6
     assert horiz[in_gap][-1] < 10.0
-    assert np.mean(d2 <= CHI2_2DOF_3SIGMA) >= 0.75
+    assert np.mean(d2[between] <= CHI2_2DOF_3SIGMA) >= 0.9
+    assert np.mean(d2[in_gap] <= CHI2_2DOF_3SIGMA) >= 0.75
 
 
 def test_fuse_imports_neither_torch_cv2_rerun_nor_replay() -> None:

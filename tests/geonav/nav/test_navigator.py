@@ -1,6 +1,7 @@
 """Pieces of the navigator that need no map: the growing fix table, records, settings.
 
-The navigator itself runs end to end in tests/replay/test_nav_run.py.
+The navigator itself runs end to end, fed event by event, in tests/replay/runs/test_nav.py
+and tests/geonav/nav/test_streaming.py.
 """
 
 from __future__ import annotations
@@ -13,8 +14,9 @@ import pytest
 
 from geonav.evaluate import json_safe
 from geonav.localize.fixes import FixStatus, LocalizerFix
-from geonav.nav.fuser import GrowingFixes
-from geonav.nav.navigator import Faults, NavFrame, NavigatorConfig, StartPose
+from geonav.nav.fix_table import GrowingFixes
+from geonav.nav.nav_frame import NavFrame
+from geonav.nav.navigator_config import NavigatorConfig, StartPose
 from geonav.records import FixTable
 
 
@@ -39,6 +41,20 @@ def test_growing_fixes_match_a_fix_table_past_their_capacity() -> None:
         _ = g.no_such_column
 
 
+def test_growing_fixes_forget_old_rows_and_keep_row_numbers() -> None:
+    g = GrowingFixes(capacity=2)
+    for i in range(10):
+        g.append(100 * i, [float(i), -float(i)], np.diag([i + 1.0, 2.0 * (i + 1)]))
+    g.drop_before(6)
+    assert len(g) == 10 and g.first_row == 6
+    assert g.x_m[7] == 7.0 and g.y_m[9] == -9.0 and g.t_ns[6] == 600
+    assert np.allclose(g.cov_xy(8), np.diag([9.0, 18.0]))
+    with pytest.raises(IndexError, match="forgotten"):
+        _ = g.x_m[5]
+    assert g.append(1000, [10.0, 0.0], np.eye(2)) == 10 and g.x_m[10] == 10.0
+    assert np.array_equal(np.asarray(g.t_ns), [600, 700, 800, 900, 1000])
+
+
 def test_nav_frame_json_round_trip() -> None:
     fix = LocalizerFix(
         t_ns=5,
@@ -61,7 +77,7 @@ def test_nav_frame_json_round_trip() -> None:
     assert back.frame_index == 7 and back.fix_used and back.search == "coarse"
     assert back.fix is not None and back.fix.search_window == (0, 20)
     assert np.allclose(back.world_T_body, T) and back.timings_ms == {"total": 3.0}
-    assert math.isnan(back.yaw_sigma_rad) and back.vo_ok is None
+    assert math.isnan(back.yaw_sigma_rad)
     empty = NavFrame.from_json(json_safe(NavFrame(0, 1, image="blackout").to_json()))
     assert not empty.has_pose and empty.fix is None and empty.image == "blackout"
     with pytest.raises(ValueError, match="newer"):
@@ -83,9 +99,4 @@ def test_settings_refuse_nonsense() -> None:
         with pytest.raises(ValueError, match=next(iter(bad))):
             NavigatorConfig(**bad)  # type: ignore[arg-type]
     with pytest.raises(ValueError):
-        Faults(wrong_fix_fraction=1.0)
-    with pytest.raises(ValueError):
-        Faults(blackout_start_s=-1.0)
-    with pytest.raises(ValueError):
         StartPose((0.0, math.nan))
-    assert not Faults().any and Faults(wrong_fix_fraction=0.1).any

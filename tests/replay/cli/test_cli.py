@@ -39,6 +39,62 @@ def test_help_explains_every_command() -> None:
     assert "counter-clockwise from east" in geonav("render", "--help").stdout
 
 
+def test_version_prints_geonav_and_the_package_version() -> None:
+    from importlib.metadata import version
+
+    res = geonav("--version")
+    assert res.returncode == 0 and res.stdout.strip() == f"geonav {version('geonav')}"
+
+
+def test_help_groups_the_flags_into_inputs_algorithm_output_and_faults() -> None:
+    out = geonav("nav", "--help").stdout
+    for title in ("inputs:", "algorithm:", "output:", "faults:"):
+        assert title in out, title
+    assert out.index("--map") < out.index("--keyframe-dt") < out.index("--blackout")
+    assert out.index("--blackout") < out.index("--overwrite")
+    assert "(default: 0.2)" in out  # the dataclass's default, shown lazily
+    train = geonav("map", "train", "--help").stdout
+    assert "--config FILE" in train and "(default: cpu)" in train
+
+
+def test_help_of_every_command_imports_no_torch() -> None:
+    code = (
+        "import contextlib, io, sys\n"
+        "from replay.cli.main import build_parser\n"
+        "for argv in (['map', 'train'], ['map', 'build'], ['map', 'calibrate'], ['nav'],\n"
+        "             ['localize'], ['eval'], ['sim', 'flight'], ['demo']):\n"
+        "    with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
+        "        build_parser().parse_args([*argv, '--help'])\n"
+        "print('torch' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_map_train_negative_epochs_is_one_line_exit_2(tmp_path: Path) -> None:
+    res = geonav("map", "train", tmp_path / "map", "--epochs", "-1")
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in res.stderr
+    assert lines[0].startswith("geonav: error: ") and "--epochs" in lines[0] and ">= 1" in lines[0]
+
+
+def test_render_wholly_off_the_orthophoto_is_one_line_exit_2_and_writes_nothing(
+    world: Path, tmp_path: Path
+) -> None:
+    res = geonav("render", "--ortho", world, "--at", "0,0,0", "--out", tmp_path / "v.png")
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in res.stderr
+    assert "wholly off the orthophoto" in lines[0] and str(world) in lines[0]
+    assert not (tmp_path / "v.png").exists()
+    # Half off the map is still a view (with a warning).
+    with Orthophoto.open(world) as ortho:
+        (x0, y0), _ = ortho.georef.crs_from_px([[-0.5, -0.5], [0.0, 0.0]])
+    res = geonav("render", "--ortho", world, "--at", f"{x0},{y0},0", "--out", tmp_path / "v.png")
+    assert res.returncode == 0 and "no map data" in res.stderr, res.stderr
+
+
 def test_world_synth_writes_ortho_height_and_path(world: Path) -> None:
     assert world.with_name("w.height.tif").is_file()
     lines = world.with_name("w.path.csv").read_text().splitlines()

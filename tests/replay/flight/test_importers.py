@@ -22,6 +22,17 @@ ULOGS = ["sample.ulg", "sample_log_small.ulg"]
 # -- PX4 ULog -------------------------------------------------------------------------------------
 
 
+def read_gnss(root: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """The flight's GNSS stream read straight from ``mav0/gnss0/data.csv``: t (N,) [ns] and
+    (N, 8) lat, lon [deg], alt, p_x, p_y, p_z, std_h, std_v [m]; None without one."""
+    csv = root / "mav0" / "gnss0" / "data.csv"
+    if not csv.is_file():
+        return None
+    rows = [r.split(",") for r in csv.read_text().splitlines() if r and not r.startswith("#")]
+    t = np.array([int(r[0]) for r in rows], np.int64)
+    return t, np.array([[float(x) for x in r[1:]] for r in rows]).reshape(-1, 8)
+
+
 def _ulog_path(name: str) -> Path:
     path = ULOG_DIR / name
     if not path.is_file():
@@ -69,7 +80,7 @@ def test_ulog_units_and_flu_frame_at_rest(tmp_path: Path) -> None:
     d = _pyulog(src, "sensor_combined")
     frd = np.column_stack([d[f"accelerometer_m_s2[{i}]"] for i in range(3)]).astype(float)
     np.testing.assert_array_equal(imu.accel_mps2, frd * [1, -1, -1])
-    assert Flight.open(fl_dir).read_gnss() is None  # this log has no GPS topic
+    assert read_gnss(fl_dir) is None  # this log has no GPS topic
 
 
 def test_ulog_gnss_and_baro(tmp_path: Path) -> None:
@@ -77,7 +88,7 @@ def test_ulog_gnss_and_baro(tmp_path: Path) -> None:
     fl = Flight.open(import_ulog(src, tmp_path / "f"))
     gps = _pyulog(src, "vehicle_gps_position")
     assert np.all(gps["fix_type"] >= 3)
-    gnss = fl.read_gnss()
+    gnss = read_gnss(fl.root)
     assert gnss is not None
     t, v = gnss
     assert len(t) == len(gps["timestamp"]) == 32
@@ -306,7 +317,7 @@ def _check_imported(fl: Flight, data: _BagData, frames: list[np.ndarray] | None 
         np.testing.assert_array_equal(f.image_gray_u8, want)
     assert fl.camera_info is not None and fl.camera_info.rate_hz == pytest.approx(10.0)
     assert (fl.camera_info.width_px, fl.camera_info.height_px) == (32, 24)
-    gnss = fl.read_gnss()
+    gnss = read_gnss(fl.root)
     assert gnss is not None
     t, v = gnss
     np.testing.assert_array_equal(t, data.gnss_t)  # the no-fix message is dropped

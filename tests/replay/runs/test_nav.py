@@ -12,6 +12,7 @@ import shutil
 import subprocess
 import sys
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,14 +22,20 @@ from geonav.evaluate import METRIC_KEYS, truth_at
 from geonav.geo.ortho import Orthophoto
 from geonav.geo.path import PathPolyline
 from geonav.geo.waypoints import read_waypoints
+from geonav.localize.localizer import Localizer
 from geonav.map_train import train_map
-from geonav.nav.navigator import NavFrame, NavigatorConfig
+from geonav.nav.nav_frame import NavFrame
+from geonav.nav.navigator import Navigator
+from geonav.nav.navigator_config import NavigatorConfig
+from geonav.records import CameraFrame
 from geonav.refmap.grid import GridConfig
-from geonav.refmap.store import build_map
+from geonav.refmap.store import ReferenceMap, build_map
 from geonav.world.build import write_world
+from replay.flight.events import flight_events
 from replay.flight.reader import Flight
 from replay.flight.tum import read_tum
 from replay.runs.nav import nav_flight
+from replay.runs.nav_fixes import fuse_config_for
 from replay.runs.report import read_nav_frames
 from replay.sim.flight import SimConfig, simulate_flight
 from replay.sim.trajectory import TrajectoryConfig
@@ -137,31 +144,51 @@ def test_online_and_offline_beat_the_fixes_and_stay_consistent(
     assert "Navigation report" in (online / "report.md").read_text()
 
 
-def test_fixes_at_rest_are_used_once_a_second(world: tuple[Path, Path], tmp_path: Path) -> None:
-    """The flight hovers at both ends: with `fix_rest_distance_m` a fix is used there about
-    once a second, the others left out "at rest", each within a second of a used one."""
-    m, flight = world
-    cfg = NavigatorConfig(fix_rest_distance_m=0.05)
-    nav_flight(m, flight, tmp_path / "rest", config=cfg)
-    metrics = json.loads((tmp_path / "rest" / "metrics.json").read_text())
-    frames = read_nav_frames(tmp_path / "rest" / "frames.jsonl")
-    rest = [f for f in frames if f.fix_at_rest]
-    assert len(rest) == metrics["fixes_at_rest"] > 10
-    assert metrics["frames_with_pose"] == len(frames)
-    used_t = np.array([f.t_ns for f in frames if f.fix_used])
-    for f in rest:
-        assert not f.fix_used
-        before = used_t[used_t < f.t_ns]
-        assert len(before) and (f.t_ns - before[-1]) * 1e-9 < 1.0
-    # Moving, every fix is used: the rest are all where the predicted motion is under
-    # 5 cm a frame (hovering, or slowing into or out of a hover: below 1 m/s; the
-    # flight cruises at 2 m/s).
-    gt = Flight.open(flight).read_ground_truth()
-    assert gt is not None
-    v = np.hypot(
-        *[np.interp([f.t_ns for f in rest], gt.t_ns, gt.velocity_world_mps[:, i]) for i in (0, 1)]
+def test_streamed_events_with_late_frames_give_the_logged_flights_trajectory(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    # The core fed event by event as a vehicle delivers them: IMU and altitude on time,
+    # each camera frame 50-150 ms late (in order), so that it arrives after the IMU
+    # samples that follow it. Same trajectory as the logged flight's run, to 1e-6 m.
+    m, flight_dir = world
+    n = 120
+    run = tmp_path / "logged"
+    nav_flight(m, flight_dir, run, max_frames=n)
+    t_ref, p_ref, _ = read_tum(run / "trajectory.tum")
+    flight = Flight.open(flight_dir)
+    refmap = ReferenceMap.open(m)
+    cfg = NavigatorConfig()
+    cfg = replace(cfg, fuse=fuse_config_for(cfg.fuse, flight))
+    altitude = flight.read_altitude()
+    nav = Navigator(
+        refmap,
+        flight.imu_noise(),
+        cfg,
+        flight.imu_info.body_T_imu,
+        altitude=altitude is not None and len(altitude.t_ns) > 0,
+        localizer=Localizer(refmap, config=cfg.localizer, threads=2),
     )
-    assert np.all(v < 1.0)
+    rng = np.random.default_rng(3)
+    arrivals: list[tuple[int, int, object]] = []
+    last = 0
+    for k, e in enumerate(flight_events(flight, n_frames=n)):
+        t = e.t_ns
+        if isinstance(e, CameraFrame):
+            t = last = max(last, e.t_ns + int(rng.uniform(50e6, 150e6)))
+        arrivals.append((t, k, e))
+    arrivals.sort(key=lambda a: (a[0], a[1]))
+    late = [a for a in arrivals if isinstance(a[2], CameraFrame)]
+    assert all(a[0] - a[2].t_ns >= 50_000_000 for a in late)  # type: ignore[attr-defined]
+    frames = []
+    for _, _, e in arrivals:
+        frames += nav.feed(e)  # type: ignore[arg-type]
+    frames += nav.finish()
+    refmap.close()
+    have = sorted((f for f in frames if f.world_T_body is not None), key=lambda f: f.t_ns)
+    assert len(have) == len(t_ref) == n
+    assert [f.t_ns for f in have] == t_ref.tolist()
+    xyz = np.array([f.world_T_body[:3, 3] for f in have])  # type: ignore[index]
+    assert np.abs(xyz - p_ref).max() < 1e-6
 
 
 def _heading_errors(frames: list[NavFrame], flight: Path, root: Path) -> np.ndarray:

@@ -26,7 +26,8 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, float]
     """45 s along an L path, the IMU mounted upside down (T_BS), barometer, ground truth;
     fixes at 10 Hz (sigma 1 m) written as FIXES.csv with a yaw column left empty."""
     from geonav.geo.path import PathPolyline
-    from replay.sim.trajectory import IMU_PRESETS, Trajectory, TrajectoryConfig, simulate_imu
+    from replay.sim.imu import IMU_PRESETS, simulate_imu
+    from replay.sim.trajectory import Trajectory, TrajectoryConfig
 
     root = tmp_path_factory.mktemp("nav")
     traj = Trajectory.along(

@@ -15,7 +15,8 @@ from geonav.refmap.store import ReferenceMap, build_map
 from geonav.world.build import write_world
 from replay.flight.reader import Flight
 from replay.sim.flight import SimConfig, quat_wxyz_from_R, simulate_flight
-from replay.sim.trajectory import IMU_PRESETS, Trajectory, TrajectoryConfig, simulate_imu
+from replay.sim.imu import IMU_PRESETS, simulate_imu
+from replay.sim.trajectory import Trajectory, TrajectoryConfig
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,4 @@
-"""The simulated trajectory and IMU against independent truth: GTSAM preintegration,
-finite differences, and the noise statistics the IMU spec promises."""
+"""The simulated trajectory against independent truth: finite differences, the path, the config."""
 
 from __future__ import annotations
 
@@ -9,112 +8,35 @@ import math
 
 import gtsam
 import numpy as np
+import numpy.typing as npt
 import pytest
 
 from geonav.geo.path import PathPolyline
-from replay.sim.trajectory import (
-    GRAVITY_MPS2,
-    IMU_PRESETS,
-    ImuSamples,
-    ImuSpec,
-    Trajectory,
-    TrajectoryConfig,
-    simulate_imu,
-)
-
-CORNERS_XY = [[0.0, 0.0], [300.0, 0.0], [300.0, 200.0], [100.0, 250.0]]
-RATE_HZ = 200.0
+from replay.sim.trajectory import GRAVITY_MPS2, Trajectory, TrajectoryConfig
 
 logger = logging.getLogger(__name__)
-
-
-@pytest.fixture(scope="module")
-def path() -> PathPolyline:
-    return PathPolyline.from_world_xy(CORNERS_XY)
-
-
-@pytest.fixture(scope="module")
-def flight(path: PathPolyline) -> Trajectory:
-    """Two minutes along a path with a 90 deg and a 76 deg corner, both flown through."""
-    return Trajectory.along(path, TrajectoryConfig(cruise_speed_mps=5.0, duration_s=120.0))
 
 
 def wrap(angle: np.ndarray) -> np.ndarray:
     return np.angle(np.exp(1j * angle))
 
 
-def preintegrate_windows(
-    traj: Trajectory,
-    imu: ImuSamples,
-    window_s: float = 1.0,
-    remove_bias: bool = False,
-    start_frame_accel: bool = False,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Predict each window's end state from its true start state with GTSAM.
-
-    Each sub-interval [t_k, t_k+1] integrates the mean of samples k and k+1. GTSAM rotates
-    each step's accelerometer reading by the attitude at the step's start (first order in
-    dt); start_frame_accel rotates the mid-step reading into that frame first, which removes
-    the integrator's own O(dt) error and leaves only the simulator's.
-
-    Returns:
-        Position error (W, 3) [m, world], rotation error Log(R_true^T R_pred) (W, 3) [rad,
-        body], velocity error (W, 3) [m/s, world].
-    """
-    params = gtsam.PreintegrationParams.MakeSharedU(GRAVITY_MPS2)
-    params.setAccelerometerCovariance(1e-8 * np.eye(3))
-    params.setGyroscopeCovariance(1e-8 * np.eye(3))
-    params.setIntegrationCovariance(1e-8 * np.eye(3))
-    bias = gtsam.imuBias.ConstantBias()
-    pim = gtsam.PreintegratedImuMeasurements(params, bias)
-    gyro, accel = imu.gyro_radps, imu.accel_mps2
-    if remove_bias:
-        gyro, accel = gyro - imu.bias_gyro_radps, accel - imu.bias_accel_mps2
-    gyro_mid, accel_mid = 0.5 * (gyro[1:] + gyro[:-1]), 0.5 * (accel[1:] + accel[:-1])
-    dt_s = np.diff(imu.t_ns) * 1e-9
-    if start_frame_accel:
-        half_turn = [
-            gtsam.Rot3.Expmap(w * dt / 2).matrix() for w, dt in zip(gyro_mid, dt_s, strict=True)
-        ]
-        accel_mid = np.einsum("nij,nj->ni", np.array(half_turn), accel_mid)
-    step = round(window_s * RATE_HZ)
-    starts = np.arange(0, len(imu.t_ns) - step, step)
-    t_s = imu.t_ns * 1e-9
-    rot = traj.world_R_body(t_s)
-    pos, vel = traj.world_t_body(t_s), traj.velocity_world(t_s)
-    errors = []
-    for k0 in starts:
-        pim.resetIntegration()
-        for k in range(k0, k0 + step):
-            pim.integrateMeasurement(accel_mid[k], gyro_mid[k], dt_s[k])
-        start = gtsam.NavState(gtsam.Rot3(rot[k0]), gtsam.Point3(*pos[k0]), vel[k0])
-        pred = pim.predict(start, bias)
-        k1 = k0 + step
-        rot_err = gtsam.Rot3.Logmap(gtsam.Rot3(rot[k1]).between(pred.attitude()))
-        errors.append((pred.position() - pos[k1], rot_err, pred.velocity() - vel[k1]))
-    p_err, r_err, v_err = (np.array(e) for e in zip(*errors, strict=True))
-    return p_err, r_err, v_err
+def accel_world(traj: Trajectory, t_s: npt.ArrayLike) -> np.ndarray:
+    """World-frame acceleration without gravity (N, 3) [m/s^2]: the position spline's second
+    derivative, from which the attitude and the specific force are built."""
+    return traj._eval(t_s, 2)[:, :3]
 
 
-def test_noise_free_imu_preintegrates_to_the_true_state(flight: Trajectory) -> None:
-    imu = simulate_imu(flight, RATE_HZ)
-    assert imu.t_ns[1] == 5_000_000 and np.array_equal(
-        imu.t_ns, np.arange(len(imu.t_ns)) * 5_000_000
-    )
-    p_err, r_err, v_err = preintegrate_windows(flight, imu)
-    assert len(p_err) == 120  # every 1 s window of the 120 s flight, turns included
-    pos_max = np.linalg.norm(p_err, axis=1).max()
-    rot_max_deg = np.degrees(np.linalg.norm(r_err, axis=1).max())
-    logger.info(
-        f"max 1 s preintegration error: position {pos_max:.2e} m, rotation {rot_max_deg:.2e} deg"
-    )
-    assert pos_max < 0.01
-    assert rot_max_deg < 0.01
-    assert np.linalg.norm(v_err, axis=1).max() < 0.01
-    # What is left of the ~2 mm is GTSAM's Euler step, not the simulated IMU:
-    p_err, r_err, _ = preintegrate_windows(flight, imu, start_frame_accel=True)
-    assert np.linalg.norm(p_err, axis=1).max() < 1e-4
-    assert np.degrees(np.linalg.norm(r_err, axis=1).max()) < 1e-3
+def jerk_world(traj: Trajectory, t_s: npt.ArrayLike) -> np.ndarray:
+    """World-frame jerk (N, 3) [m/s^3]: the position spline's third derivative."""
+    return traj._eval(t_s, 3)[:, :3]
+
+
+def station_lateral(traj: Trajectory, t_s: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """Along-track station (N,) [m] and lateral offset (N,) [m, + left] on the planned path."""
+    xy = traj.world_t_body(t_s)[:, :2]
+    parts = [traj.path.project(xy[i : i + 1024]) for i in range(0, len(xy), 1024)]
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
 def test_angular_rate_matches_finite_differences_of_attitude(flight: Trajectory) -> None:
@@ -139,77 +61,28 @@ def test_derivatives_match_finite_differences_of_position(flight: Trajectory) ->
     assert np.abs(flight.velocity_world(t) - (p_p - p_m) / (2 * h)).max() < 1e-5
     h = 2e-3
     p_m, p_p = flight.world_t_body(t - h), flight.world_t_body(t + h)
-    assert np.abs(flight.accel_world(t) - (p_p - 2 * p_0 + p_m) / h**2).max() < 1e-5
+    assert np.abs(accel_world(flight, t) - (p_p - 2 * p_0 + p_m) / h**2).max() < 1e-5
     h = 1e-2
-    a_m, a_p = flight.accel_world(t - h), flight.accel_world(t + h)
-    assert np.abs(flight.jerk_world(t) - (a_p - a_m) / (2 * h)).max() < 1e-3
+    a_m, a_p = accel_world(flight, t - h), accel_world(flight, t + h)
+    assert np.abs(jerk_world(flight, t) - (a_p - a_m) / (2 * h)).max() < 1e-3
 
 
 def test_specific_force_is_thrust_along_body_z(flight: Trajectory) -> None:
     t = np.linspace(0.0, flight.t1_s, 2001)
     f = flight.specific_force_body(t)
     assert np.abs(f[:, :2]).max() < 1e-9
-    thrust = flight.accel_world(t) + np.array([0.0, 0.0, GRAVITY_MPS2])
+    thrust = accel_world(flight, t) + np.array([0.0, 0.0, GRAVITY_MPS2])
     assert np.allclose(f[:, 2], np.linalg.norm(thrust, axis=1), atol=1e-9)
     rot = flight.world_R_body(t)
     assert np.allclose(np.einsum("nji,njk->nik", rot, rot), np.eye(3), atol=1e-12)
     assert np.allclose(np.linalg.det(rot), 1.0)
 
 
-@pytest.mark.parametrize(
-    "spec",
-    [
-        IMU_PRESETS["adis16448"],
-        dataclasses.replace(
-            IMU_PRESETS["adis16448"],
-            gyroscope_noise_density=10 * IMU_PRESETS["adis16448"].gyroscope_noise_density,
-            accelerometer_noise_density=10 * IMU_PRESETS["adis16448"].accelerometer_noise_density,
-        ),
-    ],
-    ids=["adis16448", "adis16448x10"],
-)
-def test_error_growth_matches_noise_densities(flight: Trajectory, spec: ImuSpec) -> None:
-    window_s = 1.0
-    imu = simulate_imu(flight, RATE_HZ, spec, seed=7)
-    _, r_err, v_err = preintegrate_windows(flight, imu, window_s, remove_bias=True)
-    sigma_g, sigma_a = spec.gyroscope_noise_density, spec.accelerometer_noise_density
-    rot_ratio = r_err.std() / (sigma_g * math.sqrt(window_s))
-    # Vertical velocity sees accelerometer noise only; horizontal also the tilt error the
-    # gyro noise integrates (a random walk in angle, times g).
-    vz_ratio = v_err[:, 2].std() / (sigma_a * math.sqrt(window_s))
-    expected_xy = math.sqrt(sigma_a**2 * window_s + (GRAVITY_MPS2 * sigma_g) ** 2 * window_s**3 / 3)
-    vxy_ratio = v_err[:, :2].std() / expected_xy
-    logger.info(f"noise ratios: rotation {rot_ratio:.3f}, v_z {vz_ratio:.3f}, v_xy {vxy_ratio:.3f}")
-    for ratio in (rot_ratio, vz_ratio, vxy_ratio):
-        assert 0.75 < ratio < 1.25
-
-
-def test_bias_random_walk_and_white_noise_statistics(flight: Trajectory) -> None:
-    spec = IMU_PRESETS["icm20602"]
-    imu = simulate_imu(flight, RATE_HZ, spec, seed=3)
-    step = math.sqrt(1 / RATE_HZ)
-    rw_g = np.diff(imu.bias_gyro_radps, axis=0).std() / (spec.gyroscope_random_walk * step)
-    rw_a = np.diff(imu.bias_accel_mps2, axis=0).std() / (spec.accelerometer_random_walk * step)
-    t_s = imu.t_ns * 1e-9
-    white_g = (imu.gyro_radps - imu.bias_gyro_radps - flight.omega_body(t_s)).std()
-    white_a = (imu.accel_mps2 - imu.bias_accel_mps2 - flight.specific_force_body(t_s)).std()
-    logger.info(f"random-walk ratios: gyro {rw_g:.3f}, accel {rw_a:.3f}")
-    assert 0.9 < rw_g < 1.1 and 0.9 < rw_a < 1.1
-    assert white_g == pytest.approx(spec.gyroscope_noise_density * math.sqrt(RATE_HZ), rel=0.05)
-    assert white_a == pytest.approx(spec.accelerometer_noise_density * math.sqrt(RATE_HZ), rel=0.05)
-    again = simulate_imu(flight, RATE_HZ, spec, seed=3)
-    assert np.array_equal(again.gyro_radps, imu.gyro_radps)
-    inits = np.array(
-        [simulate_imu(flight, 5.0, spec, seed=s).bias_gyro_radps[0] for s in range(40)]
-    )
-    assert inits.std() == pytest.approx(spec.gyro_bias_init_radps, rel=0.2)
-
-
 def test_starts_and_ends_at_rest_on_the_path(path: PathPolyline, flight: Trajectory) -> None:
     cfg = flight.config
     for t_end in (flight.t0_s, flight.t1_s):
         assert np.abs(flight.velocity_world(t_end)).max() < 1e-6
-        assert np.abs(flight.accel_world(t_end)).max() < 1e-6
+        assert np.abs(accel_world(flight, t_end)).max() < 1e-6
         assert np.abs(flight.omega_body(t_end)).max() < 1e-6
     p0 = flight.world_t_body(0.0)[0]
     station, lateral = path.project(p0[:2])
@@ -223,24 +96,26 @@ def test_starts_and_ends_at_rest_on_the_path(path: PathPolyline, flight: Traject
     assert np.linalg.norm(flight.velocity_world(hover), axis=1).max() < 1e-4
     assert flight.t1_s == pytest.approx(120.0)
     full = Trajectory.along(path, dataclasses.replace(cfg, duration_s=None))
-    end_station, _ = full.station_lateral(full.t1_s)
+    end_station, _ = station_lateral(full, full.t1_s)
     assert end_station[0] == pytest.approx(path.length_m, abs=1e-6)
     assert full.world_t_body(full.t1_s)[0, 2] == pytest.approx(cfg.altitude_m, abs=1e-9)
 
 
-def test_stays_near_the_path_and_flies_plausibly(path: PathPolyline, flight: Trajectory) -> None:
+def test_stays_near_the_path_within_speed_tilt_and_jerk_bounds(
+    path: PathPolyline, flight: Trajectory
+) -> None:
     cfg = flight.config
     t = np.arange(0.0, flight.t1_s, 0.005)
-    station, lateral = flight.station_lateral(t)
+    station, lateral = station_lateral(flight, t)
     logger.info(f"max |lateral| {np.abs(lateral).max():.2f} m")
     assert np.abs(lateral).max() < cfg.lateral_wander_m + 0.5
     assert np.abs(lateral).max() > 0.5 * cfg.lateral_wander_m  # it does wander
     assert station[-1] > 500.0  # both corners flown
     speed = np.linalg.norm(flight.velocity_world(t), axis=1)
-    accel = flight.accel_world(t)
+    accel = accel_world(flight, t)
     rot = flight.world_R_body(t)
     tilt_deg = np.degrees(np.arccos(np.clip(rot[:, 2, 2], -1.0, 1.0)))
-    jerk = np.linalg.norm(flight.jerk_world(t), axis=1)
+    jerk = np.linalg.norm(jerk_world(flight, t), axis=1)
     logger.info(
         f"max speed {speed.max():.2f}, |a| {np.linalg.norm(accel, axis=1).max():.2f}, "
         f"tilt {tilt_deg.max():.1f} deg, |j| {jerk.max():.2f}"
@@ -285,7 +160,7 @@ def test_tangent_heading_tracks_the_velocity_through_turns(path: PathPolyline) -
     moving = np.linalg.norm(vel[:, :2], axis=1) > 0.5
     err = np.degrees(np.abs(wrap(traj.yaw(t) - np.arctan2(vel[:, 1], vel[:, 0]))))
     assert err[moving].max() < 0.1
-    _, lateral = traj.station_lateral(t)
+    _, lateral = station_lateral(traj, t)
     assert np.abs(lateral).max() < 0.5  # the corner cut is kept within wander + 0.5 m
 
 
@@ -340,7 +215,3 @@ def test_bad_inputs_raise(path: PathPolyline, flight: Trajectory) -> None:
         Trajectory.along(u_turn, TrajectoryConfig())
     with pytest.raises(ValueError, match="times"):
         flight.world_t_body(flight.t1_s + 1.0)
-    with pytest.raises(ValueError, match="rate_hz"):
-        simulate_imu(flight, 0.0)
-    with pytest.raises(ValueError, match="gyroscope_noise_density"):
-        ImuSpec(-1.0, 0.0, 0.0, 0.0)

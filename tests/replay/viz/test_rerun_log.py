@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 from collections import Counter
 from pathlib import Path
@@ -11,7 +10,6 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from geonav.errors import InputError
 from geonav.geo.ortho import Orthophoto
 from geonav.geo.path import PathPolyline
 from geonav.geo.waypoints import read_waypoints
@@ -20,10 +18,10 @@ from geonav.records import GroundTruth, ImuBlock
 from geonav.refmap.grid import GridConfig
 from geonav.refmap.store import ReferenceMap, build_map
 from geonav.world.build import write_world
-from replay.cli.replay import add_replay_command
 from replay.viz import rerun_paths as P
 from replay.viz.rerun_layout import weight_heatmap
-from replay.viz.rerun_log import REPLAY_RRD, RerunRecorder, open_replay
+from replay.viz.rerun_log import RerunRecorder
+from replay.viz.rerun_viewer import REPLAY_RRD
 
 DURATION_S, CAMERA_HZ, IMU_HZ, IMAGE_HZ = 10.0, 10.0, 200.0, 2.0
 
@@ -162,21 +160,3 @@ def test_in_memory_recording_and_closed_recorder(tmp_path: Path) -> None:
     assert rec.memory is not None
     with pytest.raises(ValueError, match="closed"):
         rec.log_frame(1, 1, None, None, None, {})
-
-
-def test_open_replay_saves_a_copy_or_names_the_missing_file(tmp_path: Path) -> None:
-    run = tmp_path / "run"
-    run.mkdir()
-    with pytest.raises(InputError, match=r"replay\.rrd"):
-        open_replay(run, save=tmp_path / "x.rrd")
-    with RerunRecorder(run / REPLAY_RRD) as rec:
-        rec.log_frame(0, 0, np.eye(4), None, None, {})
-    saved = open_replay(run, save=tmp_path / "copy.rrd")
-    assert saved.read_bytes() == (run / REPLAY_RRD).read_bytes()
-
-    parser = argparse.ArgumentParser(prog="geonav")
-    sub = parser.add_subparsers(dest="cmd")
-    add_replay_command(sub, argparse.ArgumentParser(add_help=False))
-    args = parser.parse_args(["replay", str(run), "--save", str(tmp_path / "cli.rrd")])
-    args.func(args)
-    assert (tmp_path / "cli.rrd").stat().st_size == (run / REPLAY_RRD).stat().st_size

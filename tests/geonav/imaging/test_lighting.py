@@ -1,3 +1,5 @@
+"""Scene lighting: shadows against their geometry, tone against the lighting table."""
+
 from __future__ import annotations
 
 import math
@@ -5,26 +7,27 @@ import math
 import numpy as np
 import pytest
 
-from geonav.imaging.appearance import (
+from geonav.imaging.lighting import (
     CONDITIONS,
     LIGHTING,
     Lighting,
-    SensorEffects,
-    apply_sensor,
-    augment_view,
-    augment_views,
     condition_lighting,
-    geometric_jitter,
-    no_effects,
     relight,
-    sensor_preset,
     shadow_mask,
 )
 
 GSD_M = 0.5
+
+
 SIZE_PX = 140
+
+
 BLOCK_ROWS = slice(60, 80)  # a 10 m x 10 m block at gsd 0.5 m
+
+
 BLOCK_COLS = slice(60, 80)
+
+
 BLOCK_CENTRE = (70, 70)  # a pixel on the block's centre lines
 
 
@@ -165,91 +168,17 @@ def test_lighting_table_is_plausible() -> None:
 def test_unknown_condition_raises_value_error_listing_conditions() -> None:
     with pytest.raises(ValueError, match="sunrise"):
         condition_lighting("midnight")
-    with pytest.raises(ValueError, match="midnight"):
-        sensor_preset("midnight")
 
 
-def test_bad_arguments_raise() -> None:
+def test_bad_lighting_arguments_raise() -> None:
     with pytest.raises(ValueError):
         neutral(sun_elevation_deg=0.0)
     with pytest.raises(ValueError):
         neutral(ambient=0.0)
     with pytest.raises(ValueError):
-        SensorEffects(jpeg_quality=0)
-    with pytest.raises(ValueError):
-        SensorEffects(vignetting=1.0)
-    with pytest.raises(ValueError):
         shadow_mask(np.zeros((4, 4, 2), np.float32), 0.5, 0.0, 45.0)
     with pytest.raises(ValueError):
         relight(np.zeros((4, 4), np.uint8), neutral())
-    with pytest.raises(ValueError):
-        apply_sensor(np.zeros((4, 4), np.float32), SensorEffects(), np.random.default_rng(0))
-
-
-def test_apply_sensor_is_seeded() -> None:
-    view = np.random.default_rng(5).integers(0, 256, (48, 64), dtype=np.uint8)
-    effects = SensorEffects()
-    a = apply_sensor(view, effects, np.random.default_rng(42))
-    b = apply_sensor(view, effects, np.random.default_rng(42))
-    c = apply_sensor(view, effects, np.random.default_rng(43))
-    assert a.shape == view.shape and a.dtype == np.uint8
-    np.testing.assert_array_equal(a, b)
-    assert not np.array_equal(a, c)
-
-
-def test_no_effects_is_identity() -> None:
-    view = np.random.default_rng(6).integers(0, 256, (20, 30), dtype=np.uint8)
-    np.testing.assert_array_equal(apply_sensor(view, no_effects(), np.random.default_rng(0)), view)
-
-
-@pytest.mark.parametrize("value_dn", [40, 128, 220])
-def test_noise_std_matches_shot_plus_read_model(value_dn: int) -> None:
-    effects = SensorEffects(
-        noise_read_dn=2.0,
-        noise_shot_gain=0.05,
-        blur_sigma_px=0.0,
-        vignetting=0.0,
-        jpeg_quality=None,
-    )
-    view = np.full((256, 256), value_dn, dtype=np.uint8)
-    out = apply_sensor(view, effects, np.random.default_rng(7)).astype(float)
-    expected = math.sqrt(0.05 * value_dn + 2.0**2)
-    assert abs(out.std() - expected) < 0.2 * expected
-    assert abs(out.mean() - value_dn) < 0.1
-
-
-def test_vignetting_darkens_corners() -> None:
-    effects = SensorEffects(
-        noise_read_dn=0.0,
-        noise_shot_gain=0.0,
-        blur_sigma_px=0.0,
-        vignetting=0.25,
-        jpeg_quality=None,
-    )
-    view = np.full((60, 80), 200, dtype=np.uint8)
-    out = apply_sensor(view, effects, np.random.default_rng(0)).astype(float)
-    centre = out[28:32, 38:42].mean()
-    assert centre >= 199.0
-    for corner in (out[0, 0], out[0, -1], out[-1, 0], out[-1, -1]):
-        assert corner == pytest.approx(200.0 * 0.75, abs=1.0)
-
-
-def test_jpeg_round_trip_changes_the_image() -> None:
-    view = np.random.default_rng(8).integers(0, 256, (64, 64), dtype=np.uint8)
-    base = dict(noise_read_dn=0.0, noise_shot_gain=0.0, blur_sigma_px=0.0, vignetting=0.0)
-    raw = apply_sensor(view, SensorEffects(**base, jpeg_quality=None), np.random.default_rng(0))
-    jpg = apply_sensor(view, SensorEffects(**base, jpeg_quality=85), np.random.default_rng(0))
-    np.testing.assert_array_equal(raw, view)
-    assert not np.array_equal(raw, jpg)
-
-
-def test_low_light_presets_are_noisier() -> None:
-    noon = sensor_preset("noon")
-    for name in ("sunrise", "evening", "sunset"):
-        preset = sensor_preset(name)
-        assert preset.noise_read_dn > noon.noise_read_dn
-        assert preset.noise_sigma_dn(100.0) > noon.noise_sigma_dn(100.0)
-    assert all(isinstance(sensor_preset(n), SensorEffects) for n in CONDITIONS)
 
 
 def test_long_low_sun_shadow_at_fine_gsd() -> None:
@@ -269,38 +198,3 @@ def test_slope_steeper_than_the_sun_shadows_itself() -> None:
     mask = shadow_mask(ramp, 0.5, 0.0, 20.0)
     assert mask[:, :-1].max() < 0.01
     assert mask[:, -1].min() > 0.99  # the crest sees the sun
-
-
-def test_augment_view_matches_a_grey_scene_relit_and_sensed() -> None:
-    view = np.tile(np.linspace(20, 230, 64).astype(np.uint8), (32, 1))
-    # Without sensor effects, a grey pixel relit is what relight gives its grey RGB, in luma.
-    rgb = relight(np.repeat(view[:, :, None], 3, axis=2), condition_lighting("evening"))
-    expected = np.rint(rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32))
-    a = augment_view(view, "evening", np.random.default_rng(0))
-    b = augment_view(view, "evening", np.random.default_rng(0))
-    assert np.array_equal(a, b)  # seeded
-    # Sensor noise, blur, vignetting and JPEG around the relit values: close, not equal.
-    centre = (slice(8, 24), slice(16, 48))
-    diff = a[centre].astype(float) - expected[centre]
-    assert 0 < np.abs(diff).mean() < 8
-    # Evening is darker than noon for the same scene.
-    noon = augment_view(view, "noon", np.random.default_rng(0))
-    assert a.mean() < noon.mean()
-    batch = augment_views(np.stack([view] * 12), np.random.default_rng(1))
-    assert batch.shape == (12, 32, 64) and len({int(x.mean()) for x in batch}) > 2
-
-
-def test_geometric_jitter_is_seeded_bounded_and_off_at_zero() -> None:
-    view = np.tile(np.linspace(20, 230, 320).astype(np.uint8), (160, 1))
-    view[70:90, 150:170] = 255
-    a = geometric_jitter(view, np.random.default_rng(0), 0.3, 0.03)
-    assert np.array_equal(a, geometric_jitter(view, np.random.default_rng(0), 0.3, 0.03))
-    # 0.3 deg at f = 160 px moves the centre by at most 0.9 px; 3% by at most 0.3 px there.
-    ys, xs = np.nonzero(a == 255)
-    assert abs(xs.mean() - 159.5) < 1.5 and abs(ys.mean() - 79.5) < 1.5
-    assert not np.array_equal(a, view)
-    assert np.array_equal(geometric_jitter(view, np.random.default_rng(0), 0.0, 0.0), view)
-    with pytest.raises(ValueError, match="tilt_deg"):
-        geometric_jitter(view, np.random.default_rng(0), -1.0, 0.0)
-    batch = augment_views(np.stack([view] * 4), np.random.default_rng(1), 0.3, 0.03)
-    assert batch.shape == (4, 160, 320)

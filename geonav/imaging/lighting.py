@@ -1,14 +1,10 @@
-"""Appearance conditions for simulated live camera views.
+"""Scene lighting of the paper's six times of day, applied to an orthophoto window.
 
-Two stages turn a clean orthophoto rendering into something that looks like a live frame
-taken at one of the six times of day of the paper's dataset (`CONDITIONS`):
-
-1. `relight` changes the scene lighting of an RGB orthophoto window *before* it is warped
-   into a camera view: cast shadows from a height layer for a given sun direction
-   (`shadow_mask`), then colour temperature, exposure, gamma and contrast.
-2. `apply_sensor` adds sensor effects to the final greyscale view: vignetting, blur,
-   shot + read noise and a JPEG round trip. It is the only function that draws random
-   numbers, from the `numpy.random.Generator` it is given.
+`relight` changes the scene lighting of an RGB orthophoto window *before* it is warped into
+a camera view: cast shadows from a height layer for a given sun direction (`shadow_mask`),
+then colour temperature, exposure, gamma and contrast, per `Lighting` (`LIGHTING` holds one
+per entry of `CONDITIONS`). The camera's own effects on the final view are
+`geonav.imaging.sensor`'s.
 
 Raster convention (as `map_px`): row 0 is north, columns increase east, square pixels of
 `gsd_m` metres. In world terms column = +x (east) and row = -y (north is up). Sun azimuths
@@ -33,14 +29,23 @@ logger = logging.getLogger(__name__)
 CONDITIONS: tuple[str, ...] = ("sunrise", "morning", "noon", "afternoon", "evening", "sunset")
 """The six lighting conditions of the paper's live runs, in time order."""
 
+
 _DISPLAY_GAMMA = 2.2
 """Simple power law between 8-bit display values and linear light (sRGB-like)."""
+
+
 _WB_WAVELENGTHS_M = (610e-9, 550e-9, 465e-9)
 """Representative wavelengths of the R, G, B channels [m]."""
+
+
 _PLANCK_C2_MK = 1.4388e-2
 """Second radiation constant h c / k [m K]."""
+
+
 _REFERENCE_TEMPERATURE_K = 6500.0
 """Colour temperature that the orthophoto is assumed to be white-balanced for [K]."""
+
+
 _WB_STRENGTH = 0.5
 """Fraction (in log space) of the blackbody tint that survives the camera's auto white balance."""
 
@@ -273,246 +278,3 @@ def relight(
     v = np.asarray(cv2.pow(lin, lighting.gamma / _DISPLAY_GAMMA), dtype=np.float32)
     v = np.float32(0.5) + np.float32(lighting.contrast) * (v - np.float32(0.5))
     return np.asarray(np.clip(np.rint(v * 255.0), 0, 255), dtype=np.uint8)
-
-
-@dataclass(frozen=True, slots=True)
-class SensorEffects:
-    """Camera sensor and encoding effects on a greyscale view.
-
-    Noise model (Gaussian approximation of Poisson + read noise): a pixel of clean value
-    v [DN] gets zero-mean noise of std sqrt(noise_shot_gain * v + noise_read_dn ** 2) [DN].
-    """
-
-    noise_read_dn: float = 1.5
-    """Read noise standard deviation [DN, 0-255 scale]."""
-    noise_shot_gain: float = 0.03
-    """Shot noise variance per unit signal: var_shot = noise_shot_gain * v [DN]."""
-    blur_sigma_px: float = 0.6
-    """Gaussian blur standard deviation, 0 = off [px]."""
-    vignetting: float = 0.25
-    """Relative fall-off at the image corners, in [0, 1), 0 = off (cos^4 law) [-]."""
-    jpeg_quality: int | None = 85
-    """JPEG quality of the encode/decode round trip in [1, 100], None = no JPEG [-]."""
-
-    def __post_init__(self) -> None:
-        """Check that every field is in its range."""
-        for name in ("noise_read_dn", "noise_shot_gain", "blur_sigma_px"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
-        if not 0.0 <= self.vignetting < 1.0:
-            raise ValueError(f"vignetting must be in [0, 1), got {self.vignetting!r}")
-        q = self.jpeg_quality
-        if q is not None and (isinstance(q, bool) or not isinstance(q, int) or not 1 <= q <= 100):
-            raise ValueError(f"jpeg_quality must be None or an int in [1, 100], got {q!r}")
-
-    def noise_sigma_dn(self, value_dn: float) -> float:
-        """Noise standard deviation of the model at a clean pixel value [DN]."""
-        return math.sqrt(self.noise_shot_gain * max(value_dn, 0.0) + self.noise_read_dn**2)
-
-
-def no_effects() -> SensorEffects:
-    """Return sensor effects that are all off (`apply_sensor` returns the view unchanged)."""
-    return SensorEffects(0.0, 0.0, 0.0, 0.0, None)
-
-
-def sensor_preset(condition: str) -> SensorEffects:
-    """Sensor effects for a lighting condition.
-
-    Noise grows as the scene gets darker: the camera raises its gain by 1 / exposure of
-    the condition's `Lighting`, which scales read noise by 1 / exposure and the shot-noise
-    variance per DN by 1 / exposure. Other fields keep their defaults.
-
-    Raises:
-        ValueError: If `condition` is not one of `CONDITIONS`.
-    """
-    gain = 1.0 / condition_lighting(condition).exposure
-    base = SensorEffects()
-    return SensorEffects(
-        noise_read_dn=base.noise_read_dn * gain,
-        noise_shot_gain=base.noise_shot_gain * gain,
-        blur_sigma_px=base.blur_sigma_px,
-        vignetting=base.vignetting,
-        jpeg_quality=base.jpeg_quality,
-    )
-
-
-def vignetting_gain(shape: tuple[int, int], vignetting: float) -> npt.NDArray[np.float32]:
-    """Cos^4 fall-off 1 / (1 + (r / f) ** 2) ** 2 with f chosen so the corners get 1 - vignetting.
-
-    Args:
-        shape: Image shape (H, W) [px].
-        vignetting: Relative fall-off at the corners, in [0, 1).
-
-    Returns:
-        Gain per pixel, 1 at the centre, shape (H, W).
-    """
-    rows, cols = shape
-    y = np.arange(rows, dtype=np.float32) - np.float32((rows - 1) / 2.0)
-    x = np.arange(cols, dtype=np.float32) - np.float32((cols - 1) / 2.0)
-    r2 = y[:, None] ** 2 + x[None, :] ** 2
-    r2_corner = max(float(r2.max()), 1e-12)
-    if vignetting <= 0.0:
-        return np.ones(shape, dtype=np.float32)
-    # cos^4(theta_c) = 1 - v  =>  tan^2(theta_c) = 1 / sqrt(1 - v) - 1 = r_c^2 / f^2
-    f2 = r2_corner / (1.0 / math.sqrt(1.0 - vignetting) - 1.0)
-    return np.asarray(1.0 / (1.0 + r2 / np.float32(f2)) ** 2, dtype=np.float32)
-
-
-def apply_sensor(
-    view: npt.NDArray[np.uint8], effects: SensorEffects, rng: np.random.Generator
-) -> npt.NDArray[np.uint8]:
-    """Apply sensor effects to a greyscale camera view.
-
-    In order: vignetting, Gaussian blur, shot + read noise (see `SensorEffects`), rounding
-    to uint8, JPEG encode/decode.
-
-    Args:
-        view: Greyscale camera view [DN].
-        effects: The effects to apply.
-        rng: Source of the noise; the only randomness in this module.
-
-    Returns:
-        The degraded view.
-
-    Raises:
-        ValueError: If `view` is not a 2-D uint8 image.
-
-    Shape:
-        - view: (H, W), uint8.
-        - Output: (H, W), uint8.
-    """
-    if view.dtype != np.uint8 or view.ndim != 2:
-        raise ValueError(f"view must be uint8 (H, W), got {view.dtype} {view.shape}")
-    img = view.astype(np.float32)
-    if effects.vignetting > 0.0:
-        img *= vignetting_gain((view.shape[0], view.shape[1]), effects.vignetting)
-    if effects.blur_sigma_px > 0.0:
-        img = np.asarray(
-            cv2.GaussianBlur(img, (0, 0), effects.blur_sigma_px, borderType=cv2.BORDER_REFLECT),
-            dtype=np.float32,
-        )
-    if effects.noise_read_dn > 0.0 or effects.noise_shot_gain > 0.0:
-        var = effects.noise_shot_gain * np.maximum(img, 0.0) + effects.noise_read_dn**2
-        img += np.sqrt(var) * rng.standard_normal(img.shape, dtype=np.float32)
-    out = np.asarray(np.clip(np.rint(img), 0, 255), dtype=np.uint8)
-    if effects.jpeg_quality is not None:
-        ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, effects.jpeg_quality])
-        if not ok:
-            raise RuntimeError("cv2.imencode failed to encode a JPEG")
-        out = np.asarray(cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE), dtype=np.uint8)
-    logger.debug("apply_sensor %s on %s view", effects, view.shape)
-    return out
-
-
-def augment_view(
-    view: npt.NDArray[np.uint8], condition: str, rng: np.random.Generator
-) -> npt.NDArray[np.uint8]:
-    """A reference view as a live camera might see it under `condition`, without shadows.
-
-    The view's grey values stand in for the scene (R = G = B), are relit with the
-    condition's tone, white balance and exposure (`relight` on flat ground), turned back to
-    grey with the renderer's luma weights, and get that condition's sensor effects. Used to
-    augment training views (a denoising objective: reconstruct the clean view) and to
-    render held-out live views for model selection.
-    """
-    if view.dtype != np.uint8 or view.ndim != 2:
-        raise ValueError(f"view must be a 2-D uint8 image, got {view.dtype} {view.shape}")
-    rgb = relight(np.repeat(view[:, :, None], 3, axis=2), condition_lighting(condition))
-    grey = rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
-    out = np.clip(np.rint(grey), 0, 255).astype(np.uint8)
-    return apply_sensor(out, sensor_preset(condition), rng)
-
-
-def tilt_homography(
-    shape_hw: tuple[int, int],
-    about_x_deg: float,
-    about_y_deg: float,
-    scale: float = 1.0,
-    focal_px: float | None = None,
-) -> npt.NDArray[np.float64]:
-    """S K R K^-1: a view's pixels -> those of the camera turned by R and magnified by S.
-
-    R turns by `about_x_deg` about the image's x axis (right), then by `about_y_deg`
-    about its y axis (down); S magnifies by `scale` about the image centre.
-
-    Args:
-        shape_hw: Image height and width [px].
-        about_x_deg: Rotation about the image x axis [deg].
-        about_y_deg: Rotation about the image y axis [deg].
-        scale: Magnification [-].
-        focal_px: Focal length [px]; None: W / 2 (the default camera's 90 deg HFOV).
-
-    Returns:
-        (3, 3) homography, for `cv2.warpPerspective`.
-    """
-    h, w = shape_hw
-    f = w / 2.0 if focal_px is None else float(focal_px)
-    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
-    a, b = math.radians(about_x_deg), math.radians(about_y_deg)
-    K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
-    ca, sa, cb, sb = math.cos(a), math.sin(a), math.cos(b), math.sin(b)
-    R = np.array([[1.0, 0.0, 0.0], [0.0, ca, -sa], [0.0, sa, ca]]) @ np.array(
-        [[cb, 0.0, sb], [0.0, 1.0, 0.0], [-sb, 0.0, cb]]
-    )
-    S = np.array([[scale, 0.0, (1 - scale) * cx], [0.0, scale, (1 - scale) * cy], [0.0, 0.0, 1.0]])
-    return S @ K @ R @ np.linalg.inv(K)
-
-
-def geometric_jitter(
-    view: npt.NDArray[np.uint8],
-    rng: np.random.Generator,
-    tilt_deg: float,
-    scale_frac: float,
-    focal_px: float | None = None,
-) -> npt.NDArray[np.uint8]:
-    """A view as the camera sees it tilted a little and from a slightly different height.
-
-    Roll and pitch are drawn uniformly in +-`tilt_deg` and the magnification in 1 +-
-    `scale_frac`; the view is warped by S K R K^-1 (a rotation about the camera centre is
-    exactly that homography, whatever the scene; a change of height over flat ground is
-    exactly a magnification S about the principal point). Borders that the warp uncovers
-    are mirrored.
-
-    Args:
-        view: Greyscale view (H, W) uint8.
-        rng: Random source.
-        tilt_deg: Largest roll and pitch [deg].
-        scale_frac: Largest relative change of the ground scale [-].
-        focal_px: Focal length [px]; None: W / 2 (the default camera's 90 deg HFOV).
-    """
-    if view.dtype != np.uint8 or view.ndim != 2:
-        raise ValueError(f"view must be a 2-D uint8 image, got {view.dtype} {view.shape}")
-    if not (tilt_deg >= 0 and 0 <= scale_frac < 1):
-        raise ValueError(
-            f"need tilt_deg >= 0 and 0 <= scale_frac < 1, got {tilt_deg}, {scale_frac}"
-        )
-    h, w = view.shape
-    a, b = rng.uniform(-tilt_deg, tilt_deg, 2)
-    H = tilt_homography(
-        (h, w), float(a), float(b), 1.0 + rng.uniform(-scale_frac, scale_frac), focal_px
-    )
-    out = cv2.warpPerspective(
-        view, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101
-    )
-    return np.asarray(out, dtype=np.uint8)
-
-
-def augment_views(
-    views: npt.NDArray[np.uint8],
-    rng: np.random.Generator,
-    tilt_deg: float = 0.0,
-    scale_frac: float = 0.0,
-) -> npt.NDArray[np.uint8]:
-    """`augment_view` of each view (N, H, W) under a condition drawn uniformly.
-
-    With `tilt_deg` or `scale_frac`, each view first gets `geometric_jitter` (the camera's
-    pose: before its sensor's vignetting, noise, blur and JPEG).
-    """
-    names = rng.integers(0, len(CONDITIONS), len(views))
-    out = []
-    for v, c in zip(views, names, strict=True):
-        if tilt_deg > 0 or scale_frac > 0:
-            v = geometric_jitter(v, rng, tilt_deg, scale_frac)
-        out.append(augment_view(v, CONDITIONS[int(c)], rng))
-    return np.stack(out)

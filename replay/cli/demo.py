@@ -1,0 +1,83 @@
+"""`geonav demo`: the whole pipeline end to end on the procedural world."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from replay.cli.args import count, positive, progress, size
+
+
+def _cmd_demo(args: argparse.Namespace) -> None:
+    from geonav.localize.calibration import CALIBRATION_VIEWS
+    from replay.runs.demo import run_demo
+
+    summary = run_demo(
+        args.out,
+        size_m=args.size_m,
+        seed=args.seed,
+        progress=progress(args),
+        train_epochs=args.epochs,
+        train_views=args.train_views,
+        train_steps=args.train_steps,
+        calibration_views=(
+            CALIBRATION_VIEWS if args.calibration_views is None else args.calibration_views
+        ),
+        path_m=args.path_m,
+    )
+    print(summary)
+
+
+def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add `demo` to the `geonav` subcommands."""
+    demo = sub.add_parser(
+        "demo",
+        parents=[common],
+        help="run the pipeline end to end on the procedural world",
+        description="Procedural world -> reference map -> autoencoder (cpu preset) -> "
+        "flights at noon and in the evening -> the localizer alone and navigation online "
+        "and offline -> report, headline table and Rerun recordings; prints where "
+        "everything is.",
+    )
+    algo = demo.add_argument_group("algorithm")
+    algo.add_argument(
+        "--size-m",
+        type=size,
+        default=(600.0, 400.0),
+        metavar="WxH",
+        help="world extent in metres (default: 600x400)",
+    )
+    algo.add_argument("--seed", type=int, default=0, help="world seed (default: %(default)s)")
+    algo.add_argument(
+        "--path-m",
+        type=positive("metres"),
+        default=330.0,
+        help="length of the planned path the map covers, m (default: %(default)s)",
+    )
+    algo.add_argument(
+        "--epochs", type=int, default=2, help="autoencoder epochs (default: %(default)s)"
+    )
+    algo.add_argument(
+        "--train-views",
+        type=int,
+        default=6000,
+        help="views the autoencoder is fitted on (default: %(default)s)",
+    )
+    algo.add_argument(
+        "--train-steps",
+        type=int,
+        default=25,
+        help="most autoencoder steps; the held-out score picks the best (default: %(default)s)",
+    )
+    algo.add_argument(
+        "--calibration-views",
+        type=count,
+        default=None,
+        help="live views that calibrate the fix covariance; 0 skips it (default: 1000)",
+    )
+    output = demo.add_argument_group("output")
+    output.add_argument(
+        "--out", type=Path, default=Path("demo_out"), help="output folder (default: %(default)s)"
+    )
+    demo.set_defaults(func=_cmd_demo)

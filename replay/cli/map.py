@@ -1,0 +1,343 @@
+"""`geonav map build | train | calibrate`: the reference map, its codes and calibration.
+
+Each takes ``--config FILE`` (its ``[map.build]``, ``[map.train]`` or ``[map.calibrate]``
+table) and records what it ran with in MAP/config.toml, beside the map's parts (not one
+of them: the manifest's checksums do not cover it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from replay.cli.args import (
+    Parser,
+    count,
+    heading,
+    non_negative,
+    positive,
+    positive_int,
+    preset,
+    preset_names,
+    progress,
+)
+from replay.cli.configfile import CONFIG_TOML, Section
+
+if TYPE_CHECKING:
+    from replay.cli.settings import MapBuildSettings, MapCalibrateSettings, MapTrainSettings
+
+
+def _build_settings() -> type[MapBuildSettings]:
+    from replay.cli.settings import MapBuildSettings
+
+    return MapBuildSettings
+
+
+def _train_settings() -> type[MapTrainSettings]:
+    from replay.cli.settings import MapTrainSettings
+
+    return MapTrainSettings
+
+
+def _calibrate_settings() -> type[MapCalibrateSettings]:
+    from replay.cli.settings import MapCalibrateSettings
+
+    return MapCalibrateSettings
+
+
+BUILD = Section("map.build", _build_settings)
+TRAIN = Section("map.train", _train_settings)
+CALIBRATE = Section("map.calibrate", _calibrate_settings)
+
+
+# -- commands -----------------------------------------------------------------------------------
+
+
+def _cmd_map_build(args: argparse.Namespace) -> None:
+    from geonav.refmap.store import build_map
+
+    s = BUILD.resolve(args)
+    out = build_map(
+        args.ortho,
+        args.path,
+        args.out,
+        altitude_m=s.altitude_m,
+        grid_config=s.grid,
+        ortho_crs=s.ortho_crs,
+        cache_views=s.cache_views,
+        overwrite=args.overwrite,
+        progress=progress(args),
+    )
+    BUILD.write(Path(out) / CONFIG_TOML, s)
+    print(out)
+
+
+def _cmd_map_train(args: argparse.Namespace) -> None:
+    from geonav.config import ConfigError
+    from geonav.map_train import train_map
+
+    s = TRAIN.resolve(args)
+    if s.encoder == "ae" and s.preset not in preset_names():  # --preset is checked: the file
+        raise ConfigError(
+            args.config, "map.train.preset", f"expected one of {preset_names()}, got {s.preset!r}"
+        )
+    config = Path(args.map) / CONFIG_TOML
+    others = TRAIN.read_others(config)  # storing the codes replaces the map folder
+    out = train_map(
+        args.map,
+        encoder_kind=s.encoder,
+        preset=s.preset,
+        epochs=s.epochs,
+        code_dtype=s.code_dtype,
+        workdir=args.workdir,
+        resume=args.resume,
+        device=s.device,
+        threads=s.threads,
+        progress=progress(args),
+        max_steps=s.max_steps,
+        max_train_views=s.max_train_views,
+        select=s.select,
+        calibration_views=s.calibration_views,
+        input_norm=s.input_norm,
+        code_dim=s.code_dim,
+    )
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, rank 0 writes the map
+        TRAIN.write(Path(out) / CONFIG_TOML, s, others)
+    print(out)
+
+
+def _cmd_map_calibrate(args: argparse.Namespace) -> None:
+    from geonav.map_train import calibrate_map
+
+    s = CALIBRATE.resolve(args)
+    cal = calibrate_map(
+        args.map, views=s.views, altitude_spread_m=s.altitude_spread_m, threads=s.threads
+    )
+    assert cal is not None  # noqa: S101 (strict)
+    CALIBRATE.write(Path(args.map) / CONFIG_TOML, s)
+    view = (
+        f"{cal.view_fraction:.2f} over {cal.view_length_m:.2f} m"
+        if cal.view_fraction > 0
+        else "none"
+    )
+    print(
+        f"{args.map}: {cal.accepted}/{cal.views} fixes accepted, covariance scale "
+        f"{cal.cov_scale:.4g}, heading variance scale {cal.yaw_var_scale:.3g} "
+        f"({cal.yaw_var_scale_given_altitude:.3g} given the altitude error, "
+        f"{math.degrees(cal.yaw_per_altitude_rad_per_m):.2f} deg/m); error model: "
+        f"beta {cal.coloured_fraction:.2f}, decorrelation {cal.decorrelation_along_per_m:.2f} "
+        f"/m along, {cal.decorrelation_cross_per_m:.1f} /m across, view part {view}"
+    )
+
+
+# -- parsers ------------------------------------------------------------------------------------
+
+
+def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Add `map build`, `map train` and `map calibrate` to the `geonav` subcommands."""
+    mp = sub.add_parser("map", help="reference maps", parents=[common])
+    msub = mp.add_subparsers(dest="map_command", required=True, parser_class=Parser)
+    _add_build(msub, common)
+    _add_train(msub, common)
+    _add_calibrate(msub, common)
+
+
+def _add_build(msub: Any, common: argparse.ArgumentParser) -> None:
+    build = msub.add_parser(
+        "build",
+        parents=[common],
+        help="lay the reference grid along a path and write MAP/",
+        description="Lay reference poses every SPACING metres along the path and every SPACING "
+        "metres across it out to +-LATERAL (paper III-A: 0.5 m and 5 m give 42 poses per "
+        "metre), check every view lies on the orthophoto, and write MAP/manifest.json with "
+        "the grid, and MAP/config.toml with the settings. Views are rendered on demand (or "
+        "cached with --cache).",
+    )
+    inputs = build.add_argument_group("inputs")
+    inputs.add_argument(
+        "--ortho", type=Path, required=True, help="GeoTIFF, or PNG/JPEG/BMP + world file"
+    )
+    BUILD.option(
+        inputs,
+        "--ortho-crs",
+        key="ortho_crs",
+        metavar="CRS",
+        help="CRS of an orthophoto whose file has none (EPSG code, WKT, PROJ)",
+    )
+    inputs.add_argument(
+        "--path",
+        type=Path,
+        required=True,
+        help="planned path: GeoJSON LineString (WGS84), KML, GPX, or CSV x,y / lat,lon",
+    )
+    algo = build.add_argument_group("algorithm")
+    BUILD.add_config_option(algo)
+    BUILD.option(
+        algo,
+        "--altitude",
+        key="altitude_m",
+        type=positive("altitude in metres"),
+        help="camera height above ground, metres (default: %(default)s)",
+    )
+    BUILD.option(
+        algo,
+        "--spacing",
+        key="grid.spacing_m",
+        type=positive("spacing in metres"),
+        help="grid step along and across the path, metres (default: %(default)s)",
+    )
+    BUILD.option(
+        algo,
+        "--lateral",
+        key="grid.lateral_m",
+        type=non_negative,
+        help="largest lateral offset, metres (default: %(default)s)",
+    )
+    BUILD.option(
+        algo,
+        "--heading",
+        key="grid.heading_deg",
+        type=heading,
+        metavar="tangent|DEG",
+        help="view heading: the path tangent, or constant degrees CCW from east",
+    )
+    output = build.add_argument_group("output")
+    output.add_argument("--out", type=Path, required=True, help="map folder to write")
+    BUILD.option(
+        output,
+        "--cache",
+        key="cache_views",
+        action="store_true",
+        help="also render every view to views.npy",
+    )
+    output.add_argument("--overwrite", action="store_true", help="replace an existing MAP")
+    build.set_defaults(func=_cmd_map_build)
+
+
+def _add_train(msub: Any, common: argparse.ArgumentParser) -> None:
+    train = msub.add_parser(
+        "train",
+        parents=[common],
+        help="fit the encoder on the map's views and store their codes",
+        description="Train the paper's autoencoder (torch) on the map's own reference views, "
+        "or fit the PCA baseline; export the encoder (ONNX), encode every reference view "
+        "with it and store the codes in MAP (float16, or int8 with a per-vector scale), "
+        "and the settings in MAP/config.toml.",
+    )
+    inputs = train.add_argument_group("inputs")
+    inputs.add_argument("map", type=Path, help="map folder (geonav map build)")
+    algo = train.add_argument_group("algorithm")
+    TRAIN.add_config_option(algo)
+    TRAIN.option(
+        algo,
+        "--encoder",
+        key="encoder",
+        choices=["ae", "pca"],
+        help="the autoencoder or the PCA baseline (default: %(default)s)",
+    )
+    TRAIN.option(
+        algo,
+        "--preset",
+        key="preset",
+        type=preset,
+        metavar="PRESET",
+        help="autoencoder preset: cpu, paper, ... (geonav.codes.autoencoder.PRESETS) "
+        "(default: %(default)s)",
+    )
+    TRAIN.option(
+        algo, "--epochs", key="epochs", type=positive_int, help="override the preset's epochs"
+    )
+    TRAIN.option(
+        algo,
+        "--input-norm",
+        key="input_norm",
+        choices=["unit", "lcn", "grad"],
+        help="input preprocessing: unit (v / 255), lcn (local contrast), grad (locally "
+        "normalised gradient magnitude: edges, for maps years older than the flight) "
+        "(default: the preset's for ae, unit for pca)",
+    )
+    TRAIN.option(
+        algo,
+        "--code-dim",
+        key="code_dim",
+        type=positive_int,
+        help="code length (default: the preset's for ae, 256 for pca)",
+    )
+    TRAIN.option(
+        algo,
+        "--calibration-views",
+        key="calibration_views",
+        type=count,
+        help="live views that calibrate the fix covariance afterwards (geonav map calibrate); "
+        "0 skips it (default: %(default)s)",
+    )
+    TRAIN.option(algo, "--device", key="device", help="cpu or cuda (default: cuda if present)")
+    TRAIN.option(
+        algo,
+        "--threads",
+        key="threads",
+        type=positive_int,
+        help="onnxruntime threads when encoding the map (default: %(default)s)",
+    )
+    output = train.add_argument_group("output")
+    TRAIN.option(
+        output,
+        "--code-dtype",
+        key="code_dtype",
+        choices=["float16", "int8"],
+        help="how codes are stored (default: %(default)s)",
+    )
+    output.add_argument(
+        "--workdir", type=Path, default=None, help="checkpoints (default: MAP.train beside the map)"
+    )
+    output.add_argument("--resume", action="store_true", help="continue from the checkpoint")
+    train.set_defaults(func=_cmd_map_train)
+
+
+def _add_calibrate(msub: Any, common: argparse.ArgumentParser) -> None:
+    cal = msub.add_parser(
+        "calibrate",
+        parents=[common],
+        help="(re)calibrate a trained map's fix covariance",
+        description="Render live views between the grid points of the map's held-out "
+        "stations under the six lighting conditions with sensor effects, taken from up to "
+        "--altitude-spread off the map's altitude; localize them as the navigator does and "
+        "store in MAP's manifest the covariance scale that makes their NEES right, the "
+        "heading variance scale and how the heading errs with the altitude, and the model of "
+        "how consecutive fixes' errors correlate (from sequences of views as a flight sees "
+        "them, and from pairs of views a few centimetres apart, as at rest). geonav map "
+        "train runs this at the "
+        "end; run it again after changing the map's codes or to calibrate with more views.",
+    )
+    inputs = cal.add_argument_group("inputs")
+    inputs.add_argument("map", type=Path, help="map folder with codes (geonav map train)")
+    algo = cal.add_argument_group("algorithm")
+    CALIBRATE.add_config_option(algo)
+    CALIBRATE.option(
+        algo,
+        "--views",
+        key="views",
+        type=count,
+        help="live views at random poses (plus up to 900 in sequences, 300 in turns and "
+        "750 in pairs) (default: %(default)s)",
+    )
+    CALIBRATE.option(
+        algo,
+        "--altitude-spread",
+        key="altitude_spread_m",
+        type=non_negative,
+        metavar="M",
+        help="take the views up to this far above or below the map's altitude, m; 0: at "
+        "the map's altitude (default: %(default)s, the simulator's altitude wobble)",
+    )
+    CALIBRATE.option(
+        algo,
+        "--threads",
+        key="threads",
+        type=positive_int,
+        help="onnxruntime threads (default: %(default)s)",
+    )
+    cal.set_defaults(func=_cmd_map_calibrate)

@@ -1,0 +1,74 @@
+"""The calibration as the map's manifest stores it: written, read back, kept apart."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, cast
+
+import pytest
+
+from geonav.errors import InputError
+from geonav.localize.calibration_store import (
+    FixCalibration,
+    cross_date_cov_scale,
+    store_calibration,
+    store_cross_date_scale,
+    stored_calibration,
+)
+from geonav.refmap.store import MANIFEST
+
+CAL = FixCalibration(
+    cov_scale=0.2,
+    yaw_var_scale=1.5,
+    nees_raw=0.4,
+    accepted=50,
+    gross=1,
+    views=60,
+    rmse_m=0.3,
+    derotated=True,
+    coloured_fraction=0.6,
+    sequence_kappa=(3.0, 2.0, 1.5),
+    heading_angles_deg=(-1.0, 0.0, 1.0),
+    view_pair_corr=(0.9, 0.8),
+)
+
+
+def _read_back(root: Path) -> FixCalibration | None:
+    """What `stored_calibration` makes of the manifest (it reads nothing else of a map)."""
+    manifest = json.loads((root / MANIFEST).read_text())
+    return stored_calibration(cast(Any, SimpleNamespace(manifest=manifest)))
+
+
+def test_calibration_round_trips_through_the_manifest(tmp_path: Path) -> None:
+    (tmp_path / MANIFEST).write_text(json.dumps({"format_version": 1}))
+    store_calibration(tmp_path, CAL)
+    back = _read_back(tmp_path)
+    assert back is not None and back.to_dict() == CAL.to_dict()
+    assert math.isnan(back.turn_scale_rad)  # NaN is stored as null and read back as NaN
+    assert json.loads((tmp_path / MANIFEST).read_text())["format_version"] == 1
+
+
+def test_recalibration_keeps_the_cross_date_scale(tmp_path: Path) -> None:
+    (tmp_path / MANIFEST).write_text(json.dumps({"format_version": 1}))
+    store_cross_date_scale(tmp_path, 0.5, ["elsewhere"])
+    assert _read_back(tmp_path) is None  # a cross-date scale alone is no calibration
+    store_calibration(tmp_path, CAL)
+    store_calibration(tmp_path, replace(CAL, cov_scale=0.123))
+    manifest = json.loads((tmp_path / MANIFEST).read_text())
+    assert manifest["calibration"]["cov_scale"] == 0.123
+    assert manifest["calibration"]["cross_date"]["cov_scale"] == 0.5
+    assert manifest["calibration"]["cross_date"]["places"] == ["elsewhere"]
+    assert cross_date_cov_scale(tmp_path) == 0.5
+
+
+def test_a_missing_or_bad_cross_date_scale_names_the_manifest(tmp_path: Path) -> None:
+    (tmp_path / MANIFEST).write_text(json.dumps({"format_version": 1}))
+    with pytest.raises(InputError, match="no cross-date calibration"):
+        cross_date_cov_scale(tmp_path)
+    store_cross_date_scale(tmp_path, 0.0, ["elsewhere"])
+    with pytest.raises(InputError, match="must be positive"):
+        cross_date_cov_scale(tmp_path)
