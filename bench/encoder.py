@@ -51,7 +51,7 @@ def main() -> int:
     import torch
 
     from geonav.codes.autoencoder import PRESETS, Autoencoder
-    from geonav.codes.train import export_onnx
+    from geonav.codes.export import export_onnx
 
     torch.set_num_threads(2)
     rng = np.random.default_rng(0)

@@ -101,13 +101,13 @@ def main() -> None:
                    rrd=on / "replay.rrd" if cond == "noon" else None)  # fmt: skip
         mo, mf = _metrics(on), _metrics(off)
         loc_run = a.work / f"ae_{cond}"
-        loc = _metrics(loc_run) if (loc_run / "metrics.json").is_file() else {}
+        alone = _metrics(loc_run) if (loc_run / "metrics.json").is_file() else {}
         rows += [(on.name, mo), (off.name, mf)]
         out["conditions"][cond] = {  # type: ignore[index]
             "online": {k: mo.get(k) for k in KEYS},
             "offline": {k: mf.get(k) for k in KEYS},
             "localizer_alone": {
-                k: loc.get(k)
+                k: alone.get(k)
                 for k in (
                     "localizer_success_rate",
                     "localizer_rmse_along_m",

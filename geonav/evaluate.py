@@ -41,27 +41,6 @@ class TruthAt:
     """Inside the ground truth's time span."""
 
 
-METRIC_KEYS = (
-    "frames",
-    "frames_with_pose",
-    "localizer_success_rate",
-    "rmse_east_m",
-    "rmse_north_m",
-    "rmse_along_m",
-    "rmse_cross_m",
-    "rmse_horizontal_m",
-    "rmse_yaw_deg",
-    "max_horizontal_error_m",
-    "per_frame_ms_median",
-    "per_frame_ms_p95",
-    "nees_mean",
-    "localizer_rmse_along_m",
-    "localizer_rmse_cross_m",
-    "localizer_rmse_yaw_deg",
-)
-"""Keys every run's metrics.json holds (DESIGN.md; add freely, rename never)."""
-
-
 def _quat_yaw(q_wxyz: F64) -> F64:
     w, x, y, z = q_wxyz.T
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))

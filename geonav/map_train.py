@@ -328,7 +328,8 @@ def _train_ae(
 ) -> tuple[Path, dict[str, Any]]:
     try:
         from geonav.codes.autoencoder import PRESETS, Autoencoder
-        from geonav.codes.train import encode_torch, export_onnx, train_autoencoder
+        from geonav.codes.export import encode_torch, export_onnx
+        from geonav.codes.train import train_autoencoder
     except ImportError as exc:  # torch is the train extra
         raise InputError(
             f"training the autoencoder needs torch: pip install 'geonav[train]' ({exc})"

@@ -1,3 +1,3 @@
-"""Encoders (onnxruntime, PCA), the autoencoder and its training (torch)."""
+"""Encoders (onnxruntime, PCA), the autoencoder, its training and ONNX export (torch)."""
 
 from __future__ import annotations

@@ -152,14 +152,12 @@ PRESETS: dict[str, AutoencoderConfig] = {
     # Model selection by held-out retrieval of live views under the six lighting conditions
     # with sensor effects (see geonav.map_train), scored every 25 steps from the
     # initialisation on, stopping 4 scores after the best. Local contrast normalisation:
-    # with v / 255 inputs the trained codes collapsed under the camera's vignetting (turku,
-    # 200 live views, best match within 0.5 m: 97.5% clean but 14.5% vignetted after 100
-    # steps), with LCN they do not (96.5% for both at the start).
+    # with v / 255 inputs the trained codes collapse under the camera's vignetting, with
+    # LCN they do not.
     "cpu": _CPU,
     # For maps years older than the flight: the `cpu` recipe on edges (the locally
-    # normalised gradient magnitude; on the LEVIR-CD pairs it took PCA from 85% of the
-    # frames with a fix at 1.79 m RMSE to 94% at 1.28 m, see README), trained as a
-    # denoiser: each view relit under a random condition with sensor effects, tilted by
+    # normalised gradient magnitude, `geonav.codes.encoder.gradient_magnitude`), trained as
+    # a denoiser: each view relit under a random condition with sensor effects, tilted by
     # up to 0.3 deg (0.2 m on the ground at 40 m) and scaled by up to 3% (1.2 m of
     # altitude), reconstructing the clean view.
     "cpu-dates": replace(

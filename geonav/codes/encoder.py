@@ -26,7 +26,6 @@ from geonav.errors import InputError
 logger = logging.getLogger(__name__)
 
 F32 = npt.NDArray[np.float32]
-U8 = npt.NDArray[np.uint8]
 
 
 INPUT_NORMS = ("unit", "lcn", "grad")
@@ -70,8 +69,7 @@ def gradient_magnitude(
     Gaussian-weighted (`norm_sigma_px`) RMS of m plus `eps`, and GRAD_FULL_SCALE of that
     maps to 1. What survives years between two images of a place is mostly where the
     edges are (roads, kerbs, roof outlines, field borders), not their tone, contrast or
-    polarity: on the LEVIR-CD pairs, PCA on this input accepted 94% of the frames at
-    1.28 m RMSE, against 85% at 1.79 m on raw pixels (`geonav eval --pairs`).
+    polarity (`geonav eval --pairs` measures it against raw pixels).
     """
     g = cv2.GaussianBlur(x, (0, 0), sigma_px)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0)

@@ -1,3 +1,3 @@
-"""Cameras, the renderer of reference and live views, and appearance (lighting, sensor)."""
+"""Cameras, the renderer of reference and live views, lighting, sensor effects, augmentation."""
 
 from __future__ import annotations

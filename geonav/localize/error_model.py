@@ -195,11 +195,9 @@ VIEW_PAIR_DISTANCES_M = (0.0, 0.05, 0.1, 0.2, 0.4)
 VIEW_SHARED_MAX = 0.8
 """Most of a fix's error variance the coloured and view parts may carry together [-].
 What is left is white, and bounds how well the graph takes the difference of two
-consecutive fixes to measure the motion between them. On the PCA test world (pairs
-correlated 0.98 at the same pose, beta 0.81) a view part up to 0.98 let fix errors that
-changed along the path read as motion: the velocity erred, and once the gate refused
-the fixes the estimate drifted 5.4 m (with 20% wrong fixes: RMSE 0.79 m, against 0.44 m
-without the view part)."""
+consecutive fixes to measure the motion between them: with a view part near 1, fix errors
+that change along the path read as motion, the velocity errs, and once the gate refuses
+the fixes the estimate drifts."""
 
 
 def fit_view_model(

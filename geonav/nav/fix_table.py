@@ -47,7 +47,7 @@ class GrowingFixes:
         """Rows added so far, the forgotten ones included."""
         return self.first_row + self._n
 
-    def __getattr__(self, name: str) -> npt.NDArray[np.generic]:
+    def __getattr__(self, name: str) -> Any:
         cols = self.__dict__.get("_cols")
         if cols is not None and name in cols:
             return _Rows(cols[name][: self._n], self.first_row)

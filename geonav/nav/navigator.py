@@ -51,10 +51,10 @@ from factors.imu import ImuNoise
 from geonav.errors import GeonavError
 from geonav.geo.path import PathPolyline
 from geonav.localize.calibration_store import stored_calibration
-from geonav.localize.error_model import fix_kappa, turn_factor
 from geonav.localize.fixes import FixStatus, LocalizerFix
 from geonav.localize.localizer import Localizer
-from geonav.nav.events import AltitudeSample, ImuSample
+from geonav.nav.events import AltitudeSample, Event, ImuSample
+from geonav.nav.fix_model import FixModel, Scaled
 from geonav.nav.fuser import Fuser
 from geonav.nav.keyframe_factors import Keyframe
 from geonav.nav.nav_frame import NavFrame
@@ -66,18 +66,8 @@ logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 
-FIX_COLOURED_FRACTION = 0.9
-"""Correlated part of the fix error for maps calibrated without sequences [-]."""
-Scaled = tuple[FloatArray, float, float, float, float]
-"""A fix as the graph takes it: xy cov, yaw, yaw sigma, rho_prev, rho_view."""
 DITHER_SEED = 2024
 """Seed of the de-rotation dither (`NavigatorConfig.heading_dither_deg`)."""
-FIX_VIEW_LENGTH_M = 0.1
-"""Motion over which the view part of a fix's error decorrelates, for maps calibrated
-without view pairs [m]."""
-FIX_CORRELATION_M = 0.3
-"""Fix error correlation length for maps calibrated without sequences [m] (the lag-one
-correlation of fix errors half a metre apart is 0.1-0.4 on the demo and turku flights)."""
 
 
 def _ms(t0: float) -> float:
@@ -129,45 +119,9 @@ class Navigator:
         self.path = PathPolyline.from_world_xy(np.asarray(path_xy, dtype=np.float64))
         stations = refmap.grid.station_m
         self._s_lo, self._s_hi = float(stations[0]), float(stations[-1])
-        cal = stored_calibration(refmap)
-        self.cov_scale = cfg.cov_scale or (cal.cov_scale if cal is not None else 1.0)
-        yaw_cal = cal.yaw_var_scale if cal is not None else math.nan
         angles = tuple(float(a) for a in self.localizer.config.heading_angles_deg)
-        if cal is not None and cal.heading_angles_deg and cal.heading_angles_deg != angles:
-            logger.warning(
-                "%s: the heading variance scale was calibrated with the heading search %s "
-                "deg, this run searches %s deg: its yaw covariance may be off",
-                refmap.root,
-                ",".join(f"{a:g}" for a in cal.heading_angles_deg),
-                ",".join(f"{a:g}" for a in angles),
-            )
-        self.yaw_per_z_rad_per_m = math.nan
-        if cfg.heading_altitude_coupling and cal is not None:
-            k, given = cal.yaw_per_altitude_rad_per_m, cal.yaw_var_scale_given_altitude
-            if math.isfinite(k) and math.isfinite(given):
-                self.yaw_per_z_rad_per_m, yaw_cal = k, given
-        self.yaw_var_scale = cfg.yaw_var_scale or (yaw_cal if math.isfinite(yaw_cal) else 1.0)
-        model = (math.nan, math.nan, math.nan)
-        if cal is not None:
-            model = (
-                cal.decorrelation_along_per_m,
-                cal.decorrelation_cross_per_m,
-                cal.coloured_fraction,
-            )
-        if not all(math.isfinite(r) for r in model):  # calibrated before sequences were
-            model = (1.0 / FIX_CORRELATION_M, 1.0 / FIX_CORRELATION_M, FIX_COLOURED_FRACTION)
-        self.fix_decorrelation_per_m = cfg.fix_decorrelation_per_m or model[:2]
-        self.fix_coloured_fraction = cfg.fix_coloured_fraction or model[2]
-        self.turn_scale_rad = cal.turn_scale_rad if cal is not None else math.nan
-        view_cal = (cal.view_fraction, cal.view_length_m) if cal is not None else (0.0, math.nan)
-        self.fix_view_fraction = (
-            cfg.fix_view_fraction
-            if cfg.fix_view_fraction is not None
-            else (view_cal[0] if math.isfinite(view_cal[0]) else 0.0)
-        )
-        self.fix_view_length_m = cfg.fix_view_length_m or (
-            view_cal[1] if math.isfinite(view_cal[1]) and view_cal[1] > 0 else FIX_VIEW_LENGTH_M
-        )
+        self.model = FixModel.resolve(cfg, stored_calibration(refmap), angles, str(refmap.root))
+        """The fixes' error model: the map's calibration, resolved against the settings."""
         extrinsic = None
         if body_T_imu is not None:
             extrinsic = gtsam.Pose3(np.asarray(body_T_imu, dtype=np.float64).reshape(4, 4))
@@ -176,8 +130,8 @@ class Navigator:
             self._fix_z = (float(refmap.altitude_m), cfg.fix_z_sigma_m)
         fuse_cfg = replace(
             cfg.fuse,
-            fix_coloured_fraction=self.fix_coloured_fraction,
-            fix_view_fraction=self.fix_view_fraction,
+            fix_coloured_fraction=self.model.coloured_fraction,
+            fix_view_fraction=self.model.view_fraction,
         )
         self.fuser = Fuser(imu_noise, fuse_cfg, extrinsic, altitude, keep_graph)
         self.fixes = self.fuser.fixes
@@ -242,7 +196,7 @@ class Navigator:
         motion = self._motion(t_ns, pred)
         if motion is None:
             return None
-        a, c = self.fix_decorrelation_per_m
+        a, c = self.model.decorrelation_per_m
         return a * abs(motion[0]) + c * abs(motion[1])
 
     def _motion(self, t_ns: int, pred: Any | None) -> tuple[float, float] | None:
@@ -258,62 +212,17 @@ class Navigator:
         dc = dt * (-math.sin(tangent) * v[0] + math.cos(tangent) * v[1])
         return da, dc
 
-    def _kappa(self, x: float | None) -> float:
-        """`fix_kappa`, capped at `fix_inflation_max`; 1 for an unknown x."""
-        if x is None:
-            return 1.0
-        return min(self.config.fix_inflation_max, fix_kappa(x, self.fix_coloured_fraction))
-
-    def _scaled(
-        self, fix: LocalizerFix, x: float | None = None, moved_m: float | None = None
-    ) -> Scaled | None:
-        """The fix as the graph takes it (xy cov, yaw, yaw sigma, rho_prev, rho_view) or None.
-
-        None when it cannot be used. `x` is its decorrelation from the previous used fix
-        (`_decorrelation`), `moved_m` the predicted distance from it (None: unknown). The
-        view part of the error is chained with rho_view = exp(-moved / `view_length_m`)
-        (0 when unknown; NaN without the view model). The position covariance grows with
-        the de-rotation angle (`geonav.localize.calibration.turn_factor`). The position's
-        correlation is carried as an error state (rho_prev = min(exp(-x), `fix_rho_max`), 0
-        when unknown); the heading's variance is multiplied by the sum of the correlations
-        with its predecessors (`_kappa`).
-        """
-        cfg = self.config
-        kappa = self._kappa(x)
-        rho = 0.0 if x is None else min(cfg.fix_rho_max, math.exp(-x))
-        turn = turn_factor(float(fix.yaw_offset_rad), self.turn_scale_rad)
-        cov = turn * self.cov_scale * np.asarray(fix.cov_xy_m2, dtype=np.float64)
-        cov = 0.5 * (cov + cov.T)
-        w, v = np.linalg.eigh(cov)
-        if not np.all(np.isfinite(w)):
-            return None
-        cov = (v * np.maximum(w, cfg.min_std_m**2)) @ v.T
-        yaw, std_yaw = float(fix.yaw_rad), float(fix.std_yaw_rad)
-        if math.isfinite(yaw) and math.isfinite(std_yaw):
-            std_yaw = max(
-                cfg.min_std_yaw_rad,
-                std_yaw * math.sqrt(kappa * self.yaw_var_scale),
-            )
-        else:
-            yaw, std_yaw = math.nan, math.nan
-        rho_view = math.nan
-        if self.fix_view_fraction > 0:
-            rho_view = 0.0
-            if moved_m is not None:
-                rho_view = min(cfg.fix_view_rho_max, math.exp(-moved_m / self.fix_view_length_m))
-        return cov, yaw, std_yaw, rho, rho_view
-
     def _consistent(self, a: LocalizerFix, b: LocalizerFix) -> bool:
         """Could the vehicle have been at fix a and then at fix b?"""
         dt = abs(b.t_ns - a.t_ns) * 1e-9
-        sa = float(np.sqrt(np.max(np.diag(a.cov_xy_m2)) * self.cov_scale))
-        sb = float(np.sqrt(np.max(np.diag(b.cov_xy_m2)) * self.cov_scale))
+        sa = float(np.sqrt(np.max(np.diag(a.cov_xy_m2)) * self.model.cov_scale))
+        sb = float(np.sqrt(np.max(np.diag(b.cov_xy_m2)) * self.model.cov_scale))
         d = float(np.hypot(*(a.world_xy - b.world_xy)))
         return d <= self.config.max_speed_mps * dt + 3.0 * (sa + sb) + 1.0
 
     # -- events ---------------------------------------------------------------------------------
 
-    def feed(self, event: ImuSample | AltitudeSample | CameraFrame) -> list[NavFrame]:
+    def feed(self, event: Event) -> list[NavFrame]:
         """Take one sensor event; returns the frames whose pose became known, in time order.
 
         Raises:
@@ -404,9 +313,9 @@ class Navigator:
         scaled = None
         if nf.fix is not None and nf.fix.status is FixStatus.OK:
             x = self._decorrelation(t_ns, pred)
-            nf.fix_inflation = self._kappa(x)
+            nf.fix_inflation = self.model.kappa(x)
             motion = self._motion(t_ns, pred)
-            scaled = self._scaled(nf.fix, x, None if motion is None else math.hypot(*motion))
+            scaled = self.model.scaled(nf.fix, x, None if motion is None else math.hypot(*motion))
 
         # 4. factors and update
         ta = time.perf_counter()
@@ -447,7 +356,7 @@ class Navigator:
 
     def _add_fix(self, fix: LocalizerFix, scaled: Scaled) -> int:
         cov, yaw, std_yaw, rho, rho_view = scaled
-        k = self.yaw_per_z_rad_per_m
+        k = self.model.yaw_per_z_rad_per_m
         return self.fixes.append(
             fix.t_ns,
             fix.world_xy,
@@ -480,7 +389,7 @@ class Navigator:
             assert nf.fix is not None  # noqa: S101
             if held is not None and held.fix is not None and self._consistent(held.fix, nf.fix):
                 first = held
-                row0 = self._add_fix(first.fix, self._scaled(first.fix))  # type: ignore[arg-type]
+                row0 = self._add_fix(first.fix, self.model.scaled(first.fix))  # type: ignore[arg-type]
                 self._waiting[first.t_ns] = first
                 out += self._store(fuser.push(first.t_ns, row0))
                 row = self._add_fix(nf.fix, scaled)
@@ -541,6 +450,16 @@ class Navigator:
             return {}
         self.fuser.smooth(self._keyframes)
         return {kf.t_ns: kf for kf in self._keyframes}
+
+    @property
+    def cov_scale(self) -> float:
+        """Scale of the fixes' position covariance the graph takes [-]."""
+        return self.model.cov_scale
+
+    @property
+    def yaw_var_scale(self) -> float:
+        """Scale of the fixes' heading variance the graph takes [-]."""
+        return self.model.yaw_var_scale
 
     @property
     def recoveries(self) -> list[str]:

@@ -22,17 +22,26 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Any
+import time
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
 
 import gtsam
 import numpy as np
 import numpy.typing as npt
+from gtsam.symbol_shorthand import B, E, V, W, X
 
 from factors.alignment import imu_informative, solve_heading, track_heading
+from factors.backend import BatchBackend
+from factors.imu import bias_prior_factor
+from factors.kernel_pose import chi2_quantile
 from geonav.errors import GeonavError
 from geonav.nav.config import AlignmentConfig
 from geonav.nav.keyframe_factors import Keyframe
 from geonav.records import Alignment
+
+if TYPE_CHECKING:
+    from geonav.nav.fuser import Fuser
 
 logger = logging.getLogger(__name__)
 
@@ -134,4 +143,125 @@ def align(
         method=method,
         static=static,
         gyro_bias_radps=gyro_bias,
+    )
+
+
+def _guess(
+    fuser: Fuser,
+    kfs: list[Keyframe],
+    rot: gtsam.Rot3,
+    al: Alignment,
+    bias0: gtsam.imuBias.ConstantBias,
+) -> tuple[gtsam.Values, list[gtsam.NavState]]:
+    """Initial values of the buffered keyframes: the IMU prediction from (rot, al)."""
+    state = gtsam.NavState(gtsam.Pose3(rot, al.world_t_body), al.velocity_world_mps)
+    guess, states = gtsam.Values(), []
+    for k, kf in enumerate(kfs):
+        if kf.pim is not None:
+            state = kf.pim.predict(state, bias0)
+        guess.insert(fuser.factors.values(k, state, bias0))
+        states.append(state)
+    return guess, states
+
+
+def start_up(fuser: Fuser, kfs: list[Keyframe], al: Alignment) -> Alignment:
+    """Solve the fuser's buffered keyframes with LM, then feed them to its online back end.
+
+    LM starts from the aligned heading; unless the heading came with the first fix and
+    while the solution's cost is not consistent (above the 99.99% chi-square bound of
+    its residual dimensions), it starts again from headings 30 deg apart (the prior
+    stays at the aligned one) and the lowest cost wins: a heading from two fixes, or from
+    motion with a turn between them, can be far off, and LM finds the nearest minimum.
+
+    Returns:
+        The alignment with the start-up solution's initial attitude and velocity.
+    """
+    acfg = fuser.cfg.alignment
+    rot = gtsam.Rot3(al.world_R_body)
+    priors = gtsam.NonlinearFactorGraph()
+    rp = acfg.roll_pitch_sigma if al.static else acfg.moving_roll_pitch_sigma
+    sigmas = [rp, rp, al.yaw_sigma] + [acfg.position_sigma_m] * 2 + [acfg.z_sigma_m]
+    priors.add(
+        gtsam.PriorFactorPose3(
+            X(0),
+            gtsam.Pose3(rot, al.world_t_body),
+            gtsam.noiseModel.Diagonal.Sigmas(np.array(sigmas)),
+        )
+    )
+    priors.add(
+        gtsam.PriorFactorVector(
+            V(0),
+            al.velocity_world_mps,
+            gtsam.noiseModel.Isotropic.Sigma(3, al.velocity_sigma_mps),
+        )
+    )
+    bias0 = gtsam.imuBias.ConstantBias(np.zeros(3), al.gyro_bias_radps)
+    priors.add(bias_prior_factor(B(0), fuser.noise, bias0))
+    _, states = _guess(fuser, kfs, rot, al, bias0)
+    graph = gtsam.NonlinearFactorGraph(priors)
+    factors: list[tuple[gtsam.NonlinearFactorGraph, gtsam.NonlinearFactorGraph]] = []
+    for k, kf in enumerate(kfs):
+        fk = fuser.factors.keyframe(k, kf, states[k].attitude(), with_fix=True)
+        alt = fuser.factors.stream_altitude(k, kf)
+        kf.accepted = kf.fix >= 0
+        if kf.accepted:
+            fuser.last_accepted_ns = kf.t_ns
+        factors.append((fk, alt))
+        graph.push_back(fk)
+        graph.push_back(alt)
+    # The cost a consistent solution stays under: chi-square of the residual dimensions.
+    dof = sum(graph.at(i).dim() for i in range(graph.size())) - 15 * len(kfs)
+    consistent = 0.5 * chi2_quantile(0.9999, max(1, dof))
+    best: tuple[float, float, BatchBackend] | None = None
+    offsets = [0.0] if al.method == "fix_yaw" else [math.radians(d) for d in range(0, 360, 30)]
+    for offset in offsets:
+        guess, _ = _guess(fuser, kfs, gtsam.Rot3.Rz(offset).compose(rot), al, bias0)
+        lm = BatchBackend(fuser.cfg.batch)
+        lm.add(graph, guess)
+        lm.update()
+        cost = graph.error(lm.estimate())
+        if best is None or cost < best[0] - 1e-9:
+            best = (cost, offset, lm)
+        if best[0] <= consistent:
+            break
+    assert best is not None  # noqa: S101
+    cost, offset, lm = best
+    solved = lm.estimate()
+    logger.info(
+        "start-up: %d keyframes solved from a heading offset of %.0f deg (cost %.1f, "
+        "consistent below %.1f)",
+        len(kfs),
+        math.degrees(offset),
+        cost,
+        consistent,
+    )
+    # The buffered keyframes are reported as solved together at start-up (all of their
+    # fixes known), then fed to the online back end in order.
+    for k, kf in enumerate(kfs):
+        kf.state = gtsam.NavState(solved.atPose3(X(k)), solved.atVector(V(k)))
+        kf.bias = solved.atConstantBias(B(k))
+        kf.cov_pose = lm.marginal_covariance(X(k))
+        kf.cov_vel = lm.marginal_covariance(V(k))
+    for k, kf in enumerate(kfs):
+        t_start = time.perf_counter()
+        values = gtsam.Values()
+        values.insert(X(k), solved.atPose3(X(k)))
+        values.insert(V(k), solved.atVector(V(k)))
+        values.insert(B(k), solved.atConstantBias(B(k)))
+        if k in fuser.factors.e_keys:
+            values.insert(E(k), solved.atVector(E(k)))
+        if k in fuser.factors.w_keys:
+            values.insert(W(k), solved.atVector(W(k)))
+        fk = gtsam.NonlinearFactorGraph(factors[k][0])
+        if k == 0:
+            fk.push_back(priors)
+        fuser.keep(k, kf, fk, factors[k][1])
+        fk.push_back(factors[k][1])
+        fuser.backend.add(fk, values, fuser.factors.stamps(k, kf.t_ns))
+        fuser.backend.update()
+        kf.step_ms = (time.perf_counter() - t_start) * 1e3
+    return replace(
+        al,
+        world_R_body=solved.atPose3(X(0)).rotation().matrix(),
+        velocity_world_mps=np.asarray(solved.atVector(V(0)), dtype=np.float64),
     )

@@ -1,4 +1,4 @@
-"""Reading and validating flight folders (the EuRoC/ASL layout of `flight_format`).
+"""Reading and validating flight folders (the EuRoC/ASL layout of `replay.flight.format`).
 
 `Flight.open` checks every stream line by line without keeping the samples in
 memory (only their timestamps; `replay.flight.streams`): out-of-order or duplicate

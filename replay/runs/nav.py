@@ -170,12 +170,11 @@ def _run(
     imu = flight.read_imu()
     altitude = flight.read_altitude()
     gt = flight.read_ground_truth() if flight.has_ground_truth else None
-    localizer: Localizer | WrongFixLocalizer = Localizer(
-        refmap, config=cfg.localizer, threads=threads
-    )
+    base = Localizer(refmap, config=cfg.localizer, threads=threads)
+    localizer: Localizer | WrongFixLocalizer = base
     if faults.wrong_fix_fraction > 0:
         stations = refmap.grid.station_m
-        localizer = WrongFixLocalizer(localizer, faults, (float(stations[0]), float(stations[-1])))
+        localizer = WrongFixLocalizer(base, faults, (float(stations[0]), float(stations[-1])))
     nav = Navigator(
         refmap,
         flight.imu_noise(),

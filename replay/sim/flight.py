@@ -44,7 +44,7 @@ class SimConfig:
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     """The flight itself (speed, wander, duration); altitude and heading come from the map."""
     imu_preset: str = "adis16448"
-    """Named IMU noise model (`replay.sim.trajectory.IMU_PRESETS`); "none" for a perfect IMU."""
+    """Named IMU noise model (`replay.sim.imu.IMU_PRESETS`); "none" for a perfect IMU."""
     imu_rate_hz: float = 200.0
     """IMU rate [Hz]."""
     camera_rate_hz: float = 10.0

@@ -137,8 +137,6 @@ class RerunRecorder:
         self._last_fused_xy: FloatArray | None = None
         self._closed = False
 
-    # -- static -------------------------------------------------------------------------
-
     def _style(self) -> None:
         log = self.rec.log
         for path, names in ((P.IMU_GYRO, ["x", "y", "z"]), (P.IMU_ACCEL, ["x", "y", "z"])):
@@ -253,8 +251,6 @@ class RerunRecorder:
                 indexes=[rr.TimeColumn(P.TIMELINE_TIME, timestamp=times)],
                 columns=rr.Scalars.columns(scalars=blocks(values)),
             )
-
-    # -- per frame ----------------------------------------------------------------------
 
     def log_frame(
         self,
@@ -476,8 +472,6 @@ class RerunRecorder:
                 self.rec.log(P.HEATMAP_WEIGHTS, rr.Image(heat, magnification_filter="Nearest"))
                 logged = True
         return logged
-
-    # -- end ----------------------------------------------------------------------------
 
     def close(self) -> None:
         """Flush and close the file (idempotent)."""

@@ -59,7 +59,7 @@ def test_yaw_errors_wrap_and_masks_and_prefixes_apply() -> None:
     assert np.allclose(wrap([3 * math.pi, -math.pi]), [math.pi, math.pi])
 
 
-def test_nees_of_a_consistent_estimate_is_near_two() -> None:
+def test_nees_of_a_consistent_estimate_is_inside_the_chi2_band() -> None:
     gt = _north_flight(2001)
     tr = truth_at(gt, gt.t_ns)
     rng = np.random.default_rng(0)

@@ -18,11 +18,8 @@ torch = pytest.importorskip("torch")
 
 from geonav.codes.autoencoder import PRESETS, Autoencoder, AutoencoderConfig, loss_terms  # noqa: E402
 from geonav.codes.encoder import OnnxEncoder, preprocess  # noqa: E402
-from geonav.codes.train import (  # noqa: E402
-    encode_torch,
-    export_onnx,
-    train_autoencoder,
-)
+from geonav.codes.export import encode_torch, export_onnx  # noqa: E402
+from geonav.codes.train import train_autoencoder  # noqa: E402
 from geonav.map_train import split_train_val  # noqa: E402
 from tests.conftest import textured  # noqa: E402
 
@@ -224,7 +221,7 @@ def test_ddp_two_processes_on_gloo(tmp_path: Path) -> None:
 
 def test_whitened_export_matches_torch_and_whitens() -> None:
     from geonav.codes.encoder import fit_whitening
-    from geonav.codes.train import encode_torch, export_onnx
+    from geonav.codes.export import encode_torch, export_onnx
 
     torch.manual_seed(0)
     model = Autoencoder(PRESETS["tiny"]).eval()

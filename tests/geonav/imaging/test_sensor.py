@@ -43,8 +43,9 @@ def test_noise_std_matches_shot_plus_read_model(value_dn: int) -> None:
     )
     view = np.full((256, 256), value_dn, dtype=np.uint8)
     out = apply_sensor(view, effects, np.random.default_rng(7)).astype(float)
-    expected = math.sqrt(0.05 * value_dn + 2.0**2)
-    assert abs(out.std() - expected) < 0.2 * expected
+    # Rounding to whole DN adds a uniform error of variance 1/12 to the model's.
+    expected = math.sqrt(0.05 * value_dn + 2.0**2 + 1 / 12)
+    assert out.std() == pytest.approx(expected, rel=0.02)  # 65,536 pixels: SE 0.3%
     assert abs(out.mean() - value_dn) < 0.1
 
 

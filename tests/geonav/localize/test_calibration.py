@@ -28,7 +28,9 @@ def pca_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def test_calibration_is_stored_and_makes_the_nees_right(pca_map: Path) -> None:
+def test_calibration_is_stored_and_brings_the_nees_of_fresh_views_within_0_8_to_5(
+    pca_map: Path,
+) -> None:
     m = ReferenceMap.open(pca_map)
     try:
         cal = stored_calibration(m)

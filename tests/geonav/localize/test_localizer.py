@@ -43,7 +43,7 @@ def test_a_view_off_the_map_altitude_localizes_when_its_altitude_is_given(
     assert a.scale == 1.0 and np.allclose(a.world_xy, loc.localize(live, 10.0).world_xy)
 
 
-def test_localizer_end_to_end(refmap: ReferenceMap) -> None:
+def test_a_view_between_references_is_found_within_one_grid_step(refmap: ReferenceMap) -> None:
     loc = Localizer(refmap)
     path = PathPolyline.from_world_xy(refmap.manifest["path"]["world_xy"])
     s_true, lat, dyaw = 12.25, 0.6, math.radians(2.3)  # between references, turned

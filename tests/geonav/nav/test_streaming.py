@@ -70,7 +70,7 @@ def test_online_fix_fuser_holds_bounded_state_over_a_simulated_hour() -> None:
     stream.finish()
     assert n_keyframes >= 3598
     assert last_error_m < 1.5
-    assert len(held) == 6
+    assert len(held) == 5  # at 10, 20, ..., 50 min
     # At most the samples since the last keyframe (1 s at 50 Hz), one fix row, no keys.
     assert all(n_imu <= IMU_HZ + 2 and n_fix <= 1 and n_keys == 0 for n_imu, n_fix, n_keys in held)
     assert fuser.graph.size() == 0  # nothing kept for smoothing

@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geonav.evaluate import METRIC_KEYS
 from geonav.geo.ortho import Orthophoto
 from geonav.geo.path import PathPolyline
 from geonav.geo.waypoints import read_waypoints
@@ -22,6 +21,7 @@ from geonav.world.build import write_world
 from replay.flight.reader import Flight
 from replay.sim.flight import SimConfig, simulate_flight
 from replay.sim.trajectory import TrajectoryConfig
+from tests.replay.runs.contract import METRIC_KEYS
 
 GEONAV = [sys.executable, "-m", "replay.cli"]
 

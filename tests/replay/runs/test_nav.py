@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geonav.evaluate import METRIC_KEYS, truth_at
+from geonav.evaluate import truth_at
 from geonav.geo.ortho import Orthophoto
 from geonav.geo.path import PathPolyline
 from geonav.geo.waypoints import read_waypoints
@@ -40,6 +40,7 @@ from replay.runs.report import read_nav_frames
 from replay.sim.flight import SimConfig, simulate_flight
 from replay.sim.trajectory import TrajectoryConfig
 from replay.viz import rerun_paths as P
+from tests.replay.runs.contract import METRIC_KEYS
 
 GEONAV = [sys.executable, "-m", "replay.cli"]
 

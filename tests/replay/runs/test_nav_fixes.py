@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geonav.evaluate import METRIC_KEYS
 from replay.flight.format import AltitudeInfo, FlightMeta, FlightWriter, ImuInfo
 from replay.flight.tum import read_tum
 from replay.runs.nav_fixes import nav_fixes
 from replay.sim.flight import quat_wxyz_from_R
+from tests.replay.runs.contract import METRIC_KEYS
 
 T0 = 1_403_636_579_758_555_392  # a EuRoC-like epoch [ns]
 FIX_SIGMA_M = 1.0
