@@ -50,7 +50,8 @@ def main() -> int:
     args = ap.parse_args()
     import torch
 
-    from geonav.codes.autoencoder import PRESETS, Autoencoder
+    from geonav.codes.autoencoder import Autoencoder
+    from geonav.codes.config import PRESETS
     from geonav.codes.export import export_onnx
 
     torch.set_num_threads(2)

@@ -175,6 +175,15 @@ def _rotate(rotvec: FloatArray, v: FloatArray) -> FloatArray:
     return out
 
 
+def _three(v: npt.ArrayLike) -> list[float]:
+    """A 3-vector as Python floats."""
+    arr = v if isinstance(v, np.ndarray) and v.dtype == np.float64 else np.asarray(v, np.float64)
+    if arr.shape != (3,):
+        raise ValueError(f"expected a 3-vector, got shape {arr.shape}")
+    out: list[float] = arr.tolist()
+    return out
+
+
 def _rotate_one(rotvec: list[float], v: list[float]) -> list[float]:
     """`_rotate` of one row, in scalars (the same operations in the same order)."""
     angle = math.sqrt(rotvec[0] * rotvec[0] + rotvec[1] * rotvec[1] + rotvec[2] * rotvec[2])
@@ -212,7 +221,7 @@ class ImuStream:
         self._t: list[int] = []
         self._gyro: list[list[float]] = []  # interval k, [t_k, t_k+1]: mean rate
         self._accel: list[list[float]] = []  # ... and mean specific force, turned back
-        self._newest: tuple[FloatArray, FloatArray] | None = None  # last sample's gyro, accel
+        self._newest: tuple[list[float], list[float]] | None = None  # last gyro, accel
         if np.size(t_ns):
             if np.size(t_ns) < 2:
                 raise ValueError(f"need >= 2 samples, got {np.size(t_ns)}")
@@ -250,7 +259,7 @@ class ImuStream:
             self._gyro.extend(gyro_mid.tolist())
             self._accel.extend(_rotate(half, accel_mid).tolist())
         self._t.extend(int(v) for v in t)
-        self._newest = (g[-1].copy(), a[-1].copy())
+        self._newest = (g[-1].tolist(), a[-1].tolist())
 
     def append(self, t_ns: int, gyro_radps: npt.ArrayLike, accel_mps2: npt.ArrayLike) -> None:
         """Append one sample, later than the newest one (`extend` of one row, in scalars).
@@ -258,21 +267,21 @@ class ImuStream:
         Raises:
             ValueError: The time does not increase.
         """
-        g = [float(v) for v in np.asarray(gyro_radps, dtype=np.float64).reshape(3)]
-        a = [float(v) for v in np.asarray(accel_mps2, dtype=np.float64).reshape(3)]
+        g = _three(gyro_radps)
+        a = _three(accel_mps2)
         t_ns = int(t_ns)
         if self._newest is not None:
             t_prev = self._t[-1]
             if t_ns <= t_prev:
                 raise ValueError("IMU t_ns must increase strictly")
             g0, a0 = self._newest
-            gm = [0.5 * (g[i] + float(g0[i])) for i in range(3)]
-            am = [0.5 * (a[i] + float(a0[i])) for i in range(3)]
+            gm = [0.5 * (g[i] + g0[i]) for i in range(3)]
+            am = [0.5 * (a[i] + a0[i]) for i in range(3)]
             half_s = (t_ns - t_prev) * 0.5e-9
             self._gyro.append(gm)
             self._accel.append(_rotate_one([v * half_s for v in gm], am))
         self._t.append(t_ns)
-        self._newest = (np.array(g), np.array(a))
+        self._newest = (g, a)
 
     def drop_before(self, t_ns: int) -> None:
         """Forget the samples no span from `t_ns` on needs (those before the last <= t_ns)."""

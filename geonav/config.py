@@ -280,9 +280,7 @@ def _check_none(obj: Any, key: str) -> None:
         path = f"{key}.{f.name}" if key else f.name
         if value is None and f.init:
             default = (
-                f.default_factory()
-                if f.default_factory is not dataclasses.MISSING
-                else f.default
+                f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
             )
             if default is not None:
                 raise ValueError(

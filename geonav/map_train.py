@@ -122,7 +122,7 @@ def train_map(
     Args:
         map_dir: A map folder (`geonav map build`).
         encoder_kind: ``ae`` (the paper's autoencoder) or ``pca`` (the baseline).
-        preset: Autoencoder preset (`geonav.codes.autoencoder.PRESETS`).
+        preset: Autoencoder preset (`geonav.codes.config.PRESETS`).
         epochs: Override the preset's epochs.
         code_dtype: ``float16`` or ``int8``.
         workdir: Checkpoints go here (default: ``<MAP>.train`` beside the map).
@@ -327,7 +327,8 @@ def _train_ae(
     code_dim: int | None = None,
 ) -> tuple[Path, dict[str, Any]]:
     try:
-        from geonav.codes.autoencoder import PRESETS, Autoencoder
+        from geonav.codes.autoencoder import Autoencoder
+        from geonav.codes.config import PRESETS
         from geonav.codes.export import encode_torch, export_onnx
         from geonav.codes.train import train_autoencoder
     except ImportError as exc:  # torch is the train extra

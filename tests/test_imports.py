@@ -23,7 +23,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("replay", "geonav", "factors")
 """The three packages, top of the stack first: each may import only those after it."""
-KNOWN_MODULE_CYCLE_EDGES: frozenset[tuple[str, str]] = frozenset()
 """Edges of module circles being removed in parallel work, left out of the circle check.
 
 NOTE(coordinator): remove an entry once its circle is gone; the list should end empty."""
@@ -165,12 +164,10 @@ def _group(module: str) -> str:
     return ".".join(parts[:2]) if len(parts) > 2 else module
 
 
-def _graph(
-    edges: Iterable[tuple[str, str]], skip: frozenset[tuple[str, str]] = frozenset()
-) -> dict[str, set[str]]:
+def _graph(edges: Iterable[tuple[str, str]]) -> dict[str, set[str]]:
     graph: dict[str, set[str]] = defaultdict(set)
     for a, b in edges:
-        if a != b and (a, b) not in skip:
+        if a != b:
             graph[a].add(b)
     return graph
 
@@ -223,7 +220,7 @@ def test_the_parse_sees_every_package_and_the_imports_inside_functions() -> None
 
 
 def test_no_circle_between_modules() -> None:
-    circles = _circles(_graph(_module_edges(), KNOWN_MODULE_CYCLE_EDGES))
+    circles = _circles(_graph(_module_edges()))
     assert circles == [], f"modules that import each other in a circle: {circles}"
 
 

@@ -28,7 +28,8 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from geonav.codes.autoencoder import Autoencoder, AutoencoderConfig, loss_terms
+from geonav.codes.autoencoder import Autoencoder, loss_terms
+from geonav.codes.config import AutoencoderConfig
 from geonav.codes.encoder import preprocess
 from geonav.imaging.augment import augment_views
 

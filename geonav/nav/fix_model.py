@@ -142,7 +142,7 @@ class FixModel:
         (`_decorrelation`), `moved_m` the predicted distance from it (None: unknown). The
         view part of the error is chained with rho_view = exp(-moved / `view_length_m`)
         (0 when unknown; NaN without the view model). The position covariance grows with
-        the de-rotation angle (`geonav.localize.calibration.turn_factor`). The position's
+        the de-rotation angle (`geonav.localize.error_model.turn_factor`). The position's
         correlation is carried as an error state (rho_prev = min(exp(-x), `fix_rho_max`), 0
         when unknown); the heading's variance is multiplied by the sum of the correlations
         with its predecessors (`_kappa`).

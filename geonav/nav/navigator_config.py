@@ -77,7 +77,7 @@ class NavigatorConfig:
     """Largest correlation of a fix's view state with the previous one [-]."""
     fix_inflation_max: float = 50.0
     """Largest factor on a fix's heading variance for its correlation with its predecessors
-    (`geonav.localize.calibration.fix_kappa`) [-]."""
+    (`geonav.localize.error_model.fix_kappa`) [-]."""
     scale_to_map_altitude: bool = True
     """Magnify each live image by the predicted altitude over the map's before localizing
     it (`Localizer.localize`'s `altitude_m`): a view from 0.5 m higher at 40 m is 1.25%

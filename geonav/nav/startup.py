@@ -24,7 +24,7 @@ import logging
 import math
 import time
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -39,9 +39,6 @@ from geonav.errors import GeonavError
 from geonav.nav.config import AlignmentConfig
 from geonav.nav.keyframe_factors import Keyframe
 from geonav.records import Alignment
-
-if TYPE_CHECKING:
-    from geonav.nav.fuser import Fuser
 
 logger = logging.getLogger(__name__)
 
@@ -147,7 +144,7 @@ def align(
 
 
 def _guess(
-    fuser: Fuser,
+    fuser: Any,
     kfs: list[Keyframe],
     rot: gtsam.Rot3,
     al: Alignment,
@@ -164,10 +161,12 @@ def _guess(
     return guess, states
 
 
-def start_up(fuser: Fuser, kfs: list[Keyframe], al: Alignment) -> Alignment:
+def start_up(fuser: Any, kfs: list[Keyframe], al: Alignment) -> Alignment:
     """Solve the fuser's buffered keyframes with LM, then feed them to its online back end.
 
-    LM starts from the aligned heading; unless the heading came with the first fix and
+    `fuser` is the `geonav.nav.fuser.Fuser` (typed loosely: the fuser calls this, and a
+    module imports the other one way only). LM starts from the aligned heading; unless the
+    heading came with the first fix and
     while the solution's cost is not consistent (above the 99.99% chi-square bound of
     its residual dimensions), it starts again from headings 30 deg apart (the prior
     stays at the aligned one) and the lowest cost wins: a heading from two fixes, or from

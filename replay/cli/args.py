@@ -46,22 +46,10 @@ def progress(args: argparse.Namespace) -> bool:
 
 
 def preset_names() -> list[str]:
-    """The autoencoder presets, `sorted(geonav.codes.autoencoder.PRESETS)` (imports torch)."""
-    from geonav.codes.autoencoder import PRESETS
+    """The autoencoder presets, `sorted(geonav.codes.config.PRESETS)` (no torch)."""
+    from geonav.codes.config import PRESETS
 
     return sorted(PRESETS)
-
-
-def preset(text: str) -> str:
-    """A name of the autoencoder presets.
-
-    Checked here rather than with ``choices``: argparse reads the choices to format any
-    help, and the presets' module imports torch, which --help must not pay for.
-    """
-    names = preset_names()
-    if text not in names:
-        raise argparse.ArgumentTypeError(f"expected one of {names}, got {text!r}")
-    return text
 
 
 # -- argument types -----------------------------------------------------------------------------

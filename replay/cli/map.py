@@ -20,7 +20,6 @@ from replay.cli.args import (
     non_negative,
     positive,
     positive_int,
-    preset,
     preset_names,
     progress,
 )
@@ -242,10 +241,8 @@ def _add_train(msub: Any, common: argparse.ArgumentParser) -> None:
         algo,
         "--preset",
         key="preset",
-        type=preset,
-        metavar="PRESET",
-        help="autoencoder preset: cpu, paper, ... (geonav.codes.autoencoder.PRESETS) "
-        "(default: %(default)s)",
+        choices=preset_names(),
+        help="autoencoder preset (geonav.codes.config.PRESETS) (default: %(default)s)",
     )
     TRAIN.option(
         algo, "--epochs", key="epochs", type=positive_int, help="override the preset's epochs"

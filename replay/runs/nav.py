@@ -1,10 +1,11 @@
 """`geonav nav --map`: navigate a flight with the localizer in the loop, online or offline.
 
-`nav_flight` drives a `geonav.nav.navigator.Navigator` over the flight's camera frames (the
-whole IMU and altitude streams are given to it up front; the frames are read one at a
-time). Online, every frame's pose is what the fixed-lag smoother knew at that frame's
-time; offline, the same pass is smoothed by batch Levenberg-Marquardt at the end. The run
-folder gets
+`nav_flight` feeds a `geonav.nav.navigator.Navigator` the flight's sensor events in time
+order (`replay.flight.events.flight_events`: IMU and altitude samples, camera frames read
+one at a time), with the faults asked for injected on that stream
+(`replay.runs.faults`). Online, every frame's pose is what the fixed-lag smoother knew at
+that frame's time; offline, the same pass is smoothed by batch Levenberg-Marquardt at the
+end. The run folder gets
 
 - ``trajectory.tum``: the fused pose of every frame that has one (TUM, seconds);
 - ``track.geojson``: the same track as a GeoJSON LineString (WGS84 lon/lat when the map

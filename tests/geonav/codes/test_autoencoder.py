@@ -16,7 +16,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from geonav.codes.autoencoder import PRESETS, Autoencoder, AutoencoderConfig, loss_terms  # noqa: E402
+from geonav.codes.autoencoder import Autoencoder, loss_terms  # noqa: E402
+from geonav.codes.config import PRESETS, AutoencoderConfig  # noqa: E402
 from geonav.codes.encoder import OnnxEncoder, preprocess  # noqa: E402
 from geonav.codes.export import encode_torch, export_onnx  # noqa: E402
 from geonav.codes.train import train_autoencoder  # noqa: E402
@@ -199,7 +200,7 @@ def test_ddp_two_processes_on_gloo(tmp_path: Path) -> None:
             import torch
             sys.path.insert(0, {str(Path(__file__).resolve().parents[3])!r})
             from tests.geonav.codes.test_autoencoder import views_along_strip
-            from geonav.codes.autoencoder import PRESETS
+            from geonav.codes.config import PRESETS
             from geonav.codes.train import train_autoencoder
             torch.set_num_threads(1)
             views, _ = views_along_strip(6, 3)
