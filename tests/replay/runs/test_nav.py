@@ -82,7 +82,7 @@ def _errors(frames: list[NavFrame], flight: Path) -> tuple[np.ndarray, np.ndarra
     return np.hypot(*(xy - tr.world_xy).T), tr.valid
 
 
-def test_online_and_offline_beat_the_fixes_and_stay_consistent(
+def test_nav_runs_record_what_the_truth_says_and_offline_improves_on_online(
     world: tuple[Path, Path], tmp_path: Path
 ) -> None:
     m, flight = world
@@ -103,13 +103,14 @@ def test_online_and_offline_beat_the_fixes_and_stay_consistent(
     assert math.isclose(float(np.sqrt(np.mean(e**2))), on["rmse_horizontal_m"], rel_tol=1e-6)
     assert on["rmse_horizontal_m"] < 0.6 and on["rmse_yaw_deg"] < 1.0
     # The PCA fixes of this small world are biased for metres at a time (their errors
-    # stay correlated): fusion cannot average that away, but follows them closely, and
-    # smoothing does better than filtering. Measured: 0.433 m against fixes of 0.334 m
-    # (1.30) without the magnification to the map's altitude, 0.425 m against 0.304 m
-    # (1.40) with it: it sharpens the fixes more than the fused track.
-    assert on["rmse_horizontal_m"] < 0.5
-    assert on["rmse_horizontal_m"] < 1.5 * on["localizer_rmse_horizontal_m"]
+    # stay correlated): fusion cannot average that away and does not beat them here
+    # (measured 2026-12-20: 0.407 m online, 0.353 m offline, against fixes of 0.307 m),
+    # and its covariance is overconfident (NEES 5.2 online, 15.0 offline, 2 dof). The
+    # bounds below guard those figures; they do not claim consistency.
+    assert on["rmse_horizontal_m"] < 0.45
+    assert on["rmse_horizontal_m"] < 1.4 * on["localizer_rmse_horizontal_m"]
     assert off["rmse_horizontal_m"] < on["rmse_horizontal_m"]
+    assert on["nees_mean"] < 8.0 and off["nees_mean"] < 25.0
     assert on["localizer_success_rate"] > 0.8
     # NEES as reported is the NEES of the frames' own covariances.
     fr = read_nav_frames(online / "frames.jsonl")
@@ -210,7 +211,9 @@ def _heading_errors(frames: list[NavFrame], flight: Path, root: Path) -> np.ndar
     return e
 
 
-def test_the_heading_dither_is_subtracted(world: tuple[Path, Path], tmp_path: Path) -> None:
+def test_the_heading_dither_does_not_add_to_the_heading_error(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
     """Each frame's de-rotation is dithered by about `heading_dither_deg`, and the fix's
     heading includes the turn it was given: its errors do not grow by the dither."""
     m, flight = world
@@ -234,7 +237,9 @@ def test_the_heading_dither_is_subtracted(world: tuple[Path, Path], tmp_path: Pa
     assert rms[dither] < math.hypot(rms[0.0], 0.5 * dither), rms
 
 
-def test_the_rrd_is_real(world: tuple[Path, Path], tmp_path: Path) -> None:
+def test_the_rrd_holds_the_static_map_and_one_row_per_frame_of_each_stream(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
     from rerun.chunk import RrdReader
 
     m, flight = world

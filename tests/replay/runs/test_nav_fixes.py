@@ -109,7 +109,9 @@ def test_nav_fixes_writes_the_run_folder(flight: tuple[Path, Path, float], tmp_p
     assert cfg["mode"] == "online" and cfg["heading_init"]["method"] == "imu_motion"
 
 
-def test_cli_nav_offline(flight: tuple[Path, Path, float], tmp_path: Path) -> None:
+def test_cli_nav_offline_halves_the_fixes_error(
+    flight: tuple[Path, Path, float], tmp_path: Path
+) -> None:
     flight_dir, fixes, fix_rms = flight
     res = geonav(
         "nav",
