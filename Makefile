@@ -36,6 +36,7 @@ bench: $(STAMP)  ## benchmarks; each prints JSON
 	$(PY) bench/backend.py
 	$(PY) bench/kitti.py
 	$(PY) bench/nav.py
+	$(PY) bench/long_run.py
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .ruff_cache .mypy_cache
