@@ -4,7 +4,8 @@
 50 by default) and 1 Hz fixes of 0.5 m with a 0.01 rad heading, fed event by event to an online
 `geonav.nav.fix_stream.FixFuser` (``keyframe_dt_s`` 1 s). Per five simulated minutes: the
 fixes the gate rejected, the median and p99 of its squared distances (3 dof: a
-consistent gate has a median of 2.37), the worst position error, and resident memory.
+consistent gate has a median of 2.37), the worst position error, and the peak resident
+memory so far (flat when nothing grows).
 
 Usage::
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import resource
 import time
 
 import numpy as np
@@ -25,14 +27,6 @@ from geonav.nav.config import FuseConfig
 from geonav.nav.events import PositionFix
 from geonav.nav.fix_stream import FixFuser
 from replay.sim.circles import NOISE, circling, truth_xy
-
-
-def _rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return math.nan
 
 
 def main() -> None:
@@ -52,7 +46,7 @@ def main() -> None:
                 err = math.hypot(kf.state.pose().x() - tx, kf.state.pose().y() - ty)
                 rows.append((kf.t_ns * 1e-9, kf.accepted, kf.gate_d2, err))
         if isinstance(e, PositionFix) and e.t_ns % 300_000_000_000 == 0:
-            rss[int(e.t_ns * 1e-9)] = _rss_mb()
+            rss[int(e.t_ns * 1e-9)] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     stream.finish()
     arr = np.array(rows)
     windows = []
@@ -67,7 +61,7 @@ def main() -> None:
                 "gate_d2_median": float(np.median(d2)) if len(d2) else math.nan,
                 "gate_d2_p99": float(np.percentile(d2, 99)) if len(d2) else math.nan,
                 "max_error_m": float(arr[m, 3].max()),
-                "rss_mb": rss.get(lo + 300, math.nan),
+                "peak_rss_mb": rss.get(lo + 300, math.nan),
             }
         )
     out = {"duration_s": a.duration_s, "imu_hz": a.imu_hz, "wall_s": time.perf_counter() - t0}
