@@ -13,10 +13,11 @@ import logging
 import math
 from dataclasses import dataclass, fields
 
+import gtsam
 import numpy as np
 import numpy.typing as npt
 
-from replay.sim.trajectory import Trajectory
+from replay.sim.trajectory import GRAVITY_MPS2, Trajectory
 
 logger = logging.getLogger(__name__)
 
@@ -136,3 +137,57 @@ def simulate_imu(
     gyro = traj.omega_body(t_s) + bias_g + noise_g
     accel = traj.specific_force_body(t_s) + bias_a + noise_a
     return ImuSamples(t_ns, gyro, accel, bias_g, bias_a)
+
+
+def preintegrate_windows(
+    traj: Trajectory,
+    imu: ImuSamples,
+    window_s: float = 1.0,
+    remove_bias: bool = False,
+    start_frame_accel: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The simulator's own check: each window's end state predicted by GTSAM from the truth.
+
+    Each sub-interval [t_k, t_k+1] integrates the mean of samples k and k+1. GTSAM rotates
+    each step's accelerometer reading by the attitude at the step's start (first order in
+    dt); start_frame_accel rotates the mid-step reading into that frame first, which removes
+    the integrator's own O(dt) error and leaves only the simulator's.
+
+    Returns:
+        Position error (W, 3) [m, world], rotation error Log(R_true^T R_pred) (W, 3) [rad,
+        body], velocity error (W, 3) [m/s, world].
+    """
+    params = gtsam.PreintegrationParams.MakeSharedU(GRAVITY_MPS2)
+    params.setAccelerometerCovariance(1e-8 * np.eye(3))
+    params.setGyroscopeCovariance(1e-8 * np.eye(3))
+    params.setIntegrationCovariance(1e-8 * np.eye(3))
+    bias = gtsam.imuBias.ConstantBias()
+    pim = gtsam.PreintegratedImuMeasurements(params, bias)
+    gyro, accel = imu.gyro_radps, imu.accel_mps2
+    if remove_bias:
+        gyro, accel = gyro - imu.bias_gyro_radps, accel - imu.bias_accel_mps2
+    gyro_mid, accel_mid = 0.5 * (gyro[1:] + gyro[:-1]), 0.5 * (accel[1:] + accel[:-1])
+    dt_s = np.diff(imu.t_ns) * 1e-9
+    if start_frame_accel:
+        half_turn = [
+            gtsam.Rot3.Expmap(w * dt / 2).matrix() for w, dt in zip(gyro_mid, dt_s, strict=True)
+        ]
+        accel_mid = np.einsum("nij,nj->ni", np.array(half_turn), accel_mid)
+    rate_hz = 1e9 / float(np.median(np.diff(imu.t_ns)))
+    step = round(window_s * rate_hz)
+    starts = np.arange(0, len(imu.t_ns) - step, step)
+    t_s = imu.t_ns * 1e-9
+    rot = traj.world_R_body(t_s)
+    pos, vel = traj.world_t_body(t_s), traj.velocity_world(t_s)
+    errors = []
+    for k0 in starts:
+        pim.resetIntegration()
+        for k in range(k0, k0 + step):
+            pim.integrateMeasurement(accel_mid[k], gyro_mid[k], dt_s[k])
+        start = gtsam.NavState(gtsam.Rot3(rot[k0]), gtsam.Point3(*pos[k0]), vel[k0])
+        pred = pim.predict(start, bias)
+        k1 = k0 + step
+        rot_err = gtsam.Rot3.Logmap(gtsam.Rot3(rot[k1]).between(pred.attitude()))
+        errors.append((pred.position() - pos[k1], rot_err, pred.velocity() - vel[k1]))
+    p_err, r_err, v_err = (np.array(e) for e in zip(*errors, strict=True))
+    return p_err, r_err, v_err
