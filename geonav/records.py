@@ -333,6 +333,8 @@ class Alignment:
     """Whether the start looked static."""
     gyro_bias_radps: FloatArray
     """Initial gyro bias estimate (3,) [rad/s] (the static mean, else zero)."""
+    position_sigma_m: float = math.nan
+    """Sigma of the initial x, y prior [m]; NaN: the start-up settings' own."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -220,3 +220,51 @@ def localize_weights(
         if hi - lo > tol and (along[best] <= lo + tol or along[best] >= hi - tol):
             status = FixStatus.REJECTED_EDGE
     return KernelFix(status, xy, cov, cov_ac, tangent, best, cut, kept)
+
+
+NULL_VIEWS = 400
+"""Reference views whose best weight elsewhere makes the null (`null_peak_weight`)."""
+
+
+def null_peak_weight(
+    codes: npt.ArrayLike,
+    station_m: npt.ArrayLike,
+    far_m: float,
+    quantile: float,
+    n: int = NULL_VIEWS,
+    seed: int = 0,
+    margin: float = 0.0,
+) -> float:
+    """The `quantile` of the best weight a view gets from references that do not show it.
+
+    For up to `n` references (seeded), the largest inner product of its code with the
+    codes of the references at least `far_m` away along the path: what the kernel's
+    peak is when the live view shows somewhere else. NaN when no reference has one that
+    far (a path shorter than `far_m`).
+
+    Args:
+        codes: Unit-norm reference codes (K, D).
+        station_m: Their stations along the path (K,) [m].
+        far_m: How far along the path a reference must be to show other ground [m].
+        quantile: In (0, 1].
+        n: Most views sampled.
+        seed: Seed of the sample.
+        margin: Return q + margin (q - median) instead, q the quantile, median the
+            null's median.
+    """
+    y = np.asarray(codes, dtype=np.float32)
+    st = np.asarray(station_m, dtype=np.float64)
+    far_any = (st - st.min() >= far_m) | (st.max() - st >= far_m)
+    candidates = np.flatnonzero(far_any)
+    if not len(candidates):
+        return math.nan
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(candidates, min(n, len(candidates)), replace=False)
+    peaks = []
+    for chunk in np.array_split(idx, max(1, len(idx) // 100)):
+        w = y[chunk] @ y.T
+        far = np.abs(st[chunk][:, None] - st[None, :]) >= far_m
+        peaks.append(np.where(far, w, -np.inf).max(axis=1))
+    null = np.concatenate(peaks)
+    q = float(np.quantile(null, quantile))
+    return q + margin * (q - float(np.median(null)))

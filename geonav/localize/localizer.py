@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,7 @@ from geonav.localize.kernel import (
     localize_weights,
     nan_cov,
     nan_xy,
+    null_peak_weight,
     path_axes_R_world,
 )
 from geonav.refmap.store import ReferenceMap
@@ -67,7 +69,29 @@ class Localizer:
     ) -> None:
         self.refmap = refmap
         self.encoder = encoder if encoder is not None else refmap.encoder(threads=threads)
-        self.config = config or LocalizerConfig()
+        self.config = (config or LocalizerConfig()).for_map(
+            refmap.altitude_m, refmap.grid.config.spacing_m
+        )
+        """The settings, scaled to the map (`LocalizerConfig.for_map`), with the map's
+        null peak (`LocalizerConfig.null_quantile`) in `min_peak_weight`."""
+        self.null_peak_weight = math.nan
+        """The peak a fix must beat on this map (`LocalizerConfig.null_quantile` and
+        `null_margin`; NaN: not computed)."""
+        q = self.config.null_quantile
+        if q is not None and refmap.has_codes:
+            far = refmap.camera.footprint_m(refmap.altitude_m)[1]
+            self.null_peak_weight = null_peak_weight(
+                refmap.codes(),
+                refmap.grid.station_m,
+                far,
+                q,
+                margin=self.config.null_margin,
+            )
+            if math.isfinite(self.null_peak_weight):
+                self.config = replace(
+                    self.config,
+                    min_peak_weight=max(self.config.min_peak_weight, self.null_peak_weight),
+                )
         cam = refmap.camera
         self._hw = (cam.height_px, cam.width_px)
         path_xy = refmap.manifest.get("path", {}).get("world_xy")

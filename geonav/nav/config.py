@@ -82,7 +82,8 @@ class FuseConfig:
     """Chi-square gate of each fix against the prediction (online); None: no gate."""
     gate_reacquire_s: float = 3.0
     """When fixes keep coming but none passed the gate for this long, the estimate has
-    drifted off: the next fix is accepted without the robust loss, to re-acquire [s]."""
+    drifted off: the next fix (if `Fuser.push` allows it to re-acquire) is accepted
+    without the robust loss [s]."""
     altitude_sigma_m: float = 0.5
     """Sigma of one white altitude factor (noise and drift of the source) [m]: online, and
     offline without an offset state."""

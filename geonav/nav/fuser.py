@@ -246,7 +246,7 @@ class Fuser:
         cov = 0.5 * (cov + cov.T)  # GTSAM's marginals are symmetric to rounding only
         return cov[:n, :n]
 
-    def _step(self, k: int, prev: Keyframe, kf: Keyframe) -> None:
+    def _step(self, k: int, prev: Keyframe, kf: Keyframe, reacquire: bool = True) -> None:
         assert prev.state is not None and prev.bias is not None  # noqa: S101
         assert kf.pim is not None  # noqa: S101
         pred = kf.pim.predict(prev.state, prev.bias)
@@ -261,7 +261,7 @@ class Fuser:
             stale = (kf.t_ns - self.last_accepted_ns) * 1e-9 > self.cfg.gate_reacquire_s
             if res.accepted:
                 self.rejections = 0
-            elif stale and self.rejections >= 2:
+            elif reacquire and stale and self.rejections >= 2:
                 logger.warning(
                     "re-acquiring: the fix at %d ns is accepted without the robust loss after "
                     "%d rejected in a row (d2 %.1f)",
@@ -358,6 +358,7 @@ class Fuser:
         row: int,
         pim: gtsam.PreintegratedCombinedMeasurements | None = None,
         force: bool = False,
+        reacquire: bool = True,
     ) -> list[Keyframe]:
         """Add the keyframe at `t_ns` with fix `row` (-1: none).
 
@@ -366,6 +367,10 @@ class Fuser:
             row: The fix's row in the fix table, or -1.
             pim: The IMU since the previous keyframe (from `predict`), or None to integrate.
             force: Before start-up: align now with what there is (the last keyframe).
+            reacquire: The fix may pass over the gate when the gate has rejected every fix
+                for `FuseConfig.gate_reacquire_s` (the estimate drifted off). The
+                navigator allows it only for a fix a consensus of recent fixes agrees
+                with (`geonav.nav.integrity`).
 
         Returns:
             The keyframes solved by this call, in time order: this one once running; the
@@ -397,10 +402,52 @@ class Fuser:
             kf.step_ms = (time.perf_counter() - t_start) * 1e3
             return []
         assert self.last is not None  # noqa: S101
-        self._step(k, self.last, kf)
+        self._step(k, self.last, kf, reacquire)
         kf.step_ms = (time.perf_counter() - t_start) * 1e3
         self.last = kf
         return [kf]
+
+    def start_at(
+        self,
+        t_ns: int,
+        world_xy: npt.ArrayLike,
+        sigma_m: float,
+        yaw_rad: float,
+        yaw_sigma_rad: float,
+        z_m: float,
+    ) -> list[Keyframe]:
+        """Start from a given pose at `t_ns`, without a fix: the first keyframe, solved.
+
+        Roll and pitch come from gravity and the velocity is zero (at rest or hovering;
+        loose when the start does not look static); later keyframes are running at once.
+        """
+        if self.n_keyframes:
+            raise RuntimeError("start_at: the fuser has keyframes already")
+        self.begin(t_ns)
+        kf = Keyframe(int(t_ns), -1, None)
+        self.n_keyframes = 1
+        self.pending = [kf]
+        xy = np.asarray(world_xy, dtype=np.float64)
+        acfg = self.cfg.alignment
+        al = Alignment(
+            t_ns=int(t_ns),
+            aligned_t_ns=int(t_ns),
+            world_R_body=gtsam.Rot3.Ypr(yaw_rad, self._rp.pitch(), self._rp.roll()).matrix(),
+            world_t_body=np.array([xy[0], xy[1], z_m]),
+            velocity_world_mps=np.zeros(3),
+            yaw_sigma=float(yaw_sigma_rad),
+            velocity_sigma_mps=(
+                acfg.static_velocity_sigma_mps if self._static else acfg.moving_velocity_sigma_mps
+            ),
+            method="given",
+            static=self._static,
+            gyro_bias_radps=self._gyro_bias,
+            position_sigma_m=float(sigma_m),
+        )
+        self.alignment = start_up(self, self.pending, al)
+        out, self.pending = self.pending, []
+        self.last = out[-1]
+        return out
 
     def force_start(self) -> list[Keyframe]:
         """Before start-up: align with the buffered keyframes now (the end of a flight).

@@ -19,6 +19,20 @@ FloatArray = npt.NDArray[np.float64]
 NAV_RECORD_VERSION = 1
 """Version of `NavFrame.to_json`."""
 
+TRACKING = "tracking"
+"""Status: a fix was used within `geonav.nav.integrity.IntegrityConfig.coast_after_s`."""
+COASTING = "coasting"
+"""Status: no fix used for longer; the pose flies on the IMU, its covariance growing as the
+IMU's does, and the search still covers its 3-sigma reach."""
+SEARCHING = "searching"
+"""Status: no consistent start-up yet; the frame has no pose (or, reported later, the
+start-up solution's)."""
+LOST = "lost"
+"""Status: coasting so long that the search no longer covers the 3-sigma reach of the
+prediction; the pose is the IMU's, with its (large) covariance."""
+STATUSES = (TRACKING, COASTING, SEARCHING, LOST)
+"""Every status a frame can have (`NavFrame.status`)."""
+
 
 @dataclass(slots=True)
 class NavFrame:
@@ -39,7 +53,7 @@ class NavFrame:
     image: str = "ok"
     """``ok``, or why the frame has no image (``blackout`` when injected)."""
     fault: str = ""
-    """``wrong_fix`` where a wrong fix was injected."""
+    """``wrong_fix`` or ``biased_fix`` where such a fault was injected."""
     search: str = ""
     """How the window was chosen: ``prediction``, ``coarse``, ``start``, ``map``."""
     predicted_xy: FloatArray | None = None
@@ -62,6 +76,13 @@ class NavFrame:
     """Gyro bias estimate (3,) [rad/s]."""
     timings_ms: dict[str, float] = field(default_factory=dict)
     """Per-stage wall time of the online step: predict, localize, update, total [ms]."""
+    status: str = SEARCHING
+    """What the navigator knew at this frame's time: one of `STATUSES`."""
+    fix_check: str = ""
+    """Why a localizer fix with status OK was not used, when the navigator's integrity
+    checks said so (`geonav.nav.integrity`): ``no_consensus``, ``disagrees``,
+    ``start_disagrees``; ``gate`` when the chi-square gate against the prediction
+    rejected it; empty otherwise."""
 
     @property
     def has_pose(self) -> bool:
@@ -109,6 +130,8 @@ class NavFrame:
             "gate_d2": self.gate_d2,
             "fix_inflation": self.fix_inflation,
             "timings_ms": dict(self.timings_ms),
+            "status": self.status,
+            "fix_check": self.fix_check,
             "fix": None if self.fix is None else self.fix.to_json(),
         }
 
@@ -146,6 +169,10 @@ class NavFrame:
                 bias_accel_mps2=arr(d.get("bias_accel_mps2")),
                 bias_gyro_radps=arr(d.get("bias_gyro_radps")),
                 timings_ms={k: num(v) for k, v in d.get("timings_ms", {}).items()},
+                status=str(
+                    d.get("status", SEARCHING if d.get("world_T_body") is None else TRACKING)
+                ),
+                fix_check=str(d.get("fix_check", "")),
             )
         except (KeyError, TypeError, IndexError) as exc:
             raise ValueError(f"malformed nav record: {exc!r}") from None

@@ -51,13 +51,18 @@ from factors.imu import ImuNoise
 from geonav.errors import GeonavError
 from geonav.geo.path import PathPolyline
 from geonav.localize.calibration_store import stored_calibration
+from geonav.localize.config import map_scale
 from geonav.localize.fixes import FixStatus, LocalizerFix
 from geonav.localize.localizer import Localizer
 from geonav.nav.events import AltitudeSample, Event, ImuSample
 from geonav.nav.fix_model import FixModel, Scaled
 from geonav.nav.fuser import Fuser
+from geonav.nav.integrity import (
+    Innovations,
+)
 from geonav.nav.keyframe_factors import Keyframe
 from geonav.nav.nav_frame import NavFrame
+from geonav.nav.navigator_checks import NavigatorChecks
 from geonav.nav.navigator_config import NavigatorConfig, StartPose
 from geonav.records import CameraFrame
 from geonav.refmap.store import ReferenceMap
@@ -74,7 +79,7 @@ def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-class Navigator:
+class Navigator(NavigatorChecks):
     """Navigates a flight frame by frame against a reference map.
 
     It consumes sensor events one at a time (`feed`: `geonav.nav.events.ImuSample`,
@@ -125,6 +130,7 @@ class Navigator:
         extrinsic = None
         if body_T_imu is not None:
             extrinsic = gtsam.Pose3(np.asarray(body_T_imu, dtype=np.float64).reshape(4, 4))
+        self._map_altitude_m = float(refmap.altitude_m)
         self._fix_z = (math.nan, math.nan)
         if not altitude:
             self._fix_z = (float(refmap.altitude_m), cfg.fix_z_sigma_m)
@@ -133,18 +139,32 @@ class Navigator:
             fix_coloured_fraction=self.model.coloured_fraction,
             fix_view_fraction=self.model.view_fraction,
         )
-        self.fuser = Fuser(imu_noise, fuse_cfg, extrinsic, altitude, keep_graph)
+        self._fuser_args = (imu_noise, fuse_cfg, extrinsic, altitude, keep_graph)
+        self.fuser = Fuser(*self._fuser_args)
         self.fixes = self.fuser.fixes
         self.keep_graph = keep_graph
+        self._scale = (
+            map_scale(refmap.altitude_m, refmap.grid.config.spacing_m)
+            if cfg.localizer.scale_to_map
+            else 1.0
+        )
+        self._max_search_m = cfg.max_search_half_m * self._scale
+        self.innovations = Innovations(cfg.integrity)
+        """The recent fixes' innovations (`geonav.nav.integrity`)."""
+        self.startups_refused = 0
+        """Start-up solutions refused as inconsistent with their fixes."""
+        self._pre: list[NavFrame] = []  # searching: the frames of the consensus window
+        self._scaled: dict[int, Scaled] = {}  # searching: candidate fixes' scaled models
+        self._startup: dict[int, tuple[FloatArray, FloatArray]] = {}  # start-up fixes: xy, cov
         self._keyframes: list[Keyframe] = []  # all solved keyframes (offline only)
         self._waiting: dict[int, NavFrame] = {}  # pushed, not solved yet (start-up)
-        self._held: NavFrame | None = None  # the candidate first fix's frame
         self._frames: deque[CameraFrame] = deque()  # arrived, waiting for the IMU
         self._n_frames = 0  # camera frames arrived
         self.last_frame_ns: int | None = None
         """Time of the newest frame navigated (its localizer's `last_weights` are its)."""
         self._first_t_ns: int | None = None
         self._misses = 0  # frames without a usable fix since start / last fix
+        self._rejected = 0  # ... of them with a fix the checks or the gate refused
         self._dither_rng = np.random.default_rng(DITHER_SEED)
         self._last_pushed_ns: int | None = None
         self._last_fix: LocalizerFix | None = None  # the newest fix given to the graph
@@ -157,7 +177,7 @@ class Navigator:
     ) -> tuple[float, float, str, FloatArray | None, float, float]:
         """(station, search half length, how, predicted xy, along sigma, yaw offset)."""
         cfg = self.config
-        half = cfg.localizer.window_half_m
+        half = self.localizer.config.window_half_m
         whole = 0.5 * (self._s_hi - self._s_lo) + half
         middle = 0.5 * (self._s_lo + self._s_hi)
         if pred is not None:
@@ -168,6 +188,9 @@ class Navigator:
             u = np.array([math.cos(tangent), math.sin(tangent)])
             sigma = math.sqrt(max(0.0, float(u @ cov[0:2, 0:2] @ u)))
             reach = cfg.search_sigmas * sigma
+            widen = min(self._rejected // cfg.widen_after_frames, 10)
+            if widen:  # fixes rejected in a row: the search doubles, whatever the sigma
+                reach = max(reach, half * (2**widen - 1))
             offset = 0.0
             if cfg.derotate and math.sqrt(max(0.0, float(cov[2, 2]))) < cfg.derotate_max_sigma_rad:
                 rot = state.pose().rotation().matrix()
@@ -176,13 +199,13 @@ class Navigator:
                 offset = offset if abs(offset) <= cfg.derotate_max_rad else 0.0
             if reach + 1.0 <= half:
                 return station, half, "prediction", xy, sigma, offset
-            return station, min(cfg.max_search_half_m, reach + half), "coarse", xy, sigma, offset
+            return station, min(self._max_search_m, reach + half), "coarse", xy, sigma, offset
         if self.start is not None and self._misses < cfg.start_search_frames:
             xy = np.asarray(self.start.world_xy, dtype=np.float64)
             station = float(self.path.project(xy[None])[0][0])
             dt = 0.0 if self._first_t_ns is None else (t_ns - self._first_t_ns) * 1e-9
             reach = 3.0 * self.start.sigma_m + cfg.max_speed_mps * dt
-            return station, min(cfg.max_search_half_m, reach + half), "start", None, math.nan, 0.0
+            return station, min(self._max_search_m, reach + half), "start", None, math.nan, 0.0
         return middle, whole, "map", None, math.nan, 0.0
 
     # -- fixes --------------------------------------------------------------------------------
@@ -211,14 +234,6 @@ class Navigator:
         da = dt * (math.cos(tangent) * v[0] + math.sin(tangent) * v[1])
         dc = dt * (-math.sin(tangent) * v[0] + math.cos(tangent) * v[1])
         return da, dc
-
-    def _consistent(self, a: LocalizerFix, b: LocalizerFix) -> bool:
-        """Could the vehicle have been at fix a and then at fix b?"""
-        dt = abs(b.t_ns - a.t_ns) * 1e-9
-        sa = float(np.sqrt(np.max(np.diag(a.cov_xy_m2)) * self.model.cov_scale))
-        sb = float(np.sqrt(np.max(np.diag(b.cov_xy_m2)) * self.model.cov_scale))
-        d = float(np.hypot(*(a.world_xy - b.world_xy)))
-        return d <= self.config.max_speed_mps * dt + 3.0 * (sa + sb) + 1.0
 
     # -- events ---------------------------------------------------------------------------------
 
@@ -324,10 +339,11 @@ class Navigator:
         tm["total"] = _ms(t_start)
         nf.timings_ms = tm
         if nf.fix_used:
-            self._misses = 0
+            self._misses = self._rejected = 0
             self._last_used_ns = t_ns
         else:
             self._misses += 1
+            self._rejected += scaled is not None
         return sorted(out, key=lambda f: f.t_ns)
 
     def _bridge(self, t_ns: int) -> None:
@@ -377,46 +393,26 @@ class Navigator:
         pred: Any | None,
     ) -> list[NavFrame]:
         fuser = self.fuser
-        if fuser.n_keyframes == 0:  # no first fix yet: it must be confirmed by the next one
-            out: list[NavFrame] = []
-            held = self._held
-            if scaled is None:
-                if held is not None:
-                    out.append(held)
-                out.append(nf)
-                self._held = None
-                return out
-            assert nf.fix is not None  # noqa: S101
-            if held is not None and held.fix is not None and self._consistent(held.fix, nf.fix):
-                first = held
-                row0 = self._add_fix(first.fix, self.model.scaled(first.fix))  # type: ignore[arg-type]
-                self._waiting[first.t_ns] = first
-                out += self._store(fuser.push(first.t_ns, row0))
-                row = self._add_fix(nf.fix, scaled)
-                self._waiting[nf.t_ns] = nf
-                out += self._store(fuser.push(nf.t_ns, row))
-                self._last_fix = nf.fix
-                self._held = None
-                self._last_pushed_ns = nf.t_ns
-                return out
-            if held is not None:
-                out.append(held)
-            self._held = nf
-            return out
-        row = -1
+        if fuser.n_keyframes == 0:  # searching: no start-up consensus yet
+            return self._search(nf, scaled)
+        row, reacquire = -1, False
         if scaled is not None:
             assert nf.fix is not None  # noqa: S101
             if fuser.started:
+                ok, reacquire = self._agrees(nf, scaled, pred)
+            else:
+                ok = self._fits_startup(nf, scaled)
+            if ok:
                 row = self._add_fix(nf.fix, scaled)
-            else:  # buffering for start-up: no gate yet; agree with the last buffered fix
-                last = self._last_fix
-                if last is None or self._consistent(last, nf.fix):
-                    row = self._add_fix(nf.fix, scaled)
-        if row >= 0 and nf.fix is not None:
-            self._last_fix = nf.fix
         self._waiting[nf.t_ns] = nf
-        done = self._store(fuser.push(nf.t_ns, row, pred[2] if pred is not None else None))
+        was_started = fuser.started
+        pim = pred[2] if pred is not None else None
+        kfs = fuser.push(nf.t_ns, row, pim, reacquire=reacquire)
         self._last_pushed_ns = nf.t_ns
+        if not was_started:
+            return self._started(kfs) if fuser.started else []
+        done = self._store(kfs)
+        self._after_step(nf, pred)
         return done
 
     def finish(self) -> list[NavFrame]:
@@ -426,12 +422,11 @@ class Navigator:
         for the start-up get its solution of what there is, or are returned without a pose.
         """
         out = self._drain(final=True)
-        if self._held is not None:
-            out.append(self._held)
-            self._held = None
+        out += [self._release(f) for f in self._pre]
+        self._pre = []
         if self._waiting and not self.fuser.started and self.fuser.pending:
             try:
-                out += self._store(self.fuser.force_start())
+                out += self._started(self.fuser.force_start())
             except GeonavError as exc:
                 logger.warning("no start-up solution at the end of the flight: %s", exc)
         out += list(self._waiting.values())

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from geonav.localize.calibration_views import DEROTATE_SIGMA_DEG
 from geonav.localize.config import LocalizerConfig
 from geonav.nav.config import FuseConfig
+from geonav.nav.integrity import IntegrityConfig
 
 
 @dataclass(frozen=True, slots=True)
@@ -22,12 +23,23 @@ class StartPose:
     """Position in the world frame [m]."""
     sigma_m: float = 10.0
     """Standard deviation of each coordinate [m]."""
+    yaw_rad: float | None = None
+    """Initial heading (world, counter-clockwise from east) [rad]; None: unknown. With a
+    heading the navigator starts at the first frame on the IMU from this pose (at rest
+    or hovering: zero initial velocity), and takes fixes only once a consensus of them
+    agrees with the IMU's prediction; without one it waits for a start-up consensus."""
+    yaw_sigma_rad: float = math.radians(10.0)
+    """Standard deviation of `yaw_rad` [rad]."""
 
     def __post_init__(self) -> None:
         if not all(math.isfinite(v) for v in self.world_xy):
             raise ValueError(f"start position must be finite, got {self.world_xy}")
         if not (math.isfinite(self.sigma_m) and self.sigma_m > 0):
             raise ValueError(f"start sigma must be > 0, got {self.sigma_m}")
+        if self.yaw_rad is not None and not math.isfinite(self.yaw_rad):
+            raise ValueError(f"start heading must be finite, got {self.yaw_rad}")
+        if not (math.isfinite(self.yaw_sigma_rad) and self.yaw_sigma_rad > 0):
+            raise ValueError(f"start heading sigma must be > 0, got {self.yaw_sigma_rad}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,6 +50,8 @@ class NavigatorConfig:
     """The graph: back end, gate, robust loss, altitude, start-up."""
     localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
     """The kernel localizer (its window_half_m is the fine window)."""
+    integrity: IntegrityConfig = field(default_factory=IntegrityConfig)
+    """Which fixes are believed (consensus, agreement) and the frames' status."""
     cov_scale: float | None = None
     """Scale of the fixes' position covariance; None: the map's calibration (1 without)."""
     yaw_var_scale: float | None = None
@@ -49,7 +63,12 @@ class NavigatorConfig:
     search_sigmas: float = 3.0
     """Search the reference window out to this many predicted along-track sigmas [-]."""
     max_search_half_m: float = 150.0
-    """Longest half length of the coarse search [m]."""
+    """Longest half length of the coarse search [m], for the paper's map (times the map's
+    `geonav.localize.config.map_scale` when `localizer.scale_to_map`)."""
+    widen_after_frames: int = 20
+    """After this many localizer fixes refused in a row (by the integrity checks or the
+    gate; frames without a fix do not count) the searched stretch doubles, and again
+    after as many more, whatever the predicted sigma says [-]."""
     max_speed_mps: float = 25.0
     """Fastest the vehicle moves: start-up consistency and search growth [m/s]."""
     fix_decorrelation_per_m: tuple[float, float] | None = None
@@ -116,6 +135,8 @@ class NavigatorConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
+        if self.widen_after_frames < 1:
+            raise ValueError(f"widen_after_frames must be >= 1, got {self.widen_after_frames}")
         for name in ("cov_scale", "yaw_var_scale"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):

@@ -179,7 +179,8 @@ def start_up(fuser: Any, kfs: list[Keyframe], al: Alignment) -> Alignment:
     rot = gtsam.Rot3(al.world_R_body)
     priors = gtsam.NonlinearFactorGraph()
     rp = acfg.roll_pitch_sigma if al.static else acfg.moving_roll_pitch_sigma
-    sigmas = [rp, rp, al.yaw_sigma] + [acfg.position_sigma_m] * 2 + [acfg.z_sigma_m]
+    pos_sigma = al.position_sigma_m if math.isfinite(al.position_sigma_m) else acfg.position_sigma_m
+    sigmas = [rp, rp, al.yaw_sigma] + [pos_sigma] * 2 + [acfg.z_sigma_m]
     priors.add(
         gtsam.PriorFactorPose3(
             X(0),
@@ -212,7 +213,8 @@ def start_up(fuser: Any, kfs: list[Keyframe], al: Alignment) -> Alignment:
     dof = sum(graph.at(i).dim() for i in range(graph.size())) - 15 * len(kfs)
     consistent = 0.5 * chi2_quantile(0.9999, max(1, dof))
     best: tuple[float, float, BatchBackend] | None = None
-    offsets = [0.0] if al.method == "fix_yaw" else [math.radians(d) for d in range(0, 360, 30)]
+    fixed = al.method in ("fix_yaw", "given")
+    offsets = [0.0] if fixed else [math.radians(d) for d in range(0, 360, 30)]
     for offset in offsets:
         guess, _ = _guess(fuser, kfs, gtsam.Rot3.Rz(offset).compose(rot), al, bias0)
         lm = BatchBackend(fuser.cfg.batch)

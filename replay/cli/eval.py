@@ -35,6 +35,7 @@ def _cmd_eval(args: argparse.Namespace) -> None:
 def _cmd_eval_pairs(args: argparse.Namespace) -> None:
     from replay.runs.cross_date import REPORT, RESULTS, evaluate_pairs
 
+    kinds = tuple(k.strip().replace("-", "_") for k in args.nav.split(",") if k.strip())
     result = evaluate_pairs(
         args.pairs,
         args.out,
@@ -45,7 +46,10 @@ def _cmd_eval_pairs(args: argparse.Namespace) -> None:
         seed=args.seed,
         input_norm=args.input_norm,
         code_dim=args.code_dim,
-        navigate=not args.no_nav,
+        navigate=() if args.no_nav else kinds,
+        altitude_m=args.altitude,
+        spacing_m=args.spacing,
+        lateral_m=args.lateral,
         progress=progress(args),
     )
     for enc, o in result["overall"].items():
@@ -55,13 +59,18 @@ def _cmd_eval_pairs(args: argparse.Namespace) -> None:
             f"{c['rmse_m']:.2f} m (B as shipped, unregistered: {100 * r['success_rate']:.1f}%, "
             f"{r['rmse_m']:.2f} m); same date {100 * s['success_rate']:.1f}%, {s['rmse_m']:.2f} m"
         )
-        if "nav_cross_date" in o:
-            nc, ns = o["nav_cross_date"], o["nav_same_date"]
-            print(
-                f"{enc}: navigation online across dates {nc['rmse_m']:.2f} m (NEES "
-                f"{nc['nees_mean']:.2f}); same date {ns['rmse_m']:.2f} m "
-                f"(NEES {ns['nees_mean']:.2f})"
-            )
+        for key, label in (
+            ("nav_cross_date", "across dates, no start"),
+            ("nav_cross_date_start", "across dates, start +-10 m"),
+            ("nav_wrong_map", "over the wrong map"),
+            ("nav_same_date", "same date"),
+        ):
+            if key in o:
+                n = o[key]
+                print(
+                    f"{enc}: navigation online {label}: {n['rmse_m']:.2f} m "
+                    f"(NEES {n['nees_mean']:.2f}, {n['fixes_used']} of {n['frames']} fixes used)"
+                )
     print(args.out / RESULTS)
     print(args.out / REPORT)
 
@@ -79,7 +88,8 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         "places on two dates, as LEVIR-CD): for every pair, a map from A, each encoder "
         "trained on it, flights from B (co-registered onto A by phase correlation, and as "
         "it ships) and from A, the localizer alone on each and the navigator online on B "
-        "(co-registered) and A unless --no-nav; "
+        "(co-registered; without and with a start pose, and over the wrong map: --nav) and "
+        "A unless --no-nav; "
         "OUT/report.md and OUT/cross_date.json hold success and RMSE per place and "
         "overall, across dates beside the same date, and the fixes' NEES.",
     )
@@ -93,7 +103,8 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         metavar="DIR",
-        help="evaluate across dates on the image pairs DIR/A/NAME, DIR/B/NAME",
+        help="evaluate across dates on the image pairs DIR/A/NAME, DIR/B/NAME (or "
+        "DIR/PLACE/im1.png, im2.png, the older date first)",
     )
     inputs.add_argument(
         "--gsd",
@@ -101,6 +112,27 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         default=0.5,
         help="with --pairs: pixel size of images without a world file, m (default: "
         "%(default)s, LEVIR-CD's)",
+    )
+    flight = ev.add_argument_group("flight geometry (with --pairs)")
+    flight.add_argument(
+        "--altitude",
+        type=positive("altitude in metres"),
+        default=40.0,
+        help="with --pairs: altitude of the maps and flights, m (default: %(default)s)",
+    )
+    flight.add_argument(
+        "--spacing",
+        type=positive("grid step in metres"),
+        default=0.5,
+        help="with --pairs: reference grid step along and across the path, m "
+        "(default: %(default)s)",
+    )
+    flight.add_argument(
+        "--lateral",
+        type=positive("lateral extent in metres"),
+        default=5.0,
+        help="with --pairs: reference grid's lateral extent either side of the path, m "
+        "(default: %(default)s)",
     )
     algo = ev.add_argument_group("algorithm (with --pairs)")
     algo.add_argument(
@@ -133,6 +165,14 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         type=positive_int,
         default=None,
         help="with --pairs: every encoder's code length (default: each one's own)",
+    )
+    algo.add_argument(
+        "--nav",
+        default="none,start",
+        metavar="KINDS",
+        help="with --pairs: navigations of the flights across dates, some of none (no "
+        "start pose), start (a start pose +-10 m), wrong-map (the next place's B over "
+        "this place's map); the flight over A is navigated with them (default: %(default)s)",
     )
     algo.add_argument(
         "--no-nav",

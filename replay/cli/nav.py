@@ -11,6 +11,7 @@ RUN/config.toml: ``--config RUN/config.toml`` with the same inputs runs it again
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -36,9 +37,13 @@ NAV = Section("nav", _settings)
 
 
 def _start(text: str) -> list[float]:
-    v = numbers(text, 2, 3, "X,Y[,SIGMA_M] (CRS units of the map's orthophoto)")
-    if len(v) == 3 and v[2] <= 0:
+    v = numbers(
+        text, 2, 5, "X,Y[,SIGMA_M[,YAW_DEG[,YAW_SIGMA_DEG]]] (CRS units of the map's orthophoto)"
+    )
+    if len(v) >= 3 and v[2] <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive SIGMA_M, got {text!r}")
+    if len(v) == 5 and v[4] <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive YAW_SIGMA_DEG, got {text!r}")
     return v
 
 
@@ -46,6 +51,17 @@ def _blackout(text: str) -> list[float]:
     v = numbers(text, 1, 2, "START_S[,LENGTH_S] (seconds after the first frame)")
     if v[0] < 0 or (len(v) == 2 and v[1] <= 0):
         raise argparse.ArgumentTypeError(f"expected START_S >= 0 and LENGTH_S > 0, got {text!r}")
+    return v
+
+
+def _biased(text: str) -> list[float]:
+    v = numbers(text, 1, 3, "EVERY_S[,RUN_S[,OFFSET_M]] (seconds, seconds, metres)")
+    if any(x <= 0 for x in v):
+        raise argparse.ArgumentTypeError(
+            f"expected positive EVERY_S, RUN_S and OFFSET_M, got {text!r}"
+        )
+    if len(v) >= 2 and v[1] > v[0]:
+        raise argparse.ArgumentTypeError(f"expected RUN_S <= EVERY_S, got {text!r}")
     return v
 
 
@@ -57,11 +73,17 @@ def _fraction(text: str) -> float:
 
 
 def _start_keys(v: list[float]) -> dict[str, Any]:
-    return {"start_xy": (v[0], v[1]), **({"start_sigma_m": v[2]} if len(v) == 3 else {})}
+    names = ("start_sigma_m", "start_yaw_deg", "start_yaw_sigma_deg")
+    return {"start_xy": (v[0], v[1]), **dict(zip(names, v[2:], strict=False))}
 
 
 def _blackout_keys(v: list[float]) -> dict[str, Any]:
     return {"faults.blackout_start_s": v[0], **({"faults.blackout_s": v[1]} if len(v) == 2 else {})}
+
+
+def _biased_keys(v: list[float]) -> dict[str, Any]:
+    names = ("faults.biased_every_s", "faults.biased_run_s", "faults.biased_offset_m")
+    return dict(zip(names, v, strict=False))
 
 
 # -- the command --------------------------------------------------------------------------------
@@ -83,7 +105,10 @@ def _nav_fixes(args: argparse.Namespace, s: NavSettings) -> Path:
             ("--rrd", args.rrd is not None),
             ("--start", s.start_xy is not None),
             ("--start-offset", s.start_offset_m is not None),
-            ("--blackout/--wrong-fixes/--seed ([nav.faults])", s.faults != type(s.faults)()),
+            (
+                "--blackout/--wrong-fixes/--biased-fixes/--seed ([nav.faults])",
+                s.faults != type(s.faults)(),
+            ),
         )
         if given
     ]
@@ -118,7 +143,13 @@ def _nav_map(args: argparse.Namespace, s: NavSettings) -> Path:
             xy = refmap.ortho.world.world_from_crs([s.start_xy])[0]
         finally:
             refmap.close()
-        start = StartPose((float(xy[0]), float(xy[1])), s.start_sigma_m)
+        yaw = None if s.start_yaw_deg is None else math.radians(s.start_yaw_deg)
+        start = StartPose(
+            (float(xy[0]), float(xy[1])),
+            s.start_sigma_m,
+            yaw,
+            math.radians(s.start_yaw_sigma_deg),
+        )
     rrd = args.rrd
     if rrd == "":
         rrd = args.out / "replay.rrd"
@@ -189,9 +220,11 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         "--start",
         to=_start_keys,
         type=_start,
-        metavar="X,Y[,SIGMA_M]",
+        metavar="X,Y[,SIGMA_M[,YAW_DEG[,YAW_SIGMA_DEG]]]",
         help="search for the first fix around this position (the orthophoto's CRS units; "
-        "sigma default 10 m); default: search the whole map",
+        "sigma default 10 m); with a heading (deg counter-clockwise from east, sigma default "
+        "10 deg) the navigator starts there at the first frame on the IMU, at rest or "
+        "hovering; default: search the whole map",
     )
     NAV.option(
         algo,
@@ -254,6 +287,15 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     NAV.option(
         faults,
+        "--biased-fixes",
+        to=_biased_keys,
+        type=_biased,
+        metavar="EVERY_S[,RUN_S[,OFFSET_M]]",
+        help="every EVERY_S after the first frame, move the fixes of the next RUN_S "
+        "(default 5 s) by OFFSET_M (default 3 m), in one direction per run drawn from --seed",
+    )
+    NAV.option(
+        faults,
         "--start-offset",
         key="start_offset_m",
         type=positive("metres"),
@@ -266,7 +308,7 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         "--seed",
         key="faults.seed",
         type=int,
-        help="seed of the wrong-fix choice (default: %(default)s)",
+        help="seed of the wrong-fix choice and the biased runs' directions (default: %(default)s)",
     )
 
     output = nav.add_argument_group("output")

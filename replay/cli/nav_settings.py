@@ -27,6 +27,11 @@ class NavSettings:
     --map); left out: search the whole map."""
     start_sigma_m: float = 10.0
     """Standard deviation of `start_xy`, each coordinate [m]."""
+    start_yaw_deg: float | None = None
+    """Initial heading, counter-clockwise from east [deg]; with it the navigator starts at
+    `start_xy` at the first frame (at rest or hovering); left out: unknown."""
+    start_yaw_sigma_deg: float = 10.0
+    """Standard deviation of `start_yaw_deg` [deg]."""
     start_offset_m: float | None = None
     """Fault injection: start the search this far to the left of the true start (needs
     ground truth; claimed sigma 5 m) [m]; left out: none."""
@@ -49,6 +54,10 @@ class NavSettings:
             raise ValueError(f"start_xy must be finite, got {self.start_xy}")
         if not (math.isfinite(self.start_sigma_m) and self.start_sigma_m > 0):
             raise ValueError(f"start_sigma_m must be > 0, got {self.start_sigma_m}")
+        if self.start_yaw_deg is not None and self.start_xy is None:
+            raise ValueError("start_yaw_deg needs start_xy")
+        if not (math.isfinite(self.start_yaw_sigma_deg) and self.start_yaw_sigma_deg > 0):
+            raise ValueError(f"start_yaw_sigma_deg must be > 0, got {self.start_yaw_sigma_deg}")
         if self.start_offset_m is not None and not (
             math.isfinite(self.start_offset_m) and self.start_offset_m > 0
         ):

@@ -1,25 +1,32 @@
 """Across dates: a map from one image of a place, flights from another, for every pair.
 
-`geonav eval --pairs DIR` runs this on a folder laid out as LEVIR-CD is: ``DIR/A/NAME`` and
-``DIR/B/NAME``, the same place on two dates (PNG, JPEG, BMP or TIFF). Each pair is taken as
+`geonav eval --pairs DIR` runs this on a folder laid out as LEVIR-CD is, ``DIR/A/NAME`` and
+``DIR/B/NAME``, or as SZTAKI AirChange is, ``DIR/PLACE/im1.png`` (A, the older date) and
+``im2.png`` (B): the same place on two dates (PNG, JPEG, BMP or TIFF). Each pair is taken as
 a local metric frame (x east from the left edge, y north from the bottom edge) at
 `--gsd` metres per pixel, unless the image has a world file beside it. For each pair and
 each encoder (``pca``, the baseline, and ``ae``, the autoencoder preset):
 
-1. a reference map from image A along a straight path north through the centre, as long as
-   the image allows for the camera's footprint, the +-4 m window and the simulator's margins
-   (on a 128 m LEVIR-CD tile: x = 64 m, y = 28 -> 100 m, as `BASELINES.md`);
+1. a reference map from image A, at `altitude_m` with the grid's `spacing_m` and
+   `lateral_m`, along a straight path through the centre, north or east, whichever is the
+   longer that the image allows for the camera's footprint, the grid, the +-4 m window and
+   the simulator's margins (on a 128 m LEVIR-CD tile at 40 m: x = 64 m, y = 28 -> 100 m, as
+   `BASELINES.md`; on a 1428 x 960 m SZTAKI image at 300 m, +-10 m of grid: east,
+   x = 158 -> 1270 m, y = 480 m);
 2. the encoder trained on that map (`geonav.map_train.train_map`, same-date calibration
    included);
 3. simulated flights along the path, from 4.5 m after its start to 4.5 m before its end
    (so that every window is whole), rendered as the orthophotos are (sensor effects on, no
    relighting): from image B co-registered onto A (across dates), from image B as it ships
-   (across dates, the pair's own registration) and from image A (the same date);
+   (across dates, the pair's own registration) and from image A (the same date); with the
+   ``wrong_map`` navigation, also from the next place's image B along this place's path;
 4. the localizer alone on every frame (`replay.runs.localize`, windows centred on the truth
    as in the paper), and its metrics;
-5. with `navigate` (the default), the navigator online on the co-registered flight over B
-   (fix covariance under the cross-date scale below) and on the flight over A (the map's
-   own calibration): the windows then follow the graph's prediction, not the truth.
+5. with `navigate` (by default ``none`` and ``start``), the navigator online on the
+   co-registered flight over B (fix covariance under the cross-date scale below) without
+   and with a start pose, on a flight over the wrong map, and on the flight over A (the
+   map's own calibration): the windows then follow the graph's prediction, not the truth
+   (`replay.runs.cross_date_nav`).
 
 Co-registration: two dates of a place are seldom registered to the pixel (on LEVIR-CD, B
 lies up to 3 px, 1.5 m, off A). A flight over B whose truth is taken in B's own frame then
@@ -35,7 +42,8 @@ with an accepted fix,
 the RMSE of the accepted fixes, and their mean NEES under two calibrations of the fix
 covariance: the map's own (same date, relit views) and a cross-date scale fitted, for each
 place, on the accepted fixes of the *other* places (leave one place out), which is stored in
-that map's manifest under ``calibration.cross_date``. Files: ``OUT/cross_date.json``,
+that map's manifest under ``calibration.cross_date``; and each navigation's figures
+(`replay.runs.cross_date_nav.pooled_navigation`). Files: ``OUT/cross_date.json``,
 ``OUT/report.md`` and, per place, the maps, flights and runs.
 """
 
@@ -45,6 +53,7 @@ import json
 import logging
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +63,20 @@ from geonav.errors import InputError
 from geonav.evaluate import chi2_band_95, json_safe
 from geonav.files import atomic_file
 from geonav.localize.config import LocalizerConfig
-from replay.runs.image_pairs import coregister, find_pairs, local_ortho, pair_path, read_gray
+from replay.runs.cross_date_nav import (
+    check_kinds,
+    nav_report_lines,
+    navigate_places,
+    start_offsets_m,
+)
+from replay.runs.image_pairs import (
+    coregister,
+    find_pairs,
+    foreign_ortho,
+    local_ortho,
+    pair_path,
+    read_gray,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -65,10 +87,6 @@ REPORT = "report.md"
 
 
 RESULTS = "cross_date.json"
-
-
-WINDOW_HALF_M = LocalizerConfig().window_half_m
-"""The localizer's window half length [m]."""
 
 
 def _localize(map_dir: Path, flight: Path, out: Path) -> dict[str, Any]:
@@ -110,38 +128,6 @@ def _pooled(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def _navigate(map_dir: Path, flight: Path, out: Path, cov_scale: float | None) -> dict[str, Any]:
-    """The navigator online on one flight; the figures of its metrics.json."""
-    from geonav.nav.navigator import NavigatorConfig
-    from replay.runs.nav import nav_flight
-
-    ok = cov_scale is None or (math.isfinite(cov_scale) and cov_scale > 0)
-    cfg = NavigatorConfig(cov_scale=cov_scale if ok else None)
-    run = nav_flight(map_dir, flight, out, config=cfg, overwrite=True)
-    m = json.loads((run / "metrics.json").read_text())
-    return {
-        "frames": int(m["frames"]),
-        "frames_with_pose": int(m["frames_with_pose"]),
-        "fixes_used": int(m["fixes_used"]),
-        "rmse_m": float(m["rmse_horizontal_m"]),
-        "rmse_yaw_deg": float(m["rmse_yaw_deg"]),
-        "nees_mean": float(m["nees_mean"]) if m.get("nees_mean") is not None else math.nan,
-        "cov_scale": cov_scale,
-    }
-
-
-def _pooled_nav(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    n = sum(r["frames"] for r in rows)
-    return {
-        "frames": n,
-        "fixes_used": sum(r["fixes_used"] for r in rows),
-        "rmse_m": math.sqrt(sum(r["frames"] * r["rmse_m"] ** 2 for r in rows) / n)
-        if n
-        else math.nan,
-        "nees_mean": sum(r["frames"] * r["nees_mean"] for r in rows) / n if n else math.nan,
-    }
-
-
 def leave_one_out_scales(nees_raw: list[float], accepted: list[int]) -> list[float]:
     """Per place, the covariance scale that makes the other places' pooled NEES 2.
 
@@ -160,6 +146,18 @@ def leave_one_out_scales(nees_raw: list[float], accepted: list[int]) -> list[flo
     return out
 
 
+def _navigate_kinds(navigate: bool | tuple[str, ...]) -> tuple[str, ...]:
+    if navigate is True:
+        return DEFAULT_NAV
+    if navigate is False:
+        return ()
+    return check_kinds(navigate)
+
+
+DEFAULT_NAV = ("none", "start")
+"""The navigations of the flights over B run by default (`replay.runs.cross_date_nav`)."""
+
+
 def evaluate_pairs(
     root: Path | str,
     out: Path | str,
@@ -172,25 +170,41 @@ def evaluate_pairs(
     input_norm: str | None = None,
     code_dim: int | None = None,
     select: str = "retrieval",
-    navigate: bool = True,
+    navigate: bool | tuple[str, ...] = DEFAULT_NAV,
+    altitude_m: float = 40.0,
+    spacing_m: float = 0.5,
+    lateral_m: float = 5.0,
+    max_pairs: int | None = None,
+    cruise_speed_mps: float | None = None,
+    max_path_m: float | None = None,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Maps from A, flights from B (and from A), for every pair of `root`; see the module.
 
     Args:
-        root: Folder with ``A/`` and ``B/``.
+        root: Folder with ``A/`` and ``B/``, or with ``PLACE/im1.png`` and ``im2.png``.
         out: Output folder (created; an existing one is reused, its runs replaced).
         encoders: Which encoders to train: ``ae`` and/or ``pca``.
         preset: Autoencoder preset (`geonav.codes.autoencoder.PRESETS`).
         epochs: Override the preset's epochs.
         gsd_m: Pixel size of images without a world file [m].
-        seed: Seed of the flights.
+        seed: Seed of the flights and of the claimed starts' displacements.
         calibration_views: Views of each map's same-date calibration.
         input_norm: Every encoder's input preprocessing (`geonav.codes.encoder.INPUT_NORMS`);
             None: each one's default.
         code_dim: Every encoder's code length; None: each one's default.
         select: How the autoencoder's checkpoint is chosen (`geonav.map_train.train_map`).
-        navigate: Also navigate (online) the flights over B and over A.
+        navigate: Which navigations of the flights across dates to run online, some of
+            `replay.runs.cross_date_nav.NAV_KINDS` (``none``: no start pose; ``start``: a
+            start pose +-10 m; ``wrong_map``: the next place's B over this place's map, with
+            a start pose; it needs two places); the flight over A is navigated whenever one
+            is. True: the default kinds; False or (): none.
+        altitude_m: Flight altitude above the ground, of the maps and the flights [m].
+        spacing_m: The reference grid's step along and across the path [m].
+        lateral_m: The reference grid's largest lateral offset on either side [m].
+        max_pairs: Only the first this many pairs (in name order); None: all.
+        cruise_speed_mps: The flights' cruise speed [m/s]; None: the simulator's.
+        max_path_m: Fly at most this much of each path (from its start) [m]; None: all.
         progress: Show progress bars.
 
     Returns:
@@ -201,6 +215,7 @@ def evaluate_pairs(
     from geonav.imaging.camera import NadirCamera
     from geonav.localize.calibration_store import store_cross_date_scale, stored_calibration
     from geonav.map_train import train_map
+    from geonav.refmap.grid import GridConfig
     from geonav.refmap.store import ReferenceMap, build_map
     from replay.sim.flight import SimConfig, simulate_flight
     from replay.sim.trajectory import TrajectoryConfig
@@ -210,12 +225,27 @@ def evaluate_pairs(
             raise InputError(f"--encoders: expected some of {ENCODERS}, got {e!r}")
     if not (math.isfinite(gsd_m) and gsd_m > 0):
         raise InputError(f"--gsd: expected a positive pixel size in metres, got {gsd_m}")
-    pairs = find_pairs(root)
+    if not (math.isfinite(altitude_m) and altitude_m > 0):
+        raise InputError(f"--altitude: expected a positive height in metres, got {altitude_m}")
+    if not (math.isfinite(spacing_m) and spacing_m > 0):
+        raise InputError(f"--spacing: expected a positive step in metres, got {spacing_m}")
+    if not (math.isfinite(lateral_m) and lateral_m >= 0):
+        raise InputError(f"--lateral: expected a lateral extent >= 0 m, got {lateral_m}")
+    if max_pairs is not None and max_pairs < 1:
+        raise InputError(f"--places: expected a number of pairs >= 1, got {max_pairs}")
+    kinds = _navigate_kinds(navigate)
+    grid = GridConfig(spacing_m=spacing_m, lateral_m=lateral_m)
+    footprint = NadirCamera().footprint_m(altitude_m)
+    pairs = find_pairs(root)[:max_pairs]
+    wrong_map = "wrong_map" in kinds and len(pairs) >= 2
+    if "wrong_map" in kinds and not wrong_map:
+        logger.warning("%s: one pair only, no flight over the wrong map", root)
+        kinds = tuple(k for k in kinds if k != "wrong_map")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     places: dict[str, Any] = {}
     t_start = time.perf_counter()
-    for pair in tqdm(pairs, desc="pairs", unit="pair", disable=not progress):
+    for k, pair in enumerate(tqdm(pairs, desc="pairs", unit="pair", disable=not progress)):
         work = out / pair.name
         img_a, img_b = read_gray(pair.a), read_gray(pair.b)
         if img_a.shape != img_b.shape:
@@ -228,7 +258,12 @@ def evaluate_pairs(
         b, _ = local_ortho(pair.b, work / f"B{pair.b.suffix.lower()}", gsd_m, shift[:2])
         if not np.allclose(size_m, size_b, rtol=0.02):
             raise InputError(f"{pair.b}: covers {size_b} m, but {pair.a} covers {size_m} m")
-        ends = pair_path(size_m, NadirCamera().footprint_m(40.0))
+        live: list[tuple[str, Path | None]] = [("B", b), ("B_shipped", b_raw), ("A", None)]
+        if wrong_map:
+            other = pairs[(k + 1) % len(pairs)].b
+            wrong = work / f"B_wrong_map{other.suffix.lower()}"
+            live.append(("wrong_map", foreign_ortho(other, a, wrong)))
+        ends = pair_path(size_m, footprint, lateral_m, source=pair.a)
         path_csv = work / "path.csv"
         path_csv.write_text("x,y\n" + "".join(f"{x!r},{y!r}\n" for x, y in ends.tolist()))
         px_m = size_m[0] / img_a.shape[1], size_m[1] / img_a.shape[0]
@@ -239,10 +274,14 @@ def evaluate_pairs(
             "coregistration_m": math.hypot(shift[0] * px_m[0], shift[1] * px_m[1]),
             "coregistration_response": shift[2],
         }
+        if wrong_map:
+            place["wrong_map_source"] = pairs[(k + 1) % len(pairs)].name
         flights: dict[str, Path] = {}
         for enc in encoders:
             t0 = time.perf_counter()
-            map_dir = build_map(a, path_csv, work / f"map_{enc}", overwrite=True)
+            map_dir = build_map(
+                a, path_csv, work / f"map_{enc}", altitude_m, grid_config=grid, overwrite=True
+            )
             train_map(
                 map_dir,
                 encoder_kind=enc,
@@ -257,13 +296,20 @@ def evaluate_pairs(
             train_s = time.perf_counter() - t0
             if not flights:  # the same flights for every encoder
                 length = float(np.hypot(*(ends[1] - ends[0])))
-                traj = TrajectoryConfig(  # full windows: no fix rejected at a path end
-                    start_station_m=WINDOW_HALF_M + 0.5, end_station_m=length - WINDOW_HALF_M - 0.5
+                # full windows (the localizer's, scaled to the map): no fix rejected at an end
+                half = LocalizerConfig().for_map(altitude_m, spacing_m).window_half_m
+                end = length - half - 0.5
+                if max_path_m is not None:
+                    end = min(end, half + 0.5 + max_path_m)
+                traj = TrajectoryConfig(
+                    altitude_m=altitude_m, start_station_m=half + 0.5, end_station_m=end
                 )
-                for side, live in (("B", b), ("B_shipped", b_raw), ("A", None)):
+                if cruise_speed_mps is not None:
+                    traj = replace(traj, cruise_speed_mps=cruise_speed_mps)
+                for side, ortho in live:
                     cfg = SimConfig(trajectory=traj, condition=None, seed=seed)
                     flights[side] = simulate_flight(
-                        map_dir, work / f"flight_{side}", cfg, live_ortho=live, overwrite=True
+                        map_dir, work / f"flight_{side}", cfg, live_ortho=ortho, overwrite=True
                     )
             m = ReferenceMap.open(map_dir)
             try:
@@ -292,9 +338,14 @@ def evaluate_pairs(
         "input_norm": input_norm,
         "code_dim": code_dim,
         "select": select,
+        "altitude_m": altitude_m,
+        "grid": grid.to_dict(),
+        "navigate": list(kinds),
+        "seed": seed,
         "places": places,
         "overall": {},
     }
+    offsets = start_offsets_m(seed, len(names))
     for enc in encoders:
         rows = [places[n][enc]["cross_date"] for n in names]
         scales = leave_one_out_scales([r["nees_raw"] for r in rows], [r["accepted"] for r in rows])
@@ -304,31 +355,53 @@ def evaluate_pairs(
             store_cross_date_scale(out / n / f"map_{enc}", s, [o for o in names if o != n])
         pooled = _pooled(rows)
         pooled["nees_band95"] = list(chi2_band_95(2, max(1, pooled["accepted"])))
-        if navigate:
-            for n, s in zip(names, scales, strict=True):
-                work = out / n
-                nav_sides: tuple[tuple[str, str, float | None], ...] = (
-                    ("B", "nav_cross_date", s),
-                    ("A", "nav_same_date", None),
-                )
-                for side, key, nav_scale in nav_sides:
-                    places[n][enc][key] = _navigate(
-                        work / f"map_{enc}",
-                        work / f"flight_{side}",
-                        work / f"nav_{enc}_{side}",
-                        nav_scale,
-                    )
-        result["overall"][enc] = {
+        overall: dict[str, Any] = {
             "cross_date": pooled,
             "cross_date_as_shipped": _pooled(
                 [places[n][enc]["cross_date_as_shipped"] for n in names]
             ),
             "same_date": _pooled([places[n][enc]["same_date"] for n in names]),
         }
-        if navigate:
-            for key in ("nav_cross_date", "nav_same_date"):
-                result["overall"][enc][key] = _pooled_nav([places[n][enc][key] for n in names])
+        if kinds:
+            navigate_places(out, enc, names, scales, offsets, kinds, places, overall)
+        result["overall"][enc] = overall
     result["total_s"] = round(time.perf_counter() - t_start, 1)
+    with atomic_file(out / RESULTS) as tmp:
+        tmp.write_text(json.dumps(json_safe(result), indent=2) + "\n")
+    with atomic_file(out / REPORT) as tmp:
+        tmp.write_text(report_markdown(result))
+    return result
+
+
+def _num(v: Any) -> float:
+    return math.nan if v is None else float(v)
+
+
+def renavigate(out: Path | str) -> dict[str, Any]:
+    """Navigate again, with the current navigator, the maps and flights a kept run left.
+
+    `out` is a folder `evaluate_pairs` wrote (with its maps and flights): the same places,
+    cross-date scales, claimed starts and kinds of navigation; ``cross_date.json`` and
+    ``report.md`` are rewritten with the new navigations (the localizer-alone figures
+    stay those of the run).
+    """
+    out = Path(out)
+    try:
+        result = json.loads((out / RESULTS).read_text())
+    except (OSError, ValueError) as exc:
+        msg = f"{out / RESULTS}: not a readable result of geonav eval --pairs ({exc})"
+        raise InputError(msg) from None
+    names = list(result["places"])
+    kinds = tuple(result.get("navigate") or ())
+    if not kinds:
+        raise InputError(f"{out / RESULTS}: the run navigated nothing")
+    offsets = start_offsets_m(int(result.get("seed", 0)), len(names))
+    for enc in result["encoders"]:
+        scales = [
+            _num(result["places"][n][enc]["cross_date"].get("cross_date_cov_scale")) for n in names
+        ]
+        overall = result["overall"][enc]
+        navigate_places(out, enc, names, scales, offsets, kinds, result["places"], overall)
     with atomic_file(out / RESULTS) as tmp:
         tmp.write_text(json.dumps(json_safe(result), indent=2) + "\n")
     with atomic_file(out / REPORT) as tmp:
@@ -342,6 +415,16 @@ def _f(v: Any, digits: int = 2, pct: bool = False) -> str:
     return f"{100 * v:.1f}" if pct else f"{v:.{digits}f}"
 
 
+def _geometry(result: dict[str, Any]) -> str:
+    alt, grid = result.get("altitude_m"), result.get("grid")
+    if alt is None or not grid:
+        return ""
+    return (
+        f" Flown at {alt:g} m over a grid of {grid['spacing_m']:g} m steps out to "
+        f"+-{grid['lateral_m']:g} m."
+    )
+
+
 def report_markdown(result: dict[str, Any]) -> str:
     """The per-place and overall table of `evaluate_pairs`' results."""
     lines = [
@@ -352,7 +435,8 @@ def report_markdown(result: dict[str, Any]) -> str:
         "RMSE and NEES over the accepted fixes. Across dates: B co-registered onto A by "
         "phase correlation (the shift in px, and its length in m), and B as it ships "
         "(its RMSE includes the pair's misregistration). NEES under the map's own "
-        "(same-date) calibration and under the cross-date scale fitted on the other places.",
+        "(same-date) calibration and under the cross-date scale fitted on the other places."
+        + _geometry(result),
         "",
         "| place | encoder | B onto A px | success % | RMSE m | along m | cross m "
         "| NEES same-date cal. | NEES cross-date cal. | as shipped: success % | as shipped: "
@@ -386,28 +470,5 @@ def report_markdown(result: dict[str, Any]) -> str:
     band = next(iter(result["overall"].values()))["cross_date"].get("nees_band95")
     if band:
         lines += ["", f"95% band of the pooled NEES: {band[0]:.2f} - {band[1]:.2f}."]
-    if any("nav_cross_date" in o for o in result["overall"].values()):
-        lines += [
-            "",
-            "Navigation online (`geonav nav`; windows follow the graph's prediction): the "
-            "fused position's RMSE and mean NEES over every frame, and the share of frames "
-            "whose fix the graph used. Across dates under the cross-date scale, the same date "
-            "under the map's own calibration.",
-            "",
-            "| place | encoder | across dates: RMSE m | NEES | fixes used % "
-            "| same date: RMSE m | NEES | fixes used % |",
-            "|---|---|---|---|---|---|---|---|",
-        ]
-        rows = [(n, p) for n, p in result["places"].items()] + [("**all**", None)]
-        for name, place in rows:
-            for enc in result["encoders"]:
-                src = result["overall"][enc] if place is None else place[enc]
-                if "nav_cross_date" not in src:
-                    continue
-                c, s = src["nav_cross_date"], src["nav_same_date"]
-                lines.append(
-                    f"| {name} | {enc} | {_f(c['rmse_m'])} | {_f(c['nees_mean'])} "
-                    f"| {_f(c['fixes_used'] / c['frames'], pct=True)} | {_f(s['rmse_m'])} "
-                    f"| {_f(s['nees_mean'])} | {_f(s['fixes_used'] / s['frames'], pct=True)} |"
-                )
+    lines += nav_report_lines(result)
     return "\n".join(lines) + "\n"

@@ -1,11 +1,13 @@
 """A place on two dates, as image pairs: found, co-registered, given a frame and a path.
 
-A pairs folder is laid out as LEVIR-CD is: ``DIR/A/NAME`` and ``DIR/B/NAME``, the same
-place on two dates (`find_pairs`). Each image is taken as a local metric frame (x east from
+A pairs folder is laid out as LEVIR-CD is, ``DIR/A/NAME`` and ``DIR/B/NAME``, or as the
+SZTAKI AirChange benchmark is, ``DIR/PLACE/im1.png`` (the older date) and ``im2.png``: the
+same place on two dates (`find_pairs`). Each image is taken as a local metric frame (x east from
 the left edge, y north from the bottom edge) at a given metres per pixel unless it has a
 world file beside it (`local_ortho`, which also shifts the world file by a co-registration).
 `coregister` finds where B's content lies against A's by phase correlation of the whole
-images; `pair_path` lays the default path north through the centre.
+images; `pair_path` lays the default path through the centre, north or east, whichever is
+longer; `foreign_ortho` puts another place's image where this place's lies.
 """
 
 from __future__ import annotations
@@ -46,15 +48,30 @@ class ImagePair:
 
 
 def find_pairs(root: Path | str) -> list[ImagePair]:
-    """The image pairs of a folder with ``A/`` and ``B/`` holding images of the same names.
+    """The image pairs of a folder, in the order of their names.
+
+    Two layouts: LEVIR-CD's, ``A/`` and ``B/`` holding images of the same names (A the
+    reference date); SZTAKI's, one folder per place holding ``im1`` (the older date, taken
+    as A) and ``im2`` (the newer, B), each with an image suffix. Other files are ignored.
 
     Raises:
-        InputError: The folder is not laid out so, or has no pair.
+        InputError: The folder is laid out neither way, a pair lacks its other date, or
+            there is no pair.
     """
     root = Path(root)
     a_dir, b_dir = root / "A", root / "B"
-    if not a_dir.is_dir() or not b_dir.is_dir():
-        raise InputError(f"{root}: expected folders A/ and B/ with images of the same names")
+    if a_dir.is_dir() and b_dir.is_dir():
+        return _levir_pairs(a_dir, b_dir)
+    pairs = _sztaki_pairs(root) if root.is_dir() else []
+    if not pairs:
+        raise InputError(
+            f"{root}: expected folders A/ and B/ with images of the same names, or folders "
+            "PLACE/ each with im1.png and im2.png"
+        )
+    return pairs
+
+
+def _levir_pairs(a_dir: Path, b_dir: Path) -> list[ImagePair]:
     pairs = []
     for a in sorted(a_dir.iterdir()):
         if a.suffix.lower() not in IMAGE_SUFFIXES:
@@ -65,6 +82,29 @@ def find_pairs(root: Path | str) -> list[ImagePair]:
         pairs.append(ImagePair(a.stem, a, b))
     if not pairs:
         raise InputError(f"{a_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
+    return pairs
+
+
+def _date_image(place: Path, stem: str) -> Path | None:
+    found = [
+        p
+        for p in sorted(place.iterdir())
+        if p.stem == stem and p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
+    ]
+    return found[0] if found else None
+
+
+def _sztaki_pairs(root: Path) -> list[ImagePair]:
+    pairs = []
+    for place in sorted(p for p in root.iterdir() if p.is_dir()):
+        a, b = _date_image(place, "im1"), _date_image(place, "im2")
+        if a is None and b is None:
+            continue
+        if a is None or b is None:
+            have = a if a is not None else b
+            need = "im1.png" if a is None else "im2.png"
+            raise InputError(f"{place / need}: missing ({have} has no image of the other date)")
+        pairs.append(ImagePair(place.name, a, b))
     return pairs
 
 
@@ -134,24 +174,70 @@ def local_ortho(
     return dst, (w * math.hypot(ax, dy_dc), h * math.hypot(bx, ey))
 
 
-def pair_path(size_m: tuple[float, float], footprint_m: tuple[float, float]) -> np.ndarray:
-    """The default path: north through the centre, as long as the footprint allows.
+def foreign_ortho(src: Path, like: Path, dst: Path) -> Path:
+    """Copy image `src` (another place's) to `dst`, beside the world file of image `like`.
+
+    The copy then lies where `like` lies (a `local_ortho` copy with its world file), so a
+    flight planned over `like` sees `src`'s ground instead.
+
+    Raises:
+        InputError: `src` is not a readable image of `like`'s size in pixels.
+    """
+    h, w = read_gray(like).shape
+    hs, ws = read_gray(src).shape
+    if (hs, ws) != (h, w):
+        raise InputError(f"{src}: {ws} x {hs} px, expected {w} x {h} px as {like.name} is")
+    world = [like.with_suffix(s) for s in (WORLD_FILE_SUFFIX.get(like.suffix.lower(), ""), ".wld")]
+    world = [p for p in world if p.suffix and p.is_file()]
+    if not world:
+        raise InputError(f"{like}: expected a world file beside it")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src, dst)
+    shutil.copyfile(world[0], dst.with_suffix(WORLD_FILE_SUFFIX.get(dst.suffix.lower(), ".wld")))
+    return dst
+
+
+def pair_path(
+    size_m: tuple[float, float],
+    footprint_m: tuple[float, float],
+    lateral_m: float = 5.0,
+    source: Path | str | None = None,
+) -> np.ndarray:
+    """The default path: a straight line through the centre, as long as the footprint allows.
+
+    North (along the image's height) unless east (along its width) gives a longer path; the
+    views look along the path, so the footprint's height lies along it and its width, plus
+    the grid's lateral extent on either side, across it.
 
     Args:
         size_m: The image's (width, height) [m].
-        footprint_m: The camera's ground (width, height) at the map's altitude [m].
+        footprint_m: The camera's ground (width across, height along the heading) at the
+            map's altitude [m] (`NadirCamera.footprint_m`).
+        lateral_m: The reference grid's largest lateral offset on either side [m].
+        source: The image file, named in the error.
 
     Returns:
         (2, 2) path ends, world x, y [m].
 
     Raises:
-        InputError: The image is too small for a path.
+        InputError: The image is too small for a straight path either way.
     """
     w, h = size_m
-    y0, y1 = footprint_m[1] / 2 + PATH_MARGIN_M, h - footprint_m[1] / 2 - PATH_MARGIN_M
-    if y1 - y0 < 2 * PATH_MARGIN_M + 1.0 or w < footprint_m[0] + 10.0:
+    across, along = footprint_m
+    best: np.ndarray | None = None
+    for length_img, width_img, east in ((h, w, False), (w, h, True)):
+        s0 = along / 2 + PATH_MARGIN_M
+        s1 = length_img - along / 2 - PATH_MARGIN_M
+        if s1 - s0 < 2 * PATH_MARGIN_M + 1.0 or width_img < across + 2 * lateral_m:
+            continue
+        if best is not None and s1 - s0 <= float(np.hypot(*(best[1] - best[0]))):
+            continue
+        c = width_img / 2
+        best = np.array([[s0, c], [s1, c]]) if east else np.array([[c, s0], [c, s1]])
+    if best is None:
+        prefix = f"{source}: " if source is not None else ""
         raise InputError(
-            f"an image of {w:.0f} x {h:.0f} m is too small for a path under a "
-            f"{footprint_m[0]:.0f} x {footprint_m[1]:.0f} m footprint"
+            f"{prefix}an image of {w:.0f} x {h:.0f} m is too small for a straight path under "
+            f"a {across:.0f} x {along:.0f} m footprint with +-{lateral_m:g} m of lateral grid"
         )
-    return np.array([[w / 2, y0], [w / 2, y1]])
+    return best

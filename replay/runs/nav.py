@@ -51,7 +51,7 @@ from geonav.refmap.store import ReferenceMap
 from replay.flight.events import flight_events
 from replay.flight.reader import Flight
 from replay.flight.tum import write_tum
-from replay.runs.faults import Faults, WrongFixLocalizer, blackout
+from replay.runs.faults import BiasedFixLocalizer, Faults, WrongFixLocalizer, blackout
 from replay.runs.nav_fixes import fuse_config_for
 from replay.runs.nav_metrics import nav_run_metrics
 from replay.runs.report import condition_of, nav_report_markdown
@@ -89,7 +89,7 @@ def nav_flight(
         rrd: Write a Rerun recording here (e.g. ``RUN/replay.rrd``); None: none.
         config: Navigator settings (gravity and altitude sigma come from the flight).
         start: A start position to search around; None searches the whole map.
-        faults: Faults to inject (blackout, wrong fixes).
+        faults: Faults to inject (blackout, wrong fixes, biased fixes).
         start_offset_m: Fault injection: the start position is the truth at the first frame
             moved this far to the left of the true heading, claimed with sigma 5 m
             (`START_OFFSET_SIGMA_M`); needs ground truth. Overrides `start`.
@@ -172,10 +172,18 @@ def _run(
     altitude = flight.read_altitude()
     gt = flight.read_ground_truth() if flight.has_ground_truth else None
     base = Localizer(refmap, config=cfg.localizer, threads=threads)
-    localizer: Localizer | WrongFixLocalizer = base
+    inner: Localizer | WrongFixLocalizer = base
+    wrong: set[int] = set()  # times of the faulted frames, filled as the run goes
+    biased: set[int] = set()
     if faults.wrong_fix_fraction > 0:
         stations = refmap.grid.station_m
-        localizer = WrongFixLocalizer(base, faults, (float(stations[0]), float(stations[-1])))
+        inner = WrongFixLocalizer(base, faults, (float(stations[0]), float(stations[-1])))
+        wrong = inner.wrong_t_ns
+    localizer: Localizer | WrongFixLocalizer | BiasedFixLocalizer = inner
+    if faults.biased_every_s is not None:
+        first_ns = int(flight.camera_t_ns[0]) if len(flight.camera_t_ns) else None
+        localizer = BiasedFixLocalizer(inner, faults, first_ns)
+        biased = localizer.biased_t_ns
     nav = Navigator(
         refmap,
         flight.imu_noise(),
@@ -206,13 +214,14 @@ def _run(
         events = blackout(events, faults)
     frames: list[NavFrame] = []
     images: dict[int, npt.NDArray[np.uint8] | None] = {}  # arrived, not returned yet
-    wrong = localizer.wrong_t_ns if isinstance(localizer, WrongFixLocalizer) else set()
 
     def take(done: list[NavFrame]) -> None:
         for nf in done:
             image = images.pop(nf.t_ns, None)
             if nf.t_ns in wrong:
                 nf.fault = "wrong_fix"
+            elif nf.t_ns in biased:
+                nf.fault = "biased_fix"
             if recorder is not None:
                 _log(recorder, nav, nf, image if nf.t_ns == nav.last_frame_ns else None,
                      mode == "online", truth_fn)  # fmt: skip

@@ -17,7 +17,7 @@ from geonav.evaluate import (
     truth_at,
     wrap,
 )
-from geonav.nav.nav_frame import NavFrame
+from geonav.nav.nav_frame import SEARCHING, STATUSES, NavFrame
 from geonav.records import GroundTruth
 from replay.runs.faults import Faults
 
@@ -25,6 +25,12 @@ RECOVERED_M = 1.0
 """A fault is recovered from when the fused horizontal error is back below this [m]..."""
 RECOVERED_FRAMES = 10
 """... for this many frames in a row."""
+COVERAGE_D2 = 9.0
+"""Squared Mahalanobis distance of the 3-sigma ellipse (2-D) [-]."""
+COVERAGE_EXPECTED = 1.0 - math.exp(-COVERAGE_D2 / 2.0)
+"""Fraction of a consistent estimator's 2-D errors inside the 3-sigma ellipse (0.989)."""
+FIX_OUTLIER_D2 = 25.0
+"""A used fix is over 5 sigma when its squared Mahalanobis error exceeds this [-]."""
 
 
 def _without_count(metrics: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -41,6 +47,32 @@ def _recovery_frames(err_m: npt.NDArray[np.float64], start: int) -> int | None:
     return None
 
 
+def status_metrics(frames: list[NavFrame]) -> dict[str, Any]:
+    """``status_frames`` and ``status_time_s`` of frames in time order.
+
+    Each frame's time is the time to the next frame; the last frame's is the median frame
+    interval, so the times add up to the flight's frame span (plus one interval). Every
+    status of `STATUSES` is a key (zero when none); an unknown status gets a key too.
+    ``frames_searching_after_start``: frames searching after the first frame with a pose.
+    """
+    dt_ns = np.diff(np.array([f.t_ns for f in frames], dtype=np.int64))
+    if len(frames):
+        last_ns = round(float(np.median(dt_ns.astype(np.float64)))) if len(dt_ns) else 0
+        dt_ns = np.append(dt_ns, last_ns)
+    names = list(STATUSES) + sorted({f.status for f in frames} - set(STATUSES))
+    counts = dict.fromkeys(names, 0)
+    times_ns = dict.fromkeys(names, 0)
+    for f, d in zip(frames, dt_ns, strict=True):
+        counts[f.status] += 1
+        times_ns[f.status] += int(d)
+    first = next((k for k, f in enumerate(frames) if f.has_pose), len(frames))
+    return {
+        "status_frames": counts,
+        "status_time_s": {k: v / 1e9 for k, v in times_ns.items()},
+        "frames_searching_after_start": sum(f.status == SEARCHING for f in frames[first + 1 :]),
+    }
+
+
 def nav_run_metrics(
     frames: list[NavFrame], gt: GroundTruth, cov_scale: float, faults: Faults, mode: str
 ) -> dict[str, Any]:
@@ -54,7 +86,12 @@ def nav_run_metrics(
     (for independent frames, and for the NEES series' effective sample size), yaw and z
     NEES (one degree of freedom each), the fault-recovery counts (frames until the fused
     error is back under 1 m for 10 frames in a row, and until the first used fix), wrong
-    fixes injected / used.
+    and biased fixes injected / used. The navigator's statuses (`status_metrics`);
+    ``coverage_3sigma``: the fraction of the frames with a pose (and truth) whose
+    horizontal error lies inside the 3-sigma ellipse of their covariance, beside
+    ``coverage_3sigma_expected`` (a consistent estimator's, 1 - exp(-4.5));
+    ``fixes_used_over_5sigma``: used fixes more than 5 sigma from the truth under the
+    covariance the graph used.
     """
     n = len(frames)
     have = [f for f in frames if f.world_T_body is not None and f.cov_enu_m2 is not None]
@@ -70,6 +107,13 @@ def nav_run_metrics(
     )
     out["fixes_at_rest"] = 0
     out["localizer_success_rate"] = len(used) / max(1, len(with_image))
+    out.update(status_metrics(sorted(frames, key=lambda f: f.t_ns)))
+    out["coverage_3sigma"] = math.nan
+    out["coverage_3sigma_expected"] = COVERAGE_EXPECTED
+    out["fixes_used_over_5sigma"] = 0
+    biased = [k for k, f in enumerate(frames) if f.fault == "biased_fix"]
+    out["biased_fixes_injected"] = len(biased)
+    out["biased_fixes_used"] = sum(frames[k].fix_used for k in biased)
     err = np.full(n, np.nan)
     if have:
         t = np.array([f.t_ns for f in have], dtype=np.int64)
@@ -82,6 +126,8 @@ def nav_run_metrics(
         out["nees_band_95"] = [lo, hi]
         out["nees_in_band"] = bool(lo <= out["nees_mean"] <= hi)
         z = nees_values(T[:, :2, 3] - truth.world_xy, cov)
+        inside = z[truth.valid & np.isfinite(z)]
+        out["coverage_3sigma"] = float(np.mean(inside <= COVERAGE_D2)) if len(inside) else math.nan
         n_eff = effective_sample_size(z[truth.valid])
         lo, hi = chi2_band_95(2, n_eff)
         out["nees_n_effective"] = n_eff
@@ -111,10 +157,13 @@ def nav_run_metrics(
         xy = np.array([f.fix.world_xy for f in used])  # type: ignore[union-attr]
         yaw = np.array([f.fix.yaw_rad for f in used])  # type: ignore[union-attr]
         cov = cov_scale * np.array([f.fix.cov_xy_m2 for f in used])  # type: ignore[union-attr]
+        truth = truth_at(gt, t)
         fx = error_metrics(
-            truth_at(gt, t), xy, yaw if np.isfinite(yaw).any() else None, cov, prefix="localizer_"
+            truth, xy, yaw if np.isfinite(yaw).any() else None, cov, prefix="localizer_"
         )
         out.update(_without_count(fx, "localizer_"))
+        d2 = nees_values(xy - truth.world_xy, cov)
+        out["fixes_used_over_5sigma"] = int(np.sum(truth.valid & (d2 > FIX_OUTLIER_D2)))
     # fault recovery
     used_idx = np.array([k for k, f in enumerate(frames) if f.fix_used], dtype=np.int64)
     faults_out: dict[str, Any] = {}
@@ -139,6 +188,15 @@ def nav_run_metrics(
             "used": len(wrong_used),
             "rejected_fraction": 1.0 - len(wrong_used) / max(1, len(wrong)),
         }
+    if biased:
+        b_ok = [k for k in biased if frames[k].fix is not None and frames[k].fix.accepted]  # type: ignore[union-attr]
+        faults_out["biased_fixes"] = {
+            "injected": len(biased),
+            "localizer_ok": len(b_ok),
+            "used": out["biased_fixes_used"],
+            "max_error_m": float(np.nanmax(err[biased])) if np.isfinite(err[biased]).any()
+            else math.nan,
+        }  # fmt: skip
     first_used = int(used_idx[0]) if len(used_idx) else None
     faults_out["start"] = {
         "frames_to_first_fix": first_used,

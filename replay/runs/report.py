@@ -255,6 +255,13 @@ def nav_report_markdown(rows: list[tuple[str, dict[str, Any]]]) -> str:
                 f"{w['injected']} wrong fixes injected, {w['localizer_ok']} of them accepted by "
                 f"the localizer, {w['used']} used by the graph"
             )
+        if "biased_fixes" in faults:
+            b = faults["biased_fixes"]
+            parts.append(
+                f"{b['injected']} biased fixes injected, {b['localizer_ok']} of them accepted by "
+                f"the localizer, {b['used']} used by the graph, worst error during them "
+                f"{_f(b['max_error_m'])} m"
+            )
         st = faults.get("start") or {}
         if st:
             parts.append(
@@ -264,7 +271,54 @@ def nav_report_markdown(rows: list[tuple[str, dict[str, Any]]]) -> str:
         if m.get("frames_without_image"):
             parts.append(f"{m['frames_without_image']} frames without a readable image (IMU only)")
         out += ["", f"{name}: " + "; ".join(parts) + "."]
+        words = _status_words(m)
+        if words:
+            out += ["", words]
     return "\n".join(out) + "\n"
+
+
+def _seconds(v: float) -> str:
+    return "0 s" if v == 0 else f"{v:.1f} s"
+
+
+def _status_words(m: dict[str, Any]) -> str:
+    """How the navigator spent the flight's time, and how consistent it was, in words.
+
+    Empty for metrics without ``status_time_s`` (runs from before the statuses).
+    """
+    times = m.get("status_time_s")
+    if not isinstance(times, dict):
+        return ""
+    total = sum(float(v) for v in times.values())
+    tracking = float(times.get("tracking", 0.0))
+    share = f" ({100 * tracking / total:.0f}%)" if total > 0 else ""
+    after = int(m.get("frames_searching_after_start") or 0)
+    searched = f"searched for {_seconds(float(times.get('searching', 0.0)))}"
+    if not m.get("frames_with_pose"):
+        searched += " without a consistent start-up"
+    elif after:
+        searched += f" ({after} frame{'' if after == 1 else 's'} of it after the start-up)"
+    else:
+        searched += " before a consistent start-up"
+    text = (
+        f"The navigator tracked for {_seconds(tracking)}{share}, coasted for "
+        f"{_seconds(float(times.get('coasting', 0.0)))}, {searched}, and was lost for "
+        f"{_seconds(float(times.get('lost', 0.0)))}."
+    )
+    if "fixes_used_over_5sigma" in m:
+        n = int(m["fixes_used_over_5sigma"])
+        text += (
+            f" {n} of the {m.get('fixes_used', '-')} used fixes "
+            f"{'was' if n == 1 else 'were'} more than 5 sigma from the truth."
+        )
+    if m.get("coverage_3sigma") is not None and "coverage_3sigma_expected" in m:
+        cov = m["coverage_3sigma"]
+        if isinstance(cov, float) and math.isfinite(cov):
+            text += (
+                f" {100 * cov:.1f}% of the fused positions were inside their 3-sigma ellipse "
+                f"(a consistent estimator: {100 * float(m['coverage_3sigma_expected']):.1f}%)."
+            )
+    return text
 
 
 def condition_of(flight: Flight) -> str:

@@ -9,7 +9,12 @@ import pytest
 
 from geonav.localize.config import LocalizerConfig
 from geonav.localize.fixes import FixStatus
-from geonav.localize.kernel import kernel_weights, localize_weights, threshold_weights
+from geonav.localize.kernel import (
+    kernel_weights,
+    localize_weights,
+    null_peak_weight,
+    threshold_weights,
+)
 
 SPACING = 0.5
 
@@ -151,3 +156,34 @@ def test_statuses_of_degenerate_weights() -> None:
     assert localize_weights(-np.ones(len(poses)), poses).status is FixStatus.LOW_PEAK
     with pytest.raises(ValueError, match="weights for"):
         localize_weights(np.ones(3), poses)
+
+
+def test_the_null_peak_is_the_best_weight_from_references_that_show_other_ground() -> None:
+    # 200 references along 100 m: codes repeat every 50 m (the ground does), so a view's
+    # best weight 30 m or more away is its twin's (1.0) for half the views ...
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=(100, 16))
+    codes = np.vstack([base, base]) / np.linalg.norm(np.vstack([base, base]), axis=1)[:, None]
+    station = np.arange(200) * 0.5
+    assert null_peak_weight(codes, station, 30.0, 1.0) == pytest.approx(1.0, abs=1e-6)
+    # ... while for unrelated random codes the best weight elsewhere is small, far below 1
+    codes = rng.normal(size=(200, 64))
+    codes /= np.linalg.norm(codes, axis=1)[:, None]
+    q = null_peak_weight(codes, station, 30.0, 0.999)
+    w = codes @ codes.T
+    far = np.abs(station[:, None] - station[None, :]) >= 30.0
+    best = np.where(far, w, -np.inf).max(axis=1)
+    assert q <= best.max() + 1e-6 and q >= np.quantile(best, 0.9) - 1e-6
+    assert q < 0.6
+    # a path shorter than the footprint has no null
+    assert math.isnan(null_peak_weight(codes[:10], station[:10], 30.0, 0.999))
+
+
+def test_the_null_margin_moves_the_bar_by_the_nulls_spread() -> None:
+    rng = np.random.default_rng(1)
+    codes = rng.normal(size=(200, 64))
+    codes /= np.linalg.norm(codes, axis=1)[:, None]
+    station = np.arange(200) * 0.5
+    q = null_peak_weight(codes, station, 30.0, 0.999)
+    med = null_peak_weight(codes, station, 30.0, 0.5)
+    assert null_peak_weight(codes, station, 30.0, 0.999, margin=1.0) == pytest.approx(2 * q - med)

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +119,33 @@ def test_nav_config_round_trip_reproduces_the_trajectory_byte_for_byte(
     assert cfg3["navigator"] == cfg["navigator"] and cfg3["max_frames"] == 50
 
 
+def test_nav_biased_fixes_flag_round_trips_through_config_toml(tmp_path: Path) -> None:
+    from replay.cli.main import build_parser
+    from replay.cli.nav import NAV
+
+    parser = build_parser()
+    argv = ["nav", "--map", "m", "--flight", "f", "--out", str(tmp_path / "run")]
+    s = NAV.resolve(parser.parse_args([*argv, "--biased-fixes", "20,4,2.5", "--seed", "7"]))
+    f = s.faults
+    assert (f.biased_every_s, f.biased_run_s, f.biased_offset_m, f.seed) == (20.0, 4.0, 2.5, 7)
+    NAV.write(tmp_path / "config.toml", s)
+    faults = tomllib.loads((tmp_path / "config.toml").read_text())["nav"]["faults"]
+    assert faults["biased_every_s"] == 20.0 and faults["biased_run_s"] == 4.0
+    assert faults["biased_offset_m"] == 2.5 and faults["seed"] == 7
+    again = NAV.resolve(parser.parse_args([*argv, "--config", str(tmp_path / "config.toml")]))
+    assert again == s
+    # The flag's EVERY_S alone overrides the file's, keeping its run length and offset.
+    more = parser.parse_args([*argv, "--config", str(tmp_path / "config.toml"),
+                              "--biased-fixes", "30"])  # fmt: skip
+    assert NAV.resolve(more).faults == replace(s.faults, biased_every_s=30.0)
+    # Left out: no biased fixes, and none written.
+    plain = NAV.resolve(parser.parse_args(argv))
+    assert plain.faults.biased_every_s is None and not plain.faults.any
+    NAV.write(tmp_path / "plain.toml", plain)
+    written = tomllib.loads((tmp_path / "plain.toml").read_text())["nav"]
+    assert "biased_every_s" not in written.get("faults", {})
+
+
 def test_localize_config_round_trip_reproduces_the_fixes(tiny: tuple[Path, Path, Path]) -> None:
     m, flight, d = tiny
     first, again = d / "loc1", d / "loc2"
@@ -152,6 +180,12 @@ NAV_BAD = [
     ("[nav]\ntolerant = 1\n", "nav.tolerant", "true or false"),
     ("[nav]\nstart_xy = [1.0, 2.0, 3.0]\n", "nav.start_xy", "array of 2 numbers"),
     ("[nav.faults]\nwrong_fix_fraction = 1.5\n", "nav.faults.wrong_fix_fraction", "[0, 1)"),
+    ("[nav.faults]\nbiased_every_s = -1.0\n", "nav.faults.biased_every_s", "> 0"),
+    (
+        "[nav.faults]\nbiased_every_s = 3.0\nbiased_run_s = 4.0\n",
+        "nav.faults.biased_run_s",
+        "overlap",
+    ),
     ("[navv]\nmode = 'online'\n", "navv", "[nav]"),
     ("[map.build]\naltitude_m = 30.0\n", "expected a [nav] table", "[map.build]"),
     ("[nav\nmode = 1\n", "line 1", "TOML"),

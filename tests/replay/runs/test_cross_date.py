@@ -13,9 +13,13 @@ import numpy as np
 import pytest
 
 from geonav.errors import InputError
+from geonav.evaluate import chi2_band_95
+from geonav.imaging.camera import NadirCamera
 from geonav.localize.calibration_store import cross_date_cov_scale
 from geonav.refmap.store import ReferenceMap
 from replay.runs.cross_date import evaluate_pairs, leave_one_out_scales, report_markdown
+from replay.runs.cross_date_nav import nav_row, pooled_navigation, start_offsets_m
+from replay.runs.image_pairs import find_pairs, local_ortho, pair_path
 from tests.conftest import textured
 
 
@@ -37,6 +41,96 @@ def test_leave_one_out_scale_by_hand() -> None:
     s = leave_one_out_scales([4.0, 8.0, 2.0], [10, 30, 60])
     assert s == pytest.approx([2.0, (40 + 120) / 70 / 2, (40 + 240) / 40 / 2])
     assert math.isnan(leave_one_out_scales([3.0], [5])[0])
+
+
+def test_sztaki_places_at_300_m_fly_east_and_a_small_tile_is_refused(tmp_path: Path) -> None:
+    # SZTAKI's layout: PLACE/im1.png (older, A) and im2.png; 952 x 640 px at 1.5 m/px.
+    rng = np.random.default_rng(0)
+    for place in ("Szada_2", "Tiszadob_3"):
+        (tmp_path / "sz" / place).mkdir(parents=True)
+        for name in ("im1.png", "im2.png"):
+            img = rng.integers(0, 255, (640, 952), dtype=np.uint8)
+            cv2.imwrite(str(tmp_path / "sz" / place / name), img)
+    pairs = find_pairs(tmp_path / "sz")
+    assert [(p.name, p.a.name, p.b.name) for p in pairs] == [
+        ("Szada_2", "im1.png", "im2.png"),
+        ("Tiszadob_3", "im1.png", "im2.png"),
+    ]
+    _, size_m = local_ortho(pairs[0].a, tmp_path / "o" / "A.png", 1.5)
+    assert size_m == pytest.approx((1428.0, 960.0))
+    # At 300 m the 320 x 160 px, 90 deg view covers 600 m across by 300 m along the path:
+    # east along the long axis (1112 m) beats north (644 m); +-10 m of grid fits across.
+    footprint = NadirCamera().footprint_m(300.0)
+    assert footprint == pytest.approx((600.0, 300.0))
+    assert np.allclose(pair_path(size_m, footprint, 10.0), [[158, 480], [1270, 480]])
+    # A LEVIR-CD tile (128 m) cannot hold that view: refused, naming the file.
+    _pair(tmp_path / "levir", "tile", 1)
+    with pytest.raises(InputError, match=r"tile\.png: an image of 100 x 80 m is too small"):
+        evaluate_pairs(tmp_path / "levir", tmp_path / "out", encoders=("pca",), altitude_m=300.0)
+    for kw, needle in (
+        ({"altitude_m": -1.0}, "--altitude"),
+        ({"spacing_m": 0.0}, "--spacing"),
+        ({"navigate": ("none", "wrong map")}, "--nav"),
+    ):
+        with pytest.raises(InputError, match=needle):
+            evaluate_pairs(tmp_path / "levir", tmp_path / "out", **kw)
+
+
+def _metrics(frames: int, with_pose: int, rmse: float, nees: float, **extra: object) -> dict:
+    return {
+        "frames": frames,
+        "frames_with_pose": with_pose,
+        "fixes_used": with_pose // 2,
+        "rmse_horizontal_m": rmse,
+        "rmse_yaw_deg": 0.5,
+        "nees_mean": nees,
+        "nees_band_95": [1.9, 2.1],
+        **extra,
+    }
+
+
+def test_navigations_pool_over_places_weighted_by_frames_with_a_pose() -> None:
+    new = {"status_frames": {"tracking": 80, "searching": 20, "lost": 0}}
+    rows = [
+        nav_row(
+            _metrics(100, 80, 3.0, 1.0, nees_n_effective=8.0, coverage_3sigma=0.75, **new)
+            | {"fixes_used_over_5sigma": 2, "status_time_s": {"searching": 2.0}},
+            cov_scale=2.0,
+            localizer_rmse_m=4.0,
+        ),
+        nav_row(
+            _metrics(300, 240, 1.0, 5.0, nees_n_effective=24.0, coverage_3sigma=1.0)
+            | {"fixes_used_over_5sigma": 1, "status_frames": {"lost": 60}},
+            cov_scale=0.5,
+            localizer_rmse_m=0.5,
+        ),
+    ]
+    assert rows[0]["fused_le_localizer"] is True and rows[1]["fused_le_localizer"] is False
+    # A metrics.json without the integrity keys (or without any pose) still reads.
+    bare = nav_row({"frames": 50, "frames_with_pose": 0, "fixes_used": 0}, None)
+    assert bare["coverage_3sigma"] is None and bare["fused_le_localizer"] is None
+    assert math.isnan(bare["rmse_m"]) and math.isnan(bare["nees_mean"])
+    p = pooled_navigation([*rows, bare])
+    assert (p["frames"], p["frames_with_pose"], p["fixes_used"]) == (450, 320, 160)
+    assert p["rmse_m"] == pytest.approx(math.sqrt((80 * 9 + 240 * 1) / 320))
+    assert p["nees_mean"] == pytest.approx((80 * 1 + 240 * 5) / 320)
+    assert p["nees_band95"] == pytest.approx(list(chi2_band_95(2, 320)))
+    # Effective size: 320^2 / (80^2 / 8 + 240^2 / 24) = 32 (each place worth a tenth).
+    assert p["nees_n_effective"] == pytest.approx(320**2 / (800 + 2400))
+    assert p["nees_band95_effective"] == pytest.approx(list(chi2_band_95(2, 32.0)))
+    assert p["coverage_3sigma"] == pytest.approx((80 * 0.75 + 240 * 1.0) / 320)
+    assert p["fixes_used_over_5sigma"] == 3
+    assert (p["frames_searching"], p["frames_lost"]) == (20, 60)
+    assert (p["time_searching_s"], p["time_lost_s"]) == (2.0, 0)
+    assert (p["places_compared"], p["places_fused_le_localizer"]) == (2, 1)
+    # None of the places has the integrity keys: None, not 0.
+    old = pooled_navigation([nav_row(_metrics(10, 10, 1.0, 2.0), 1.0)])
+    assert old["coverage_3sigma"] is None and old["frames_lost"] is None
+    assert old["nees_band95_effective"] is None
+    # The claimed starts' displacements: seeded, about 10 m per axis.
+    d = np.array(start_offsets_m(0, 400))
+    assert start_offsets_m(0, 3) == start_offsets_m(0, 3) != start_offsets_m(1, 3)
+    assert np.std(d, axis=0) == pytest.approx([10, 10], rel=0.1)
 
 
 def test_cross_date_eval_end_to_end(tmp_path: Path) -> None:
@@ -108,6 +202,19 @@ def test_cross_date_eval_end_to_end(tmp_path: Path) -> None:
         assert (out / name / "nav_pca_B" / "trajectory.tum").is_file()
     assert res["overall"]["pca"]["nav_cross_date"]["frames"] == 2 * rows["north"]["frames"]
     assert "Navigation online" in md
+    # Given a start +-10 m (drawn so far off the truth), the same flight over B: as good.
+    for name, offset in zip(("north", "south"), start_offsets_m(0, 2), strict=True):
+        nav_s = res["places"][name]["pca"]["nav_cross_date_start"]
+        assert nav_s["start_offset_m"] == pytest.approx(offset) and nav_s["start_sigma_m"] == 10
+        assert nav_s["frames_with_pose"] == nav_s["frames"] and nav_s["rmse_m"] < 1.0
+        assert nav_s["localizer_rmse_m"] == rows[name]["rmse_m"]
+        assert nav_s["fused_le_localizer"] == (nav_s["rmse_m"] <= rows[name]["rmse_m"])
+    pooled_s = res["overall"]["pca"]["nav_cross_date_start"]
+    assert pooled_s["frames"] == 2 * rows["north"]["frames"] and pooled_s["places_compared"] == 2
+    assert pooled_s["nees_band95"] == pytest.approx(
+        list(chi2_band_95(2, pooled_s["frames_with_pose"]))
+    )
+    assert "| **all** | pca | B, start +-10 m |" in md and "| north | pca | A (same date) |" in md
 
 
 def test_cli_eval_pairs_bad_input(tmp_path: Path) -> None:

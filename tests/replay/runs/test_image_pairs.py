@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from geonav.errors import InputError
-from replay.runs.image_pairs import coregister, find_pairs, local_ortho, pair_path
+from replay.runs.image_pairs import (
+    coregister,
+    find_pairs,
+    foreign_ortho,
+    local_ortho,
+    pair_path,
+)
 from tests.conftest import textured
 
 
@@ -41,6 +47,47 @@ def test_pairs_are_found_and_bad_folders_refused(tmp_path: Path) -> None:
         pair_path((60.0, 128.0), (80.0, 40.0))
 
 
+def test_sztaki_layout_is_found_and_a_missing_date_named(tmp_path: Path) -> None:
+    # SZTAKI AirChange: one folder per place, im1 the older date (A), im2 the newer (B);
+    # gt.png and stray files beside the folders are ignored.
+    img = textured(12, 16, seed=1)[..., 0]
+    for place in ("Tiszadob_2", "Szada_3"):
+        (tmp_path / place).mkdir()
+        for name in ("im1.png", "im2.png", "gt.png"):
+            cv2.imwrite(str(tmp_path / place / name), img)
+    cv2.imwrite(str(tmp_path / "stray.png"), img)
+    (tmp_path / "notes").mkdir()
+    pairs = find_pairs(tmp_path)
+    assert [p.name for p in pairs] == ["Szada_3", "Tiszadob_2"]
+    assert pairs[0].a == tmp_path / "Szada_3" / "im1.png"
+    assert pairs[0].b == tmp_path / "Szada_3" / "im2.png"
+    (tmp_path / "Szada_3" / "im2.png").unlink()
+    with pytest.raises(InputError, match=r"Szada_3/im2\.png: missing"):
+        find_pairs(tmp_path)
+    with pytest.raises(InputError, match=r"im1\.png and im2\.png"):
+        find_pairs(tmp_path / "notes")
+    # LEVIR-CD's A/ and B/ take precedence over place folders (its label/ is ignored).
+    (tmp_path / "Szada_3" / "im2.png").write_bytes((tmp_path / "Szada_3" / "im1.png").read_bytes())
+    for side in ("A", "B", "label"):
+        (tmp_path / side).mkdir()
+        cv2.imwrite(str(tmp_path / side / "t1.png"), img)
+    assert [p.name for p in find_pairs(tmp_path)] == ["t1"]
+
+
+def test_the_path_runs_along_the_longer_axis_that_fits(tmp_path: Path) -> None:
+    # A wide image: east is longer (1428 m under a 300 m along-track footprint, 8 m margins),
+    # and 960 m across holds the 600 m footprint and +-10 m of grid.
+    ends = pair_path((1428.0, 960.0), (600.0, 300.0), lateral_m=10.0)
+    assert np.allclose(ends, [[158, 480], [1270, 480]])
+    # A tall one: north, as for a square one (the tie).
+    assert np.allclose(pair_path((960.0, 1428.0), (600.0, 300.0), 10.0), [[480, 158], [480, 1270]])
+    # Wider than the footprint but too narrow for a wider grid: the other way, or refused.
+    assert np.allclose(pair_path((95.0, 128.0), (80.0, 40.0), 7.0), [[47.5, 28], [47.5, 100]])
+    assert np.allclose(pair_path((92.0, 128.0), (80.0, 40.0), 7.0), [[28, 64], [64, 64]])
+    with pytest.raises(InputError, match=r"im1\.png: an image of 60 x 128 m is too small"):
+        pair_path((60.0, 128.0), (80.0, 40.0), source=tmp_path / "im1.png")
+
+
 def test_a_shift_moves_the_world_file_and_a_bad_one_is_refused(tmp_path: Path) -> None:
     _pair(tmp_path, "p", 1)
     src = tmp_path / "B" / "p.png"
@@ -62,7 +109,7 @@ def test_a_shift_moves_the_world_file_and_a_bad_one_is_refused(tmp_path: Path) -
 def test_coregister_finds_a_sub_pixel_shift_and_its_sign() -> None:
     a = textured(200, 240, seed=3)[..., 0]
     # B shows A's content 2.4 px to the right and 1.3 px up, under other light and noise.
-    m = np.float32([[1, 0, 2.4], [0, 1, -1.3]])
+    m = np.array([[1, 0, 2.4], [0, 1, -1.3]], dtype=np.float32)
     b = cv2.warpAffine(a, m, (240, 200), borderMode=cv2.BORDER_REFLECT)
     b = np.clip(30 + 0.7 * b + np.random.default_rng(0).normal(0, 4, b.shape), 0, 255)
     dx, dy, response = coregister(a, b.astype(np.uint8))
@@ -70,3 +117,16 @@ def test_coregister_finds_a_sub_pixel_shift_and_its_sign() -> None:
     assert coregister(a, a)[:2] == pytest.approx((0.0, 0.0), abs=1e-6)
     with pytest.raises(ValueError, match="one size"):
         coregister(a, a[:100])
+
+
+def test_a_foreign_image_lies_where_this_place_lies(tmp_path: Path) -> None:
+    _pair(tmp_path, "p", 1)
+    here, _ = local_ortho(tmp_path / "A" / "p.png", tmp_path / "o" / "A.png", 0.5)
+    other = tmp_path / "B" / "p.png"
+    dst = foreign_ortho(other, here, tmp_path / "o" / "wrong.png")
+    assert dst.read_bytes() == other.read_bytes()
+    assert dst.with_suffix(".pgw").read_text() == here.with_suffix(".pgw").read_text()
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), textured(10, 10, seed=2)[..., 0])
+    with pytest.raises(InputError, match=r"small\.png: 10 x 10 px, expected 200 x 160 px"):
+        foreign_ortho(small, here, tmp_path / "o" / "wrong2.png")

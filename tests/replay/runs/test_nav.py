@@ -26,7 +26,7 @@ from geonav.localize.localizer import Localizer
 from geonav.map_train import train_map
 from geonav.nav.nav_frame import NavFrame
 from geonav.nav.navigator import Navigator
-from geonav.nav.navigator_config import NavigatorConfig
+from geonav.nav.navigator_config import NavigatorConfig, StartPose
 from geonav.records import CameraFrame
 from geonav.refmap.grid import GridConfig
 from geonav.refmap.store import ReferenceMap, build_map
@@ -34,6 +34,7 @@ from geonav.world.build import write_world
 from replay.flight.events import flight_events
 from replay.flight.reader import Flight
 from replay.flight.tum import read_tum
+from replay.runs.faults import Faults
 from replay.runs.nav import nav_flight
 from replay.runs.nav_fixes import fuse_config_for
 from replay.runs.report import read_nav_frames
@@ -286,21 +287,24 @@ def test_a_30_s_blackout_is_bridged_and_recovered(world: tuple[Path, Path], tmp_
     assert "blackout" in (tmp_path / "b" / "report.md").read_text()
 
 
-def test_wrong_fixes_and_an_offset_start_are_rejected(
+def test_wrong_fixes_biased_runs_and_an_offset_start_are_rejected(
     world: tuple[Path, Path], tmp_path: Path
 ) -> None:
     m, flight = world
     r = _geonav(
         "nav", "--map", m, "--flight", flight, "--out", tmp_path / "w", "--wrong-fixes", "0.2",
-        "--start-offset", "15", "-q",
+        "--start-offset", "15", "--biased-fixes", "20,5,3", "-q",
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     met = json.loads((tmp_path / "w" / "metrics.json").read_text())
     w = met["faults"]["wrong_fixes"]
     assert 0.12 * met["frames"] < w["injected"] < 0.28 * met["frames"]
-    # Some are confident fixes in the wrong place (the rest the localizer rejects itself)...
-    assert w["localizer_ok"] >= 20, w
-    assert w["used"] <= 0.02 * w["injected"]  # ... and the graph refused them
+    # The localizer refuses most of them itself (their peaks do not beat the map's
+    # null), and the graph the rest.
+    assert w["localizer_ok"] <= 0.5 * w["injected"], w
+    assert w["used"] == 0
+    # Runs of fixes all 3 m off agree with each other, but not with the IMU: none is used.
+    assert met["biased_fixes_injected"] >= 50 and met["biased_fixes_used"] == 0
     assert met["frames_with_pose"] == met["frames"]
     assert met["rmse_horizontal_m"] < 0.6
     s = met["faults"]["start"]
@@ -369,3 +373,65 @@ def test_bad_input_is_one_line_and_exit_2(world: tuple[Path, Path], tmp_path: Pa
         assert r.returncode == 2, (args, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1 and word in r.stderr, (args, r.stderr)
         assert not (tmp_path / "run").exists()
+
+
+def _true_start(flight: Path) -> tuple[np.ndarray, float]:
+    gt = Flight.open(flight).read_ground_truth()
+    assert gt is not None
+    tr = truth_at(gt, gt.t_ns[:1])
+    return tr.world_xy[0], float(tr.yaw[0])
+
+
+def test_over_the_wrong_map_it_coasts_on_the_imu_and_says_so(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    # The flight rendered from another place (another world's orthophoto under the same
+    # path): with a start pose and heading the navigator flies on the IMU, takes none of
+    # the localizer's fixes, says it is coasting or lost, and its covariance covers the
+    # IMU's drift.
+    m, _ = world
+    other = write_world(tmp_path / "other.tif", size_m=(300.0, 200.0), seed=11)
+    cfg = SimConfig(
+        trajectory=TrajectoryConfig(cruise_speed_mps=2.0, start_station_m=6.0, end_station_m=40.0),
+        imu_preset="adis16448",
+        condition="noon",
+        seed=4,
+    )
+    wrong = simulate_flight(m, tmp_path / "flight", cfg, live_ortho=other.ortho)
+    xy, yaw = _true_start(wrong)
+    rng = np.random.default_rng(3)
+    start = StartPose((float(xy[0] + rng.normal(0, 2)), float(xy[1] + rng.normal(0, 2))), 2.0,
+                      yaw + math.radians(2.0), math.radians(3.0))  # fmt: skip
+    run = nav_flight(m, wrong, tmp_path / "run", start=start)
+    met = json.loads((run / "metrics.json").read_text())
+    frames = read_nav_frames(run / "frames.jsonl")
+    assert met["frames_with_pose"] == met["frames"]
+    ok = sum(f.fix is not None and f.fix.status.value == "ok" for f in frames)
+    assert ok >= 20  # the localizer does find (wrong) fixes ...
+    assert met["fixes_used"] == 0  # ... and the graph takes none
+    status = Counter(f.status for f in frames)
+    assert set(status) <= {"coasting", "lost"}
+    assert sum(met["status_time_s"].values()) == pytest.approx(
+        (frames[-1].t_ns - frames[0].t_ns) * 1e-9 + 0.1, abs=0.05
+    )
+    _, hi = met["nees_band_95_effective"]
+    assert met["nees_mean"] < hi, met["nees_mean"]
+    assert met["coverage_3sigma"] > 0.9
+
+
+def test_a_run_of_scattered_fixes_before_the_start_is_no_start_up(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    # Without a start, scattered fixes are "searching" until fixes agree; the graph then
+    # starts on the truth, not on one of them.
+    m, flight = world
+    run = nav_flight(m, flight, tmp_path / "w", max_frames=150,
+                     faults=Faults(wrong_fix_fraction=0.5, wrong_fix_offset_m=25.0))  # fmt: skip
+    met = json.loads((run / "metrics.json").read_text())
+    frames = read_nav_frames(run / "frames.jsonl")
+    assert met["faults"]["wrong_fixes"]["used"] == 0
+    first = next(i for i, f in enumerate(frames) if f.status != "searching")
+    assert first < 60
+    e, _ = _errors(frames, flight)
+    assert float(np.max(e)) < 1.5
+    assert met["status_frames"]["lost"] == 0 and met["frames_searching_after_start"] == 0

@@ -1,0 +1,374 @@
+"""Across dates, the navigator online: with and without a start pose, and over the wrong map.
+
+Part of `geonav eval --pairs` (`replay.runs.cross_date`). For each place, the kinds of
+navigation asked for (`NAV_KINDS`), each under the place's leave-one-out cross-date scale of
+the fix covariance:
+
+- ``none``: the flight over B (co-registered onto A), no start pose: the navigator searches
+  the whole map for its start;
+- ``start``: the same flight, with a start pose claimed with `START_SIGMA_M` per axis: the
+  truth at the first camera frame displaced by a seeded draw of that sigma per axis;
+- ``wrong_map``: a flight along this place's path rendered from the *next* place's B image
+  (cyclically), navigated against this place's map, with a start pose as for ``start``:
+  every fix it uses is a wrong one, so its figures measure integrity (how long it searches
+  or is lost, how many fixes it takes beyond 5 sigma) rather than accuracy.
+
+Whenever one of them runs, the flight over A (the same date, the map's own calibration) is
+navigated too. Each navigation's figures come from its ``metrics.json``; the keys of the
+navigator's integrity (``status_frames``, ``status_time_s``, ``coverage_3sigma``,
+``fixes_used_over_5sigma``) are read when present. `pooled_navigation` pools them over
+places, `nav_report_lines` tables them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from geonav.errors import InputError
+from geonav.evaluate import chi2_band_95
+
+if TYPE_CHECKING:
+    from geonav.nav.navigator_config import StartPose
+
+NAV_KINDS = ("none", "start", "wrong_map")
+"""The navigations of the flights across dates that `evaluate_pairs` can run."""
+
+
+NAV_KEYS = {
+    "none": "nav_cross_date",
+    "start": "nav_cross_date_start",
+    "wrong_map": "nav_wrong_map",
+}
+"""Each kind's key in a place's (and the overall) results."""
+
+
+SAME_DATE_KEY = "nav_same_date"
+"""The key of the navigation of the flight over A."""
+
+
+START_SIGMA_M = 10.0
+"""Standard deviation of each coordinate of a claimed start pose, and of its displacement
+from the truth [m]."""
+
+
+STATUSES_REPORTED = ("searching", "lost")
+"""The navigator's statuses whose frames and time are summed over places."""
+
+
+def check_kinds(navigate: Sequence[str]) -> tuple[str, ...]:
+    """The kinds of navigation asked for, validated; `InputError` naming an unknown one."""
+    kinds = tuple(navigate)
+    for k in kinds:
+        if k not in NAV_KINDS:
+            raise InputError(f"--nav: expected some of {', '.join(NAV_KINDS)}, got {k!r}")
+    return kinds
+
+
+def start_offsets_m(seed: int, places: int) -> list[tuple[float, float]]:
+    """Per place, the displacement of its claimed start from the truth [m].
+
+    N(0, sigma^2) per axis, sigma = `START_SIGMA_M`, from a generator seeded with `seed`.
+    """
+    rng = np.random.default_rng([seed, 0x5A47])
+    d = rng.normal(0.0, START_SIGMA_M, size=(places, 2))
+    return [(float(x), float(y)) for x, y in d]
+
+
+def start_pose(flight_dir: Path, offset_m: tuple[float, float]) -> StartPose:
+    """A claimed start: the truth at a flight's first camera frame, moved by `offset_m`.
+
+    Args:
+        flight_dir: The flight folder, with ground truth.
+        offset_m: The displacement (x, y) [m]; claimed with `START_SIGMA_M`.
+
+    Raises:
+        InputError: The flight has no ground truth or no camera frame.
+    """
+    from geonav.evaluate import truth_at
+    from geonav.nav.navigator_config import StartPose
+    from replay.flight.reader import Flight
+
+    flight = Flight.open(flight_dir)
+    gt = flight.read_ground_truth() if flight.has_ground_truth else None
+    if gt is None or not len(gt) or not len(flight.camera_t_ns):
+        raise InputError(f"{flight_dir}: a start pose needs ground truth and camera frames")
+    xy = truth_at(gt, flight.camera_t_ns[:1]).world_xy[0]
+    return StartPose((float(xy[0] + offset_m[0]), float(xy[1] + offset_m[1])), START_SIGMA_M)
+
+
+def _num(v: Any) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return math.nan
+    return f
+
+
+def nav_row(
+    metrics: dict[str, Any], cov_scale: float | None, localizer_rmse_m: float = math.nan
+) -> dict[str, Any]:
+    """One navigation's figures from its ``metrics.json``.
+
+    Args:
+        metrics: The run's metrics (`replay.runs.nav_metrics.nav_run_metrics`).
+        cov_scale: The scale of the fix covariance it ran under (None: the map's own).
+        localizer_rmse_m: The RMSE of the localizer alone on the same flight (its accepted
+            fixes, windows on the truth) [m]; NaN where there is none.
+
+    Returns:
+        frames, frames_with_pose, fixes_used, rmse_m (fused, horizontal, over the frames with
+        a pose), rmse_yaw_deg, nees_mean, nees_n_effective, nees_band95 (for independent
+        frames) and nees_band95_effective (for the effective sample size), cov_scale; the
+        integrity keys where the metrics have them (else None); localizer_rmse_m and
+        fused_le_localizer (True when the fused RMSE is not above the localizer's; None
+        where either is missing).
+    """
+    rmse = _num(metrics.get("rmse_horizontal_m"))
+    row: dict[str, Any] = {
+        "frames": int(metrics["frames"]),
+        "frames_with_pose": int(metrics.get("frames_with_pose", 0)),
+        "fixes_used": int(metrics.get("fixes_used", 0)),
+        "rmse_m": rmse,
+        "rmse_yaw_deg": _num(metrics.get("rmse_yaw_deg")),
+        "nees_mean": _num(metrics.get("nees_mean")),
+        "nees_n_effective": _num(metrics.get("nees_n_effective")),
+        "nees_band95": metrics.get("nees_band_95"),
+        "nees_band95_effective": metrics.get("nees_band_95_effective"),
+        "cov_scale": cov_scale,
+    }
+    for key in ("status_frames", "status_time_s", "coverage_3sigma", "fixes_used_over_5sigma"):
+        row[key] = metrics.get(key)
+    row["localizer_rmse_m"] = localizer_rmse_m
+    both = math.isfinite(rmse) and math.isfinite(localizer_rmse_m)
+    row["fused_le_localizer"] = bool(rmse <= localizer_rmse_m) if both else None
+    return row
+
+
+def navigate_flight(
+    map_dir: Path,
+    flight: Path,
+    out: Path,
+    cov_scale: float | None,
+    start: StartPose | None = None,
+    localizer_rmse_m: float = math.nan,
+) -> dict[str, Any]:
+    """The navigator online on one flight; its figures (`nav_row`), and the start it was given.
+
+    Args:
+        map_dir: The map with codes.
+        flight: The flight folder.
+        out: The run folder (replaced).
+        cov_scale: Scale of the fix covariance; None, NaN or <= 0: the map's calibration.
+        start: A claimed start pose; None: the navigator searches the whole map.
+        localizer_rmse_m: The RMSE of the localizer alone on the same flight [m].
+    """
+    from geonav.nav.navigator import NavigatorConfig
+    from replay.runs.nav import nav_flight
+
+    ok = cov_scale is not None and math.isfinite(cov_scale) and cov_scale > 0
+    cfg = NavigatorConfig(cov_scale=cov_scale if ok else None)
+    run = nav_flight(map_dir, flight, out, config=cfg, start=start, overwrite=True)
+    m = json.loads((run / "metrics.json").read_text())
+    row = nav_row(m, cov_scale, localizer_rmse_m)
+    if start is not None:
+        row["start_world_xy"] = list(start.world_xy)
+        row["start_sigma_m"] = start.sigma_m
+    return row
+
+
+def _status_sum(rows: list[dict[str, Any]], key: str, status: str) -> float | None:
+    vals = [r[key].get(status, 0) for r in rows if isinstance(r.get(key), dict)]
+    return sum(vals) if vals else None
+
+
+def pooled_navigation(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Navigations of several places (`nav_row`s) pooled.
+
+    RMSE, mean NEES and 3-sigma coverage are weighted by each place's frames with a pose
+    (over which each place's own are taken); the NEES band is `chi2_band_95` with 2 degrees
+    of freedom over the pooled frames with a pose, and over the pooled effective sample size
+    (N^2 / sum_i N_i^2 / n_eff_i, N_i the frames with a pose, n_eff_i each place's effective
+    sample size), where every place has one. Counts are summed; an integrity key no place
+    has is None.
+    """
+    n = sum(r["frames"] for r in rows)
+    n_pose = sum(r["frames_with_pose"] for r in rows)
+    out: dict[str, Any] = {
+        "places": len(rows),
+        "frames": n,
+        "frames_with_pose": n_pose,
+        "fixes_used": sum(r["fixes_used"] for r in rows),
+    }
+    with_rmse = [r for r in rows if r["frames_with_pose"] > 0 and math.isfinite(r["rmse_m"])]
+    w = sum(r["frames_with_pose"] for r in with_rmse)
+    out["rmse_m"] = (
+        math.sqrt(sum(r["frames_with_pose"] * r["rmse_m"] ** 2 for r in with_rmse) / w)
+        if w
+        else math.nan
+    )
+    with_nees = [r for r in rows if r["frames_with_pose"] > 0 and math.isfinite(r["nees_mean"])]
+    w = sum(r["frames_with_pose"] for r in with_nees)
+    out["nees_mean"] = (
+        sum(r["frames_with_pose"] * r["nees_mean"] for r in with_nees) / w if w else math.nan
+    )
+    out["nees_band95"] = list(chi2_band_95(2, w)) if w else [math.nan, math.nan]
+    n_eff = [_num(r.get("nees_n_effective")) for r in with_nees]
+    if with_nees and all(math.isfinite(e) and e > 0 for e in n_eff):
+        pooled_eff = w**2 / sum(
+            r["frames_with_pose"] ** 2 / e for r, e in zip(with_nees, n_eff, strict=True)
+        )
+        out["nees_n_effective"] = pooled_eff
+        out["nees_band95_effective"] = list(chi2_band_95(2, pooled_eff))
+    else:
+        out["nees_n_effective"] = None
+        out["nees_band95_effective"] = None
+    cov = [r for r in rows if r.get("coverage_3sigma") is not None and r["frames_with_pose"]]
+    w = sum(r["frames_with_pose"] for r in cov)
+    out["coverage_3sigma"] = (
+        sum(r["frames_with_pose"] * float(r["coverage_3sigma"]) for r in cov) / w if w else None
+    )
+    over = [
+        int(r["fixes_used_over_5sigma"])
+        for r in rows
+        if r.get("fixes_used_over_5sigma") is not None
+    ]
+    out["fixes_used_over_5sigma"] = sum(over) if over else None
+    for status in STATUSES_REPORTED:
+        out[f"frames_{status}"] = _status_sum(rows, "status_frames", status)
+        out[f"time_{status}_s"] = _status_sum(rows, "status_time_s", status)
+    compared = [r["fused_le_localizer"] for r in rows if r.get("fused_le_localizer") is not None]
+    out["places_compared"] = len(compared)
+    out["places_fused_le_localizer"] = sum(bool(c) for c in compared)
+    return out
+
+
+def _f(v: Any, digits: int = 2, pct: bool = False) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{100 * v:.1f}" if pct else f"{v:.{digits}f}"
+
+
+def _band(b: Any) -> str:
+    if not b or any(v is None or not math.isfinite(v) for v in b):
+        return "-"
+    return f"{b[0]:.2f} - {b[1]:.2f}"
+
+
+def _count(v: Any) -> str:
+    return "-" if v is None else str(int(v))
+
+
+_LABELS = {
+    NAV_KEYS["none"]: "B, no start",
+    NAV_KEYS["start"]: "B, start +-10 m",
+    NAV_KEYS["wrong_map"]: "wrong map, start +-10 m",
+    SAME_DATE_KEY: "A (same date)",
+}
+
+
+def nav_report_lines(result: dict[str, Any]) -> list[str]:
+    """The navigation table of ``report.md``: per place and pooled, each kind run."""
+    keys = [k for k in _LABELS if any(k in o for o in result["overall"].values())]
+    if not keys:
+        return []
+    lines = [
+        "",
+        "Navigation online (`geonav nav`; windows follow the graph's prediction): the fused "
+        "position's RMSE and mean NEES over the frames with a pose (pooled: weighted by "
+        "them, with the 95% band of the mean for independent frames and for the effective "
+        "sample size), beside the localizer alone on the same flight (windows on the truth); "
+        "the share of frames inside the 3-sigma ellipse, of frames whose fix the graph used, "
+        "the fixes used more than 5 sigma off the truth, and the frames spent searching or "
+        "lost. Flights over B under the cross-date scale (B: co-registered onto A; no start: "
+        "the whole map searched; start: a pose claimed +-10 m, drawn so far off the truth; "
+        "wrong map: the next place's B flown over this place's map), over A under the map's "
+        "own calibration.",
+        "",
+        "| place | encoder | flight | RMSE m | localizer RMSE m | fused <= localizer | NEES "
+        "| NEES band | NEES band (eff.) | 3-sigma % | fixes used % | fixes > 5 sigma "
+        "| searching | lost |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    blocks = [(n, p) for n, p in result["places"].items()] + [("**all**", None)]
+    for name, place in blocks:
+        for enc in result["encoders"]:
+            src = result["overall"][enc] if place is None else place[enc]
+            for key in keys:
+                r = src.get(key)
+                if r is None:
+                    continue
+                if place is None:
+                    k, n = r.get("places_fused_le_localizer", 0), r.get("places_compared", 0)
+                    le = f"{k} of {n} places" if n else "-"
+                    band, band_eff = r.get("nees_band95"), r.get("nees_band95_effective")
+                    searching, lost = r.get("frames_searching"), r.get("frames_lost")
+                else:
+                    c = r.get("fused_le_localizer")
+                    le = "-" if c is None else ("yes" if c else "no")
+                    band, band_eff = r.get("nees_band95"), r.get("nees_band95_effective")
+                    st = r.get("status_frames")
+                    st = st if isinstance(st, dict) else {}
+                    searching, lost = st.get("searching"), st.get("lost")
+                used = r["fixes_used"] / r["frames"] if r["frames"] else math.nan
+                lines.append(
+                    f"| {name} | {enc} | {_LABELS[key]} | {_f(r['rmse_m'])} "
+                    f"| {_f(r.get('localizer_rmse_m'))} | {le} | {_f(r['nees_mean'])} "
+                    f"| {_band(band)} | {_band(band_eff)} "
+                    f"| {_f(r.get('coverage_3sigma'), pct=True)} | {_f(used, pct=True)} "
+                    f"| {_count(r.get('fixes_used_over_5sigma'))} | {_count(searching)} "
+                    f"| {_count(lost)} |"
+                )
+    return lines
+
+
+def navigate_places(
+    out: Path,
+    enc: str,
+    names: list[str],
+    scales: list[float],
+    offsets: list[tuple[float, float]],
+    kinds: tuple[str, ...],
+    places: dict[str, Any],
+    overall: dict[str, Any],
+) -> None:
+    """Every navigation asked for, of every place, with `enc`'s maps; pooled into `overall`."""
+    for n, s, offset in zip(names, scales, offsets, strict=True):
+        work, res = out / n, places[n][enc]
+        map_dir = work / f"map_{enc}"
+        cross, same = res["cross_date"]["rmse_m"], res["same_date"]["rmse_m"]
+        # (key, flight, run folder, cov scale, with a start, the localizer's RMSE there)
+        runs: list[tuple[str, str, str, float | None, bool, float]] = []
+        for kind in kinds:
+            if kind == "wrong_map":
+                runs.append((NAV_KEYS[kind], "wrong_map", "wrong_map", s, True, math.nan))
+            else:
+                start = kind == "start"
+                run = "B_start" if start else "B"
+                runs.append((NAV_KEYS[kind], "B", run, s, start, cross))
+        runs.append((SAME_DATE_KEY, "A", "A", None, False, same))
+        for key, side, run, nav_scale, with_start, localizer in runs:
+            flight = work / f"flight_{side}"
+            start_at = start_pose(flight, offset) if with_start else None
+            res[key] = navigate_flight(
+                map_dir, flight, work / f"nav_{enc}_{run}", nav_scale, start_at, localizer
+            )
+            if start_at is not None:
+                res[key]["start_offset_m"] = list(offset)
+    localizer_pooled = {
+        key: overall["same_date" if key == SAME_DATE_KEY else "cross_date"]["rmse_m"]
+        for key in (*NAV_KEYS.values(), SAME_DATE_KEY)
+    }
+    for key in (*(NAV_KEYS[k] for k in kinds), SAME_DATE_KEY):
+        pooled = pooled_navigation([places[n][enc][key] for n in names])
+        if key != NAV_KEYS["wrong_map"]:
+            lr = localizer_pooled[key]
+            pooled["localizer_rmse_m"] = lr
+            both = math.isfinite(pooled["rmse_m"]) and math.isfinite(lr)
+            pooled["fused_le_localizer"] = bool(pooled["rmse_m"] <= lr) if both else None
+        overall[key] = pooled
