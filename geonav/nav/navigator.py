@@ -164,7 +164,7 @@ class Navigator(NavigatorChecks):
         """Time of the newest frame navigated (its localizer's `last_weights` are its)."""
         self._first_t_ns: int | None = None
         self._misses = 0  # frames without a usable fix since start / last fix
-        self._rejected = 0  # ... of them with a fix the checks or the gate refused
+        self._rejected = 0  # ... of them with an image (no fix, or one refused)
         self._dither_rng = np.random.default_rng(DITHER_SEED)
         self._last_pushed_ns: int | None = None
         self._last_fix: LocalizerFix | None = None  # the newest fix given to the graph
@@ -343,7 +343,7 @@ class Navigator(NavigatorChecks):
             self._last_used_ns = t_ns
         else:
             self._misses += 1
-            self._rejected += scaled is not None
+            self._rejected += image_u8 is not None
         return sorted(out, key=lambda f: f.t_ns)
 
     def _bridge(self, t_ns: int) -> None:

@@ -66,9 +66,10 @@ class NavigatorConfig:
     """Longest half length of the coarse search [m], for the paper's map (times the map's
     `geonav.localize.config.map_scale` when `localizer.scale_to_map`)."""
     widen_after_frames: int = 20
-    """After this many localizer fixes refused in a row (by the integrity checks or the
-    gate; frames without a fix do not count) the searched stretch doubles, and again
-    after as many more, whatever the predicted sigma says [-]."""
+    """After this many frames in a row whose image gave no used fix (the localizer found
+    none, or the integrity checks or the gate refused it; frames without an image do not
+    count) the searched stretch doubles, and again after as many more, whatever the
+    predicted sigma says [-]."""
     max_speed_mps: float = 25.0
     """Fastest the vehicle moves: start-up consistency and search growth [m/s]."""
     fix_decorrelation_per_m: tuple[float, float] | None = None

@@ -53,7 +53,9 @@ def status_metrics(frames: list[NavFrame]) -> dict[str, Any]:
     Each frame's time is the time to the next frame; the last frame's is the median frame
     interval, so the times add up to the flight's frame span (plus one interval). Every
     status of `STATUSES` is a key (zero when none); an unknown status gets a key too.
-    ``frames_searching_after_start``: frames searching after the first frame with a pose.
+    ``frames_searching_after_start``: frames searching after the start-up (the first frame
+    that is not searching); the start-up's own buffered frames, searching with the pose
+    the start-up solved, come before it.
     """
     dt_ns = np.diff(np.array([f.t_ns for f in frames], dtype=np.int64))
     if len(frames):
@@ -65,7 +67,7 @@ def status_metrics(frames: list[NavFrame]) -> dict[str, Any]:
     for f, d in zip(frames, dt_ns, strict=True):
         counts[f.status] += 1
         times_ns[f.status] += int(d)
-    first = next((k for k, f in enumerate(frames) if f.has_pose), len(frames))
+    first = next((k for k, f in enumerate(frames) if f.status != SEARCHING), len(frames))
     return {
         "status_frames": counts,
         "status_time_s": {k: v / 1e9 for k, v in times_ns.items()},
