@@ -23,11 +23,13 @@ the keyframe has its IMU factor and the estimate coasts on the prediction.
 Start-up. Without a start pose the first frames are searched over the whole map; with one
 (`StartPose`), over +-(3 sigma + 4 m) of its station, widening with the time since the start
 at `max_speed_mps` and falling back to the whole map after `start_search_frames` frames
-without a fix. A fix becomes a start-up fix only if the next one agrees with it (within
-what `max_speed_mps` allows): one wrong fix cannot seed the graph. The graph then starts as
+without a fix. The graph starts only on a consensus of fixes that agree with each other
+(and with the start pose), and fixes are taken once running only when their neighbours
+agree (`geonav.nav.navigator_checks`, `geonav.nav.integrity`). It then starts as
 ``geonav nav --fixes`` does (roll and pitch from gravity, yaw from the fixes' headings,
 the buffered keyframes solved together), and those first frames are reported with the
-start-up solution.
+start-up solution. A start pose with a heading starts the graph at the first frame on the
+IMU alone. Each frame carries a status (`NavFrame.status`).
 
 Offline (`Navigator(keep_graph=True)` + `smooth`), the online pass makes the windows and
 the gate decisions, then every factor is smoothed at once by batch Levenberg-Marquardt.
@@ -167,7 +169,6 @@ class Navigator(NavigatorChecks):
         self._rejected = 0  # ... of them with an image (no fix, or one refused)
         self._dither_rng = np.random.default_rng(DITHER_SEED)
         self._last_pushed_ns: int | None = None
-        self._last_fix: LocalizerFix | None = None  # the newest fix given to the graph
         self._last_used_ns: int | None = None  # time of the newest fix the graph took
 
     # -- windows ----------------------------------------------------------------------------
