@@ -2,9 +2,9 @@
 
 `FixCalibration` holds the scales `geonav.localize.calibration` fits and the evidence for
 them; `store_calibration` writes it under ``calibration`` of the map's manifest and
-`stored_calibration` reads it back. A cross-date covariance scale (fitted by
+`stored_calibration` reads it back. A cross-date fix error model (fitted by
 `geonav eval --pairs` on other places) lives beside it under ``calibration.cross_date``
-(`store_cross_date_scale`, `cross_date_cov_scale`).
+(`store_cross_date_model`, `cross_date_model`: a `CrossDateModel`).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from geonav.errors import InputError
 from geonav.evaluate import json_safe
 from geonav.files import atomic_file
 from geonav.imaging.lighting import CONDITIONS
+from geonav.localize.cross_date_model import CrossDateModel
 from geonav.refmap.store import MANIFEST, ReferenceMap
 
 logger = logging.getLogger(__name__)
@@ -153,34 +154,34 @@ def stored_calibration(refmap: ReferenceMap) -> FixCalibration | None:
     )
 
 
-def store_cross_date_scale(root: Path | str, cov_scale: float, places: list[str]) -> Path:
-    """Write a cross-date fix covariance scale into the map's manifest (atomically).
+def store_cross_date_model(root: Path | str, model: CrossDateModel | None) -> Path:
+    """Write a cross-date fix error model into the map's manifest (atomically).
 
     It goes under ``calibration.cross_date`` beside the same-date calibration, which it
     leaves as it is; `geonav nav --calibration cross-date` uses it.
 
     Args:
         root: The map folder.
-        cov_scale: The scale (NaN: none could be fitted).
-        places: The places whose accepted fixes fitted it (not this map's).
+        model: The model (`geonav.localize.cross_date_model`); None: none could be fitted
+            (a NaN scale is stored, and `cross_date_model` refuses it).
     """
     path = Path(root) / MANIFEST
     manifest = json.loads(path.read_text())
-    manifest.setdefault("calibration", {})["cross_date"] = {
-        "cov_scale": cov_scale,
-        "method": "leave one place out: the other places' pooled NEES of accepted fixes = 2",
-        "places": list(places),
-    }
+    entry = model.to_dict() if model is not None else {"cov_scale": math.nan}
+    manifest.setdefault("calibration", {})["cross_date"] = entry
     with atomic_file(path) as tmp:
         tmp.write_text(json.dumps(json_safe(manifest), indent=2) + "\n")
     return path
 
 
-def cross_date_cov_scale(root: Path | str) -> float:
-    """The cross-date fix covariance scale stored with a map (``calibration.cross_date``).
+def cross_date_model(root: Path | str) -> CrossDateModel:
+    """The cross-date fix error model stored with a map (``calibration.cross_date``).
+
+    A map stored with a scale alone (no beta, a) gives a model whose correlation is the
+    map's same-date one.
 
     Raises:
-        InputError: The map has none (`geonav eval --pairs` writes it).
+        InputError: The map has none, or a bad one (`geonav eval --pairs` writes it).
     """
     path = Path(root) / MANIFEST
     try:
@@ -193,4 +194,18 @@ def cross_date_cov_scale(root: Path | str) -> float:
         ) from None
     if not (math.isfinite(scale) and scale > 0):
         raise InputError(f"{path}: calibration.cross_date.cov_scale must be positive, got {scale}")
-    return scale
+
+    def num(key: str) -> float:
+        v = d.get(key)
+        return math.nan if v is None else float(v)
+
+    try:
+        beta, rate = num("coloured_fraction"), num("decorrelation_per_m")
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: calibration.cross_date: beta and a must be numbers") from None
+    if math.isfinite(beta) and not 0.0 < beta < 1.0:
+        raise InputError(f"{path}: calibration.cross_date.coloured_fraction must be in (0, 1)")
+    if math.isfinite(rate) and rate <= 0:
+        raise InputError(f"{path}: calibration.cross_date.decorrelation_per_m must be > 0")
+    places = tuple(str(p) for p in d.get("places") or ())
+    return CrossDateModel(scale, beta, rate, places)

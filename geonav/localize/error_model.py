@@ -62,6 +62,7 @@ def fit_error_model(
     steps_m: list[float],
     cross_steps_m: list[float],
     runs: list[list[tuple[FloatArray, FloatArray]]] | None = None,
+    windows: tuple[int, ...] = WINDOW_FIXES,
 ) -> tuple[float, float, float]:
     """(beta, a [1/m], c [1/m]) of the fix error model from the sequence sets.
 
@@ -76,7 +77,7 @@ def fit_error_model(
     set's sequences of errors and variances, as `geonav.localize.calibration` measures
     them), among the betas whose model fits the correlations nearly as well as the best
     (a sum of squares within `LAG_FIT_SLACK` times the least), the one that makes
-    estimates from windows of consecutive fixes consistent (`window_nees` = 1, with the
+    estimates from windows of `windows` consecutive fixes consistent (`window_nees` = 1, with the
     covariance scale fitted on the random views: beta also absorbs any difference between
     the sequences' single fixes and those views); without, the best fit. The correlations
     alone pin beta poorly (a few hundred views give each correlation a standard error of
@@ -119,7 +120,7 @@ def fit_error_model(
             if c > LAG_FIT_SLACK * floor + 1e-9:  # does not describe the correlations
                 score.append(math.inf)
                 continue
-            nees = window_nees(sets, float(b), design @ rates)
+            nees = window_nees(sets, float(b), design @ rates, windows)
             score.append(abs(math.log(nees)) if nees > 0 and math.isfinite(nees) else math.inf)
         k = int(np.argmin(score))
     rates = fits[k][0]

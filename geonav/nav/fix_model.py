@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
 
 from geonav.localize.calibration_store import FixCalibration
+from geonav.localize.cross_date_model import CROSS_DATE_RHO_MAX, CrossDateModel
 from geonav.localize.error_model import fix_kappa, turn_factor
 from geonav.localize.fixes import LocalizerFix
 from geonav.nav.navigator_config import NavigatorConfig
@@ -171,3 +172,23 @@ class FixModel:
             if moved_m is not None:
                 rho_view = min(cfg.fix_view_rho_max, math.exp(-moved_m / self.view_length_m))
         return cov, yaw, std_yaw, rho, rho_view
+
+
+def cross_date_settings(cfg: NavigatorConfig, model: CrossDateModel) -> NavigatorConfig:
+    """The navigator's settings with a cross-date fix error model in place of the map's.
+
+    Its covariance scale, and, where it was fitted, its coloured fraction and
+    decorrelation (c = a: the flights it was fitted on are straight), no view state, and
+    the error state's correlation allowed up to `CROSS_DATE_RHO_MAX`.
+    """
+    cfg = replace(cfg, cov_scale=model.cov_scale)
+    if not model.correlated:
+        return cfg
+    a = model.decorrelation_per_m
+    return replace(
+        cfg,
+        fix_coloured_fraction=model.coloured_fraction,
+        fix_decorrelation_per_m=(a, a),
+        fix_view_fraction=0.0,
+        fix_rho_max=max(cfg.fix_rho_max, CROSS_DATE_RHO_MAX),
+    )

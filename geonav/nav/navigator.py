@@ -59,9 +59,7 @@ from geonav.localize.localizer import Localizer
 from geonav.nav.events import AltitudeSample, Event, ImuSample
 from geonav.nav.fix_model import FixModel, Scaled
 from geonav.nav.fuser import Fuser
-from geonav.nav.integrity import (
-    Innovations,
-)
+from geonav.nav.integrity import Innovations
 from geonav.nav.keyframe_factors import Keyframe
 from geonav.nav.nav_frame import NavFrame
 from geonav.nav.navigator_checks import NavigatorChecks
@@ -170,6 +168,7 @@ class Navigator(NavigatorChecks):
         self._dither_rng = np.random.default_rng(DITHER_SEED)
         self._last_pushed_ns: int | None = None
         self._last_used_ns: int | None = None  # time of the newest fix the graph took
+        self._last_added_xy: FloatArray | None = None  # position of the newest fix in the table
 
     # -- windows ----------------------------------------------------------------------------
 
@@ -211,17 +210,34 @@ class Navigator(NavigatorChecks):
 
     # -- fixes --------------------------------------------------------------------------------
 
-    def _decorrelation(self, t_ns: int, pred: Any | None) -> float | None:
-        """Decorrelation of a fix now from the previous used fix, or None (unknown).
+    def _take_as(self, nf: NavFrame, motion: tuple[float, float] | None) -> Scaled | None:
+        """The frame's fix as the graph takes it, chained over `motion` (None: unknown).
 
-        x = a |da| + c |dc| for the motion since then, along and across the path at the
-        predicted station (`fix_decorrelation_per_m`).
+        The decorrelation from the previous fix in the graph is x = a |da| + c |dc| for the
+        motion (da, dc) along and across the path since then (`fix_decorrelation_per_m`).
         """
-        motion = self._motion(t_ns, pred)
-        if motion is None:
+        assert nf.fix is not None  # noqa: S101
+        x = moved = None
+        if motion is not None:
+            a, c = self.model.decorrelation_per_m
+            x, moved = a * abs(motion[0]) + c * abs(motion[1]), math.hypot(*motion)
+        nf.fix_inflation = self.model.kappa(x)
+        return self.model.scaled(nf.fix, x, moved)
+
+    def _fix_motion(self, fix: LocalizerFix) -> tuple[float, float] | None:
+        """Motion (along, across the path) from the newest fix in the table to `fix` [m].
+
+        Before the graph runs there is no prediction: the start-up fixes are chained over
+        the distance between them (their errors are alike, so their difference is nearly
+        the motion). None without a previous fix.
+        """
+        if self._last_added_xy is None:
             return None
-        a, c = self.model.decorrelation_per_m
-        return a * abs(motion[0]) + c * abs(motion[1])
+        d = np.asarray(fix.world_xy, dtype=np.float64) - self._last_added_xy
+        station, _ = self.path.project(self._last_added_xy)
+        tangent = float(self.path.tangent_yaw_at(station)[0])
+        c, s = math.cos(tangent), math.sin(tangent)
+        return float(c * d[0] + s * d[1]), float(-s * d[0] + c * d[1])
 
     def _motion(self, t_ns: int, pred: Any | None) -> tuple[float, float] | None:
         """Predicted motion (along, across the path) since the last used fix [m], or None."""
@@ -328,10 +344,7 @@ class Navigator(NavigatorChecks):
         tm["localize"] = _ms(ta)
         scaled = None
         if nf.fix is not None and nf.fix.status is FixStatus.OK:
-            x = self._decorrelation(t_ns, pred)
-            nf.fix_inflation = self.model.kappa(x)
-            motion = self._motion(t_ns, pred)
-            scaled = self.model.scaled(nf.fix, x, None if motion is None else math.hypot(*motion))
+            scaled = self._take_as(nf, self._motion(t_ns, pred))
 
         # 4. factors and update
         ta = time.perf_counter()
@@ -371,8 +384,20 @@ class Navigator(NavigatorChecks):
             done.append(nf)
         return done
 
-    def _add_fix(self, fix: LocalizerFix, scaled: Scaled) -> int:
+    def _add_fix(self, nf: NavFrame, scaled: Scaled, pred: Any | None = None) -> int:
+        """Put the frame's fix in the graph's table; its row.
+
+        Its error is chained to the previous fix's over the motion the prediction `pred`
+        gives since the last used fix, or, where there is none (the start-up, and the
+        frames buffered during it), over the distance between the two fixes
+        (`_fix_motion`), not taken as independent.
+        """
+        fix = nf.fix
+        assert fix is not None  # noqa: S101
+        motion = self._motion(nf.t_ns, pred)
+        scaled = self._take_as(nf, motion or self._fix_motion(fix)) or scaled
         cov, yaw, std_yaw, rho, rho_view = scaled
+        self._last_added_xy = np.asarray(fix.world_xy, dtype=np.float64)
         k = self.model.yaw_per_z_rad_per_m
         return self.fixes.append(
             fix.t_ns,
@@ -404,7 +429,7 @@ class Navigator(NavigatorChecks):
             else:
                 ok = self._fits_startup(nf, scaled)
             if ok:
-                row = self._add_fix(nf.fix, scaled)
+                row = self._add_fix(nf, scaled, pred)
         self._waiting[nf.t_ns] = nf
         was_started = fuser.started
         pim = pred[2] if pred is not None else None

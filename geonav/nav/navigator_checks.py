@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from factors.kernel_pose import chi2_quantile
-from geonav.localize.fixes import FixStatus, LocalizerFix
+from geonav.localize.fixes import FixStatus
 from geonav.nav.fix_model import Scaled
 from geonav.nav.fuser import Fuser
 from geonav.nav.integrity import (
@@ -59,6 +59,7 @@ class NavigatorChecks:
     _first_t_ns: int | None
     _last_pushed_ns: int | None
     _last_used_ns: int | None
+    _last_added_xy: FloatArray | None
     _map_altitude_m: float
 
     def _push(self, nf: NavFrame, scaled: Scaled | None, pred: Any | None) -> list[NavFrame]:
@@ -67,7 +68,7 @@ class NavigatorChecks:
     def _bridge(self, t_ns: int) -> None:
         raise NotImplementedError
 
-    def _add_fix(self, fix: LocalizerFix, scaled: Scaled) -> int:
+    def _add_fix(self, nf: NavFrame, scaled: Scaled, pred: Any | None = None) -> int:
         raise NotImplementedError
 
     def _store(self, kfs: list[Keyframe]) -> list[NavFrame]:
@@ -212,7 +213,7 @@ class NavigatorChecks:
                 continue
             row = -1
             if f.t_ns in take and sc is not None and f.fix is not None:
-                row = self._add_fix(f.fix, sc)
+                row = self._add_fix(f, sc)
                 self._startup[f.t_ns] = (np.asarray(f.fix.world_xy), np.asarray(sc[0])[:2, :2])
             elif sc is not None:
                 f.fix_check = "no_consensus"
@@ -307,3 +308,4 @@ class NavigatorChecks:
         self._waiting.clear()
         self.innovations.clear()
         self._last_used_ns = None
+        self._last_added_xy = None

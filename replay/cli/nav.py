@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -128,14 +127,15 @@ def _nav_fixes(args: argparse.Namespace, s: NavSettings) -> Path:
 
 
 def _nav_map(args: argparse.Namespace, s: NavSettings) -> Path:
-    from geonav.localize.calibration_store import cross_date_cov_scale
+    from geonav.localize.calibration_store import cross_date_model
+    from geonav.nav.fix_model import cross_date_settings
     from geonav.nav.navigator_config import StartPose
     from geonav.refmap.store import ReferenceMap
     from replay.runs.nav import nav_flight
 
     cfg = s.navigator
     if s.calibration == "cross-date":
-        cfg = replace(cfg, cov_scale=cross_date_cov_scale(args.map))
+        cfg = cross_date_settings(cfg, cross_date_model(args.map))
     start = None
     if s.start_xy is not None:
         refmap = ReferenceMap.open(args.map)
@@ -248,9 +248,10 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         "--calibration",
         key="calibration",
         choices=("same-date", "cross-date"),
-        help="fix covariance scale: the map's own (relit views of its orthophoto), or the "
-        "cross-date one `geonav eval --pairs` stored with it, for imagery years older "
-        "than the flight (default: %(default)s)",
+        help="fix error model: the map's own (relit views of its orthophoto), or the "
+        "cross-date one `geonav eval --pairs` stored with it (its covariance scale and the "
+        "correlation of fix errors along the flight, fitted on other places), for imagery "
+        "years older than the flight (default: %(default)s)",
     )
     NAV.option(
         algo,

@@ -36,8 +36,8 @@ class NavSettings:
     """Fault injection: start the search this far to the left of the true start (needs
     ground truth; claimed sigma 5 m) [m]; left out: none."""
     calibration: Literal["same-date", "cross-date"] = "same-date"
-    """Fix covariance scale: the map's own, or the cross-date one `geonav eval --pairs`
-    stored with it (then leave navigator.cov_scale out)."""
+    """Fix error model: the map's own, or the cross-date one `geonav eval --pairs` stored
+    with it (`geonav.localize.cross_date_model`; then leave navigator.cov_scale out)."""
     max_frames: int | None = None
     """Stop after this many frames; left out: all."""
     tolerant: bool = False

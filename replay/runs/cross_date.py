@@ -38,11 +38,13 @@ The two images of a pair are taken to share one pixel grid, as LEVIR-CD's do (B'
 world file, where it has one, is shifted by the pixels found).
 
 Reported, per place and pooled over all places: the shift of B onto A, the share of frames
-with an accepted fix,
-the RMSE of the accepted fixes, and their mean NEES under two calibrations of the fix
-covariance: the map's own (same date, relit views) and a cross-date scale fitted, for each
-place, on the accepted fixes of the *other* places (leave one place out), which is stored in
-that map's manifest under ``calibration.cross_date``; and each navigation's figures
+with an accepted fix, the RMSE of the accepted fixes, and their mean NEES under two
+calibrations of the fix covariance: the map's own (same date, relit views) and a cross-date
+scale fitted, for each place, on the accepted fixes of the *other* places (leave one place
+out). That scale, with the correlation of the other places' fix errors along their flights
+(`replay.runs.cross_date_fit`), is the place's cross-date error model, stored in its map's
+manifest under ``calibration.cross_date``, under which its flights across dates are
+navigated; and each navigation's figures
 (`replay.runs.cross_date_nav.pooled_navigation`). Files: ``OUT/cross_date.json``,
 ``OUT/report.md`` and, per place, the maps, flights and runs.
 """
@@ -63,6 +65,8 @@ from geonav.errors import InputError
 from geonav.evaluate import chi2_band_95, json_safe
 from geonav.files import atomic_file
 from geonav.localize.config import LocalizerConfig
+from geonav.localize.cross_date_model import CrossDateModel
+from replay.runs.cross_date_fit import leave_one_out_models, leave_one_out_scales, place_runs
 from replay.runs.cross_date_nav import (
     check_kinds,
     nav_report_lines,
@@ -125,24 +129,6 @@ def _pooled(rows: list[dict[str, Any]]) -> dict[str, Any]:
     for k in ("nees_same_date_calibration", "nees_cross_date_calibration"):
         if all(k in r for r in rows) and acc:
             out[k] = sum(r["accepted"] * r[k] for r in rows if r["accepted"]) / acc
-    return out
-
-
-def leave_one_out_scales(nees_raw: list[float], accepted: list[int]) -> list[float]:
-    """Per place, the covariance scale that makes the other places' pooled NEES 2.
-
-    Args:
-        nees_raw: Each place's mean NEES of its accepted fixes under the raw covariance.
-        accepted: Each place's number of accepted fixes.
-
-    Returns:
-        One scale per place (NaN where the other places have no accepted fix).
-    """
-    out = []
-    for i in range(len(nees_raw)):
-        num = sum(a * e for j, (e, a) in enumerate(zip(nees_raw, accepted, strict=True)) if j != i)
-        den = sum(a for j, a in enumerate(accepted) if j != i)
-        out.append(num / den / 2.0 if den and math.isfinite(num) else math.nan)
     return out
 
 
@@ -213,7 +199,7 @@ def evaluate_pairs(
     from tqdm import tqdm
 
     from geonav.imaging.camera import NadirCamera
-    from geonav.localize.calibration_store import store_cross_date_scale, stored_calibration
+    from geonav.localize.calibration_store import stored_calibration
     from geonav.map_train import train_map
     from geonav.refmap.grid import GridConfig
     from geonav.refmap.store import ReferenceMap, build_map
@@ -348,11 +334,7 @@ def evaluate_pairs(
     offsets = start_offsets_m(seed, len(names))
     for enc in encoders:
         rows = [places[n][enc]["cross_date"] for n in names]
-        scales = leave_one_out_scales([r["nees_raw"] for r in rows], [r["accepted"] for r in rows])
-        for n, r, s in zip(names, rows, scales, strict=True):
-            r["cross_date_cov_scale"] = s
-            r["nees_cross_date_calibration"] = r["nees_raw"] / s if s > 0 else math.nan
-            store_cross_date_scale(out / n / f"map_{enc}", s, [o for o in names if o != n])
+        models = fit_models(out, enc, names, rows, altitude_m, spacing_m)
         pooled = _pooled(rows)
         pooled["nees_band95"] = list(chi2_band_95(2, max(1, pooled["accepted"])))
         overall: dict[str, Any] = {
@@ -363,7 +345,7 @@ def evaluate_pairs(
             "same_date": _pooled([places[n][enc]["same_date"] for n in names]),
         }
         if kinds:
-            navigate_places(out, enc, names, scales, offsets, kinds, places, overall)
+            navigate_places(out, enc, names, models, offsets, kinds, places, overall)
         result["overall"][enc] = overall
     result["total_s"] = round(time.perf_counter() - t_start, 1)
     with atomic_file(out / RESULTS) as tmp:
@@ -371,6 +353,35 @@ def evaluate_pairs(
     with atomic_file(out / REPORT) as tmp:
         tmp.write_text(report_markdown(result))
     return result
+
+
+def fit_models(
+    out: Path,
+    enc: str,
+    names: list[str],
+    rows: list[dict[str, Any]],
+    altitude_m: float,
+    spacing_m: float,
+) -> list[CrossDateModel | None]:
+    """Each place's cross-date model, fitted on the other places, stored with its map.
+
+    The scale from the places' NEES (`leave_one_out_scales`), the correlation from their
+    runs across dates (``OUT/PLACE/localize_ENC_B``, `leave_one_out_models`); `rows` (each
+    place's ``cross_date`` figures) get the model's figures.
+    """
+    from geonav.localize.calibration_store import store_cross_date_model
+
+    scales = leave_one_out_scales([r["nees_raw"] for r in rows], [r["accepted"] for r in rows])
+    runs = [place_runs(out / n / f"localize_{enc}_B", out / n / "flight_B") for n in names]
+    models = leave_one_out_models(runs, scales, names, altitude_m, spacing_m)
+    for n, r, s, model in zip(names, rows, scales, models, strict=True):
+        r["cross_date_cov_scale"] = s
+        r["nees_cross_date_calibration"] = r["nees_raw"] / s if s > 0 else math.nan
+        if model is not None:
+            r["cross_date_coloured_fraction"] = model.coloured_fraction
+            r["cross_date_decorrelation_per_m"] = model.decorrelation_per_m
+        store_cross_date_model(out / n / f"map_{enc}", model)
+    return models
 
 
 def _num(v: Any) -> float:
@@ -396,12 +407,13 @@ def renavigate(out: Path | str) -> dict[str, Any]:
     if not kinds:
         raise InputError(f"{out / RESULTS}: the run navigated nothing")
     offsets = start_offsets_m(int(result.get("seed", 0)), len(names))
+    altitude = float(result["altitude_m"])
+    spacing = float(result["grid"]["spacing_m"])
     for enc in result["encoders"]:
-        scales = [
-            _num(result["places"][n][enc]["cross_date"].get("cross_date_cov_scale")) for n in names
-        ]
+        rows = [result["places"][n][enc]["cross_date"] for n in names]
+        models = fit_models(out, enc, names, rows, altitude, spacing)
         overall = result["overall"][enc]
-        navigate_places(out, enc, names, scales, offsets, kinds, result["places"], overall)
+        navigate_places(out, enc, names, models, offsets, kinds, result["places"], overall)
     with atomic_file(out / RESULTS) as tmp:
         tmp.write_text(json.dumps(json_safe(result), indent=2) + "\n")
     with atomic_file(out / REPORT) as tmp:

@@ -1,8 +1,8 @@
 """Across dates, the navigator online: with and without a start pose, and over the wrong map.
 
 Part of `geonav eval --pairs` (`replay.runs.cross_date`). For each place, the kinds of
-navigation asked for (`NAV_KINDS`), each under the place's leave-one-out cross-date scale of
-the fix covariance:
+navigation asked for (`NAV_KINDS`), each under the place's leave-one-out cross-date fix
+error model (`replay.runs.cross_date_fit`):
 
 - ``none``: the flight over B (co-registered onto A), no start pose: the navigator searches
   the whole map for its start;
@@ -34,6 +34,7 @@ from geonav.errors import InputError
 from geonav.evaluate import chi2_band_95
 
 if TYPE_CHECKING:
+    from geonav.localize.cross_date_model import CrossDateModel
     from geonav.nav.navigator_config import StartPose
 
 NAV_KINDS = ("none", "start", "wrong_map")
@@ -154,7 +155,7 @@ def navigate_flight(
     map_dir: Path,
     flight: Path,
     out: Path,
-    cov_scale: float | None,
+    model: CrossDateModel | None,
     start: StartPose | None = None,
     localizer_rmse_m: float = math.nan,
 ) -> dict[str, Any]:
@@ -164,18 +165,21 @@ def navigate_flight(
         map_dir: The map with codes.
         flight: The flight folder.
         out: The run folder (replaced).
-        cov_scale: Scale of the fix covariance; None, NaN or <= 0: the map's calibration.
+        model: The cross-date fix error model; None: the map's own calibration.
         start: A claimed start pose; None: the navigator searches the whole map.
         localizer_rmse_m: The RMSE of the localizer alone on the same flight [m].
     """
+    from geonav.nav.fix_model import cross_date_settings
     from geonav.nav.navigator import NavigatorConfig
     from replay.runs.nav import nav_flight
 
-    ok = cov_scale is not None and math.isfinite(cov_scale) and cov_scale > 0
-    cfg = NavigatorConfig(cov_scale=cov_scale if ok else None)
+    cfg = NavigatorConfig() if model is None else cross_date_settings(NavigatorConfig(), model)
     run = nav_flight(map_dir, flight, out, config=cfg, start=start, overwrite=True)
     m = json.loads((run / "metrics.json").read_text())
-    row = nav_row(m, cov_scale, localizer_rmse_m)
+    row = nav_row(m, None if model is None else model.cov_scale, localizer_rmse_m)
+    if model is not None:
+        row["coloured_fraction"] = model.coloured_fraction
+        row["decorrelation_per_m"] = model.decorrelation_per_m
     if start is not None:
         row["start_world_xy"] = list(start.world_xy)
         row["start_sigma_m"] = start.sigma_m
@@ -331,32 +335,32 @@ def navigate_places(
     out: Path,
     enc: str,
     names: list[str],
-    scales: list[float],
+    models: list[CrossDateModel | None],
     offsets: list[tuple[float, float]],
     kinds: tuple[str, ...],
     places: dict[str, Any],
     overall: dict[str, Any],
 ) -> None:
     """Every navigation asked for, of every place, with `enc`'s maps; pooled into `overall`."""
-    for n, s, offset in zip(names, scales, offsets, strict=True):
+    for n, model, offset in zip(names, models, offsets, strict=True):
         work, res = out / n, places[n][enc]
         map_dir = work / f"map_{enc}"
         cross, same = res["cross_date"]["rmse_m"], res["same_date"]["rmse_m"]
-        # (key, flight, run folder, cov scale, with a start, the localizer's RMSE there)
-        runs: list[tuple[str, str, str, float | None, bool, float]] = []
+        # (key, flight, run folder, error model, with a start, the localizer's RMSE there)
+        runs: list[tuple[str, str, str, CrossDateModel | None, bool, float]] = []
         for kind in kinds:
             if kind == "wrong_map":
-                runs.append((NAV_KEYS[kind], "wrong_map", "wrong_map", s, True, math.nan))
+                runs.append((NAV_KEYS[kind], "wrong_map", "wrong_map", model, True, math.nan))
             else:
                 start = kind == "start"
                 run = "B_start" if start else "B"
-                runs.append((NAV_KEYS[kind], "B", run, s, start, cross))
+                runs.append((NAV_KEYS[kind], "B", run, model, start, cross))
         runs.append((SAME_DATE_KEY, "A", "A", None, False, same))
-        for key, side, run, nav_scale, with_start, localizer in runs:
+        for key, side, run, nav_model, with_start, localizer in runs:
             flight = work / f"flight_{side}"
             start_at = start_pose(flight, offset) if with_start else None
             res[key] = navigate_flight(
-                map_dir, flight, work / f"nav_{enc}_{run}", nav_scale, start_at, localizer
+                map_dir, flight, work / f"nav_{enc}_{run}", nav_model, start_at, localizer
             )
             if start_at is not None:
                 res[key]["start_offset_m"] = list(offset)

@@ -14,11 +14,14 @@ import pytest
 from geonav.errors import InputError
 from geonav.localize.calibration_store import (
     FixCalibration,
-    cross_date_cov_scale,
+    cross_date_model,
     store_calibration,
-    store_cross_date_scale,
+    store_cross_date_model,
     stored_calibration,
 )
+from geonav.localize.cross_date_model import CROSS_DATE_RHO_MAX, CrossDateModel
+from geonav.nav.fix_model import cross_date_settings
+from geonav.nav.navigator_config import NavigatorConfig
 from geonav.refmap.store import MANIFEST
 
 CAL = FixCalibration(
@@ -52,23 +55,44 @@ def test_calibration_round_trips_through_the_manifest(tmp_path: Path) -> None:
     assert json.loads((tmp_path / MANIFEST).read_text())["format_version"] == 1
 
 
-def test_recalibration_keeps_the_cross_date_scale(tmp_path: Path) -> None:
+def test_recalibration_keeps_the_cross_date_model(tmp_path: Path) -> None:
     (tmp_path / MANIFEST).write_text(json.dumps({"format_version": 1}))
-    store_cross_date_scale(tmp_path, 0.5, ["elsewhere"])
-    assert _read_back(tmp_path) is None  # a cross-date scale alone is no calibration
+    model = CrossDateModel(0.5, 0.9, 0.05, ("elsewhere",))
+    store_cross_date_model(tmp_path, model)
+    assert _read_back(tmp_path) is None  # a cross-date model alone is no calibration
     store_calibration(tmp_path, CAL)
     store_calibration(tmp_path, replace(CAL, cov_scale=0.123))
     manifest = json.loads((tmp_path / MANIFEST).read_text())
     assert manifest["calibration"]["cov_scale"] == 0.123
     assert manifest["calibration"]["cross_date"]["cov_scale"] == 0.5
     assert manifest["calibration"]["cross_date"]["places"] == ["elsewhere"]
-    assert cross_date_cov_scale(tmp_path) == 0.5
+    assert cross_date_model(tmp_path) == model
 
 
-def test_a_missing_or_bad_cross_date_scale_names_the_manifest(tmp_path: Path) -> None:
+def test_a_cross_date_scale_alone_keeps_the_same_date_correlation(tmp_path: Path) -> None:
+    manifest = {"calibration": {"cross_date": {"cov_scale": 0.25, "places": ["a"]}}}
+    (tmp_path / MANIFEST).write_text(json.dumps(manifest))
+    model = cross_date_model(tmp_path)
+    assert model.cov_scale == 0.25 and not model.correlated
+    cfg = cross_date_settings(NavigatorConfig(), model)
+    assert cfg.cov_scale == 0.25 and cfg.fix_coloured_fraction is None
+    fitted = cross_date_settings(NavigatorConfig(), CrossDateModel(0.25, 0.9, 0.05))
+    assert fitted.fix_coloured_fraction == 0.9 and fitted.fix_decorrelation_per_m == (0.05, 0.05)
+    assert fitted.fix_view_fraction == 0.0 and fitted.fix_rho_max == CROSS_DATE_RHO_MAX
+
+
+def test_a_missing_or_bad_cross_date_model_names_the_manifest(tmp_path: Path) -> None:
     (tmp_path / MANIFEST).write_text(json.dumps({"format_version": 1}))
     with pytest.raises(InputError, match="no cross-date calibration"):
-        cross_date_cov_scale(tmp_path)
-    store_cross_date_scale(tmp_path, 0.0, ["elsewhere"])
+        cross_date_model(tmp_path)
+    store_cross_date_model(tmp_path, None)  # none could be fitted: stored as null
+    with pytest.raises(InputError, match="no cross-date calibration"):
+        cross_date_model(tmp_path)
+    zero = {"calibration": {"cross_date": {"cov_scale": 0.0}}}
+    (tmp_path / MANIFEST).write_text(json.dumps(zero))
     with pytest.raises(InputError, match="must be positive"):
-        cross_date_cov_scale(tmp_path)
+        cross_date_model(tmp_path)
+    bad = {"calibration": {"cross_date": {"cov_scale": 0.5, "coloured_fraction": 1.5}}}
+    (tmp_path / MANIFEST).write_text(json.dumps(bad))
+    with pytest.raises(InputError, match=r"manifest.json: .*coloured_fraction must be in"):
+        cross_date_model(tmp_path)

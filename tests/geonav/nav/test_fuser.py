@@ -308,6 +308,44 @@ def test_repeated_views_at_rest_do_not_average_down(sim: SimFlight) -> None:
     assert without < 0.3 * with_view
 
 
+def test_fixes_erring_together_for_tens_of_metres_are_fused_consistently(sim: SimFlight) -> None:
+    # Fixes as across dates: 90% of a 1 m error correlated over 30 m of flight (a
+    # Gauss-Markov error, rho = exp(-moved / 30 m) from fix to fix), 10% white. Taken as
+    # independent, the graph averages the stretch down and claims a covariance far too
+    # small (measured: NEES 40.7, RMSE 1.63 m, above the fixes' 1.43 m); with the model
+    # (the fix table's rho_prev and FuseConfig.fix_coloured_fraction) it is consistent
+    # and no worse than its fixes (NEES 1.98, RMSE 1.35 m, every keyframe inside 3 sigma).
+    from geonav.nav.fix_table import GrowingFixes
+
+    t = sim.fixes.t_ns
+    truth = sim.traj.world_t_body(t * 1e-9)[:, :2]
+    rho = np.exp(-np.r_[0.0, np.hypot(*np.diff(truth, axis=0).T)] / 30.0)
+    rng = np.random.default_rng(1)
+    col = np.zeros((len(t), 2))
+    col[0] = rng.normal(0, 1, 2)
+    for i in range(1, len(t)):
+        col[i] = rho[i] * col[i - 1] + math.sqrt(1 - rho[i] ** 2) * rng.normal(0, 1, 2)
+    err = math.sqrt(0.9) * col + math.sqrt(0.1) * rng.normal(0, 1, (len(t), 2))
+    fix_rmse = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+
+    def fused(modelled: bool) -> tuple[float, float, float]:
+        fixes = GrowingFixes()
+        for i in range(len(t)):
+            r = (0.0 if i == 0 else float(rho[i])) if modelled else math.nan
+            fixes.append(int(t[i]), truth[i] + err[i], np.eye(2), math.nan, math.nan, rho_prev=r)
+        cfg = FuseConfig(fix_coloured_fraction=0.9)
+        res = fuse_fixes(sim.imu, fixes, sim.altitude, sim.noise, config=cfg)  # type: ignore[arg-type]
+        e, nees = horizontal_errors(sim, res)
+        rmse = float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+        return rmse, float(nees.mean()), float(np.mean(nees <= CHI2_2DOF_3SIGMA))
+
+    rmse, nees, inside = fused(True)
+    logger.info("modelled: %.3f m (fixes %.3f m), NEES %.2f", rmse, fix_rmse, nees)
+    assert rmse < fix_rmse and 1.0 < nees < 4.0 and inside > 0.95
+    _, nees_w, inside_w = fused(False)
+    assert nees_w > 10.0 and inside_w < 0.8
+
+
 def test_no_motion_no_heading(sim: SimFlight) -> None:
     from geonav.nav.startup import AlignmentError
 

@@ -15,9 +15,10 @@ import pytest
 from geonav.errors import InputError
 from geonav.evaluate import chi2_band_95
 from geonav.imaging.camera import NadirCamera
-from geonav.localize.calibration_store import cross_date_cov_scale
+from geonav.localize.calibration_store import cross_date_model
 from geonav.refmap.store import ReferenceMap
-from replay.runs.cross_date import evaluate_pairs, leave_one_out_scales, report_markdown
+from replay.runs.cross_date import evaluate_pairs, report_markdown
+from replay.runs.cross_date_fit import leave_one_out_scales
 from replay.runs.cross_date_nav import nav_row, pooled_navigation, start_offsets_m
 from replay.runs.image_pairs import find_pairs, local_ortho, pair_path
 from tests.conftest import textured
@@ -167,19 +168,22 @@ def test_cross_date_eval_end_to_end(tmp_path: Path) -> None:
     assert shipped["rmse_m"] > rows["south"]["rmse_m"] + 1.5 and rows["south"]["rmse_m"] < 1.0
     north_shipped = res["places"]["north"]["pca"]["cross_date_as_shipped"]["rmse_m"]
     assert north_shipped == pytest.approx(rows["north"]["rmse_m"], abs=0.1)
-    # Each place's cross-date scale is the other's raw NEES over 2, stored with its map.
+    # Each place's cross-date scale is the other's raw NEES over 2, stored with its map,
+    # with the correlation of the other's fix errors along its flight.
     for name, other in (("north", "south"), ("south", "north")):
         scale = rows[other]["nees_raw"] / 2
         assert rows[name]["cross_date_cov_scale"] == pytest.approx(scale)
         manifest = json.loads((out / name / "map_pca" / "manifest.json").read_text())
         assert manifest["calibration"]["cross_date"]["cov_scale"] == pytest.approx(scale)
         assert manifest["calibration"]["cross_date"]["places"] == [other]
-        assert cross_date_cov_scale(out / name / "map_pca") == pytest.approx(scale)
+        model = cross_date_model(out / name / "map_pca")
+        assert model.cov_scale == pytest.approx(scale) and model.correlated
+        assert model.coloured_fraction == rows[name]["cross_date_coloured_fraction"]
     # `geonav nav --calibration cross-date` on a map without one: a one-line error.
     (out / "bare").mkdir()
     (out / "bare" / "manifest.json").write_text("{}")
     with pytest.raises(InputError, match="cross-date"):
-        cross_date_cov_scale(out / "bare")
+        cross_date_model(out / "bare")
     m = ReferenceMap.open(out / "north" / "map_pca")
     try:
         assert m.codes([0]).shape == (1, 48) and m.manifest["encoder"]["input_norm"] == "grad"
@@ -197,6 +201,7 @@ def test_cross_date_eval_end_to_end(tmp_path: Path) -> None:
         nav_b, nav_a = place["nav_cross_date"], place["nav_same_date"]
         assert nav_b["frames_with_pose"] == nav_b["frames"] == rows[name]["frames"]
         assert nav_b["cov_scale"] == pytest.approx(rows[name]["cross_date_cov_scale"])
+        assert nav_b["coloured_fraction"] == rows[name]["cross_date_coloured_fraction"]
         assert nav_a["frames_with_pose"] == nav_a["frames"] and nav_a["rmse_m"] < 0.5
         assert nav_b["rmse_m"] < 1.0
         assert (out / name / "nav_pca_B" / "trajectory.tum").is_file()

@@ -435,3 +435,23 @@ def test_a_run_of_scattered_fixes_before_the_start_is_no_start_up(
     e, _ = _errors(frames, flight)
     assert float(np.max(e)) < 1.5
     assert met["status_frames"]["lost"] == 0 and met["frames_searching_after_start"] == 0
+
+
+def test_start_up_fixes_that_err_together_are_not_averaged_down(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    # Under a fix error model whose errors stay alike over 100 m (beta 0.95, as across
+    # dates), the start-up's fixes are chained to each other over the distance between
+    # them: the graph's first position variance stays near beta P + (1 - beta) P / n
+    # (generalised least squares of a common mean), not P / n as for independent fixes.
+    m, flight = world
+    cfg = NavigatorConfig(fix_coloured_fraction=0.95, fix_decorrelation_per_m=(0.01, 0.01),
+                          fix_view_fraction=0.0, fix_rho_max=0.999)  # fmt: skip
+    run = nav_flight(m, flight, tmp_path / "run", config=cfg, max_frames=40)
+    frames = read_nav_frames(run / "frames.jsonl")
+    first = next(i for i, f in enumerate(frames) if f.status == "tracking")
+    var0 = float(np.trace(frames[0].cov_enu_m2[:2, :2]))  # type: ignore[index]
+    var = float(np.trace(frames[first].cov_enu_m2[:2, :2]))  # type: ignore[index]
+    used = sum(f.fix_used for f in frames[: first + 1])
+    assert used >= 5
+    assert var > 0.8 * var0, (var, var0, used)

@@ -1,0 +1,112 @@
+"""The cross-date fix error model of each place, fitted on the other places' flights.
+
+`geonav eval --pairs` localizes a flight across dates over every place (windows on the
+truth); `place_runs` reads one such run back as the fix errors and variances along and
+across the track (`geonav.localize.cross_date_model.Run`), and `leave_one_out_models` fits,
+for each place, a `CrossDateModel` on the *other* places: the covariance scale that makes
+their pooled NEES 2, and the correlation of their errors along the flight.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from geonav.errors import InputError
+from geonav.evaluate import truth_at
+from geonav.localize.config import map_scale
+from geonav.localize.cross_date_model import (
+    CROSS_DATE_MAX_LAG_M,
+    CrossDateModel,
+    Run,
+    fit_cross_date_model,
+)
+from geonav.localize.fixes import read_fixes_jsonl
+from replay.flight.reader import Flight, FlightLogError
+
+
+def leave_one_out_scales(nees_raw: list[float], accepted: list[int]) -> list[float]:
+    """Per place, the covariance scale that makes the other places' pooled NEES 2.
+
+    Args:
+        nees_raw: Each place's mean NEES of its accepted fixes under the raw covariance.
+        accepted: Each place's number of accepted fixes.
+
+    Returns:
+        One scale per place (NaN where the other places have no accepted fix).
+    """
+    out = []
+    for i in range(len(nees_raw)):
+        num = sum(a * e for j, (e, a) in enumerate(zip(nees_raw, accepted, strict=True)) if j != i)
+        den = sum(a for j, a in enumerate(accepted) if j != i)
+        out.append(num / den / 2.0 if den and math.isfinite(num) else math.nan)
+    return out
+
+
+def place_runs(run_dir: Path, flight_dir: Path) -> tuple[Run, float]:
+    """(errors and variances along and cross track, step between frames [m]) of a run.
+
+    Args:
+        run_dir: A `geonav localize` run folder (its ``frames.jsonl``).
+        flight_dir: The flight it localized, with ground truth.
+
+    Raises:
+        InputError: A missing or unreadable run, or a flight without ground truth.
+    """
+    frames = run_dir / "frames.jsonl"
+    try:
+        fixes = list(read_fixes_jsonl(frames))
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{frames}: not a readable localizer run ({exc})") from None
+    try:
+        gt = Flight.open(flight_dir, tolerant=True).read_ground_truth()
+    except FlightLogError as exc:
+        raise InputError(str(exc)) from None
+    if gt is None:
+        raise InputError(f"{flight_dir}: no ground truth to fit the error model on")
+    t_ns = np.array([f.t_ns for f in fixes], dtype=np.int64)
+    truth = truth_at(gt, t_ns).world_xy
+    err = np.full((len(fixes), 2), np.nan)
+    var = np.full((len(fixes), 2), np.nan)
+    for i, f in enumerate(fixes):
+        if not f.accepted:
+            continue
+        c, s = math.cos(f.tangent_yaw_rad), math.sin(f.tangent_yaw_rad)
+        rot = np.array([[c, s], [-s, c]])
+        err[i] = rot @ (np.asarray(f.world_xy, dtype=np.float64) - truth[i])
+        var[i] = np.diag(rot @ np.asarray(f.cov_xy_m2, dtype=np.float64) @ rot.T)
+    steps = np.hypot(*np.diff(truth, axis=0).T)
+    step = float(np.median(steps)) if len(steps) else math.nan
+    return (err, var), step
+
+
+def leave_one_out_models(
+    runs: list[tuple[Run, float]],
+    scales: list[float],
+    names: list[str],
+    altitude_m: float,
+    spacing_m: float,
+) -> list[CrossDateModel | None]:
+    """Each place's model, fitted on the other places (None where its scale is NaN).
+
+    Args:
+        runs: Each place's run and step (`place_runs`).
+        scales: Each place's leave-one-out covariance scale (`leave_one_out_scales`).
+        names: The places' names (recorded as the places that fitted each model).
+        altitude_m: The maps' altitude [m] and ...
+        spacing_m: ... grid spacing [m], which scale the longest lag fitted (`map_scale`).
+    """
+    max_lag_m = CROSS_DATE_MAX_LAG_M * map_scale(altitude_m, spacing_m)
+    out: list[CrossDateModel | None] = []
+    for i, scale in enumerate(scales):
+        if not (math.isfinite(scale) and scale > 0):
+            out.append(None)
+            continue
+        others = [j for j in range(len(runs)) if j != i]
+        beta, rate = fit_cross_date_model(
+            [[runs[j][0]] for j in others], [runs[j][1] for j in others], scale, max_lag_m
+        )
+        out.append(CrossDateModel(scale, beta, rate, tuple(names[j] for j in others)))
+    return out

@@ -1,0 +1,59 @@
+"""geonav.localize.cross_date_model: the error model across dates, fitted on known errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from geonav.localize.cross_date_model import (
+    CrossDateModel,
+    fit_cross_date_model,
+    lag_correlations,
+)
+
+
+def coloured_runs(
+    beta: float, rate_per_m: float, step_m: float, n: int, seed: int, sigma_m: float = 1.0
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """One run of n fixes: white + Gauss-Markov errors (beta of the variance correlated as
+    exp(-rate |motion|)), along and cross independent, every 7th fix missing."""
+    rng = np.random.default_rng(seed)
+    rho = math.exp(-rate_per_m * step_m)
+    col = np.empty((n, 2))
+    col[0] = rng.normal(0, 1, 2)
+    for i in range(1, n):
+        col[i] = rho * col[i - 1] + math.sqrt(1 - rho**2) * rng.normal(0, 1, 2)
+    err = sigma_m * (math.sqrt(beta) * col + math.sqrt(1 - beta) * rng.normal(0, 1, (n, 2)))
+    err[::7] = np.nan
+    var = np.full((n, 2), sigma_m**2)
+    return [(err, var)]
+
+
+def test_lag_correlations_of_a_gauss_markov_error() -> None:
+    # beta 0.8, 20 m correlation length, 0.5 m steps: rho_k = 0.8 exp(-k / 40).
+    runs = coloured_runs(0.8, 0.05, 0.5, 20_000, seed=1)
+    r = lag_correlations(runs, 40)
+    assert len(r) == 40
+    expected = 0.8 * np.exp(-0.025 * np.arange(1, 41))
+    assert np.allclose(r, expected, atol=0.06)
+
+
+def test_fit_recovers_beta_and_the_decorrelation_from_places_flown_at_other_steps() -> None:
+    steps = (0.3, 0.5, 1.2)
+    places = [coloured_runs(0.8, 0.05, step, 2_000, seed=s) for s, step in enumerate(steps)]
+    beta, rate = fit_cross_date_model(places, list(steps), cov_scale=1.0, max_lag_m=40.0)
+    assert beta == pytest.approx(0.8, abs=0.1)
+    assert rate == pytest.approx(0.05, rel=0.35)
+    # White errors: whatever beta, consecutive fixes' errors hardly correlate.
+    white = [coloured_runs(0.05, 5.0, 0.5, 3_000, seed=9)]
+    beta_w, rate_w = fit_cross_date_model(white, [0.5], cov_scale=1.0, max_lag_m=10.0)
+    assert beta_w * math.exp(-rate_w * 0.5) < 0.1
+
+
+def test_too_few_fixes_fit_nothing_and_a_bad_scale_is_refused() -> None:
+    few = [(np.full((5, 2), np.nan), np.ones((5, 2)))]
+    assert all(math.isnan(v) for v in fit_cross_date_model([few], [0.5], 1.0))
+    with pytest.raises(ValueError, match="cov_scale"):
+        CrossDateModel(0.0)
