@@ -207,5 +207,11 @@ def cross_date_model(root: Path | str) -> CrossDateModel:
         raise InputError(f"{path}: calibration.cross_date.coloured_fraction must be in (0, 1)")
     if math.isfinite(rate) and rate <= 0:
         raise InputError(f"{path}: calibration.cross_date.decorrelation_per_m must be > 0")
+    try:
+        margin = num("null_margin")
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: calibration.cross_date.null_margin must be a number") from None
+    if math.isfinite(margin) and margin < 0:
+        raise InputError(f"{path}: calibration.cross_date.null_margin must be >= 0")
     places = tuple(str(p) for p in d.get("places") or ())
-    return CrossDateModel(scale, beta, rate, places)
+    return CrossDateModel(scale, beta, rate, places, margin)

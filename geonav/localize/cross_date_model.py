@@ -17,6 +17,12 @@ flights across dates over *other* places (`geonav eval --pairs`, leave one place
   models that fit the correlations so that estimates from windows of
   `CROSS_DATE_WINDOWS` consecutive fixes are consistent.
 
+- the localizer's null margin (`LocalizerConfig.null_margin`) from flights of the
+  other places over a *wrong* map (the next place's imagery under their path): the
+  `NULL_MARGIN_QUANTILE` of their best weights over the whole map, each in units of that
+  map's null spread (`null_score`), so that such a view is refused as its map's own far
+  references would be.
+
 The flights are straight, so motion across the path is not measured: c is taken equal to
 a. Views from the same pose share no extra part (the coloured part carries it), and the
 error state may correlate up to `CROSS_DATE_RHO_MAX` from one fix to the next
@@ -46,6 +52,8 @@ CROSS_DATE_WINDOWS = (4, 16, 64)
 the navigator averages tens of fixes between changes of the ground."""
 CROSS_DATE_RHO_MAX = 0.999
 """Largest correlation of the error state from one fix to the next across dates [-]."""
+NULL_MARGIN_QUANTILE = 0.999
+"""The fitted null margin lets this share of views of the wrong imagery through [-]."""
 
 
 @dataclass(frozen=True)
@@ -61,6 +69,10 @@ class CrossDateModel:
     """a: the correlated part correlates as exp(-a |motion|) [1/m]; NaN: not fitted."""
     places: tuple[str, ...] = ()
     """The places whose fixes fitted it (not this map's)."""
+    null_margin: float = math.nan
+    """The localizer's `null_margin` across dates: the `NULL_MARGIN_QUANTILE` of the
+    scores (`null_score`) of views of other places' imagery under those places' maps
+    [-]; NaN: not fitted (the localizer's default)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.cov_scale) and self.cov_scale > 0):
@@ -79,6 +91,7 @@ class CrossDateModel:
             "coloured_fraction": self.coloured_fraction,
             "decorrelation_per_m": self.decorrelation_per_m,
             "places": list(self.places),
+            "null_margin": self.null_margin,
             "method": (
                 "leave one place out: the other places' pooled NEES of accepted fixes = 2; "
                 "beta and a from their fix errors' correlations along the flight"
@@ -144,3 +157,24 @@ def fit_cross_date_model(
         return math.nan, math.nan
     beta, a, _ = fit_error_model(rhos, steps, [0.0] * len(steps), runs, windows=windows)
     return beta, a
+
+
+def null_score(peak_weight: npt.ArrayLike, null_q: float, null_median: float) -> FloatArray:
+    """Peak weights in units of a map's null: (w - q) / (q - median).
+
+    The localizer refuses a peak at or below q + margin (q - median)
+    (`geonav.localize.kernel.null_peak_weight`): a view passes with a margin below its score.
+    """
+    spread = null_q - null_median
+    w = np.asarray(peak_weight, dtype=np.float64)
+    if not (math.isfinite(spread) and spread > 0):
+        return np.full(w.shape, math.nan)
+    return (w - null_q) / spread
+
+
+def fit_null_margin(scores: list[FloatArray], quantile: float = NULL_MARGIN_QUANTILE) -> float:
+    """The margin that refuses all but `quantile` of the pooled scores; NaN without any."""
+    parts = [np.asarray(s, dtype=np.float64).reshape(-1) for s in scores]
+    v = np.concatenate(parts) if parts else np.zeros(0)
+    v = v[np.isfinite(v)]
+    return max(0.0, float(np.quantile(v, quantile))) if v.size else math.nan

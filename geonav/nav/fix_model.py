@@ -177,11 +177,14 @@ class FixModel:
 def cross_date_settings(cfg: NavigatorConfig, model: CrossDateModel) -> NavigatorConfig:
     """The navigator's settings with a cross-date fix error model in place of the map's.
 
-    Its covariance scale, and, where it was fitted, its coloured fraction and
+    Its covariance scale, its null margin where it was fitted, and, where they were, its
+    coloured fraction and
     decorrelation (c = a: the flights it was fitted on are straight), no view state, and
     the error state's correlation allowed up to `CROSS_DATE_RHO_MAX`.
     """
     cfg = replace(cfg, cov_scale=model.cov_scale)
+    if math.isfinite(model.null_margin):
+        cfg = replace(cfg, localizer=replace(cfg.localizer, null_margin=model.null_margin))
     if not model.correlated:
         return cfg
     a = model.decorrelation_per_m

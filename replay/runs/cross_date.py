@@ -66,7 +66,12 @@ from geonav.evaluate import chi2_band_95, json_safe
 from geonav.files import atomic_file
 from geonav.localize.config import LocalizerConfig
 from geonav.localize.cross_date_model import CrossDateModel
-from replay.runs.cross_date_fit import leave_one_out_models, leave_one_out_scales, place_runs
+from replay.runs.cross_date_fit import (
+    leave_one_out_models,
+    leave_one_out_scales,
+    place_runs,
+    wrong_map_scores,
+)
 from replay.runs.cross_date_nav import (
     check_kinds,
     nav_report_lines,
@@ -366,20 +371,28 @@ def fit_models(
     """Each place's cross-date model, fitted on the other places, stored with its map.
 
     The scale from the places' NEES (`leave_one_out_scales`), the correlation from their
-    runs across dates (``OUT/PLACE/localize_ENC_B``, `leave_one_out_models`); `rows` (each
-    place's ``cross_date`` figures) get the model's figures.
+    runs across dates (``OUT/PLACE/localize_ENC_B``, `leave_one_out_models`), the null
+    margin from their flights over the wrong map where there are some
+    (`wrong_map_scores`); `rows` (each place's ``cross_date`` figures) get the model's
+    figures.
     """
     from geonav.localize.calibration_store import store_cross_date_model
 
     scales = leave_one_out_scales([r["nees_raw"] for r in rows], [r["accepted"] for r in rows])
     runs = [place_runs(out / n / f"localize_{enc}_B", out / n / "flight_B") for n in names]
-    models = leave_one_out_models(runs, scales, names, altitude_m, spacing_m)
+    wrong = None
+    if all((out / n / "flight_wrong_map").is_dir() for n in names) and len(names) >= 2:
+        wrong = [
+            wrong_map_scores(out / n / f"map_{enc}", out / n / "flight_wrong_map") for n in names
+        ]
+    models = leave_one_out_models(runs, scales, names, altitude_m, spacing_m, wrong)
     for n, r, s, model in zip(names, rows, scales, models, strict=True):
         r["cross_date_cov_scale"] = s
         r["nees_cross_date_calibration"] = r["nees_raw"] / s if s > 0 else math.nan
         if model is not None:
             r["cross_date_coloured_fraction"] = model.coloured_fraction
             r["cross_date_decorrelation_per_m"] = model.decorrelation_per_m
+            r["cross_date_null_margin"] = model.null_margin
         store_cross_date_model(out / n / f"map_{enc}", model)
     return models
 

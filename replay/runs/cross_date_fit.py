@@ -4,7 +4,8 @@
 truth); `place_runs` reads one such run back as the fix errors and variances along and
 across the track (`geonav.localize.cross_date_model.Run`), and `leave_one_out_models` fits,
 for each place, a `CrossDateModel` on the *other* places: the covariance scale that makes
-their pooled NEES 2, and the correlation of their errors along the flight.
+their pooled NEES 2, the correlation of their errors along the flight, and, from their
+flights over the wrong map (`wrong_map_scores`), the localizer's null margin.
 """
 
 from __future__ import annotations
@@ -13,15 +14,18 @@ import math
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 from geonav.errors import InputError
 from geonav.evaluate import truth_at
-from geonav.localize.config import map_scale
+from geonav.localize.config import LocalizerConfig, map_scale
 from geonav.localize.cross_date_model import (
     CROSS_DATE_MAX_LAG_M,
     CrossDateModel,
     Run,
     fit_cross_date_model,
+    fit_null_margin,
+    null_score,
 )
 from geonav.localize.fixes import read_fixes_jsonl
 from replay.flight.reader import Flight, FlightLogError
@@ -82,12 +86,47 @@ def place_runs(run_dir: Path, flight_dir: Path) -> tuple[Run, float]:
     return (err, var), step
 
 
+def wrong_map_scores(map_dir: Path, flight_dir: Path, every: int = 1) -> npt.NDArray[np.float64]:
+    """The best weight over the whole map of every `every`-th frame of a flight.
+
+    For a flight over other imagery; as a `null_score` of the map's null (the one the
+    localizer computes when it opens the map): the margin such a view would pass with.
+    """
+    from geonav.localize.kernel import null_peak_weight
+    from geonav.localize.localizer import Localizer
+    from geonav.refmap.store import ReferenceMap
+
+    refmap = ReferenceMap.open(map_dir)
+    try:
+        quantile = LocalizerConfig().null_quantile
+        if quantile is None or not refmap.has_codes:
+            return np.zeros(0)
+        codes, station = refmap.codes(), refmap.grid.station_m
+        far = refmap.camera.footprint_m(refmap.altitude_m)[1]
+        q = null_peak_weight(codes, station, far, quantile)
+        median = 2.0 * q - null_peak_weight(codes, station, far, quantile, margin=1.0)
+        loc = Localizer(refmap, config=LocalizerConfig(heading=False, null_quantile=None))
+        whole = slice(0, len(refmap))
+        peaks = []
+        flight = Flight.open(flight_dir, tolerant=True)
+        for i in range(0, len(flight.camera_t_ns), max(1, every)):
+            frame = flight.frame(i)
+            if frame.image_gray_u8 is not None:
+                fix = loc.localize_window(frame.image_gray_u8, whole, frame.t_ns)
+                if len(fix.top_weight):
+                    peaks.append(float(fix.top_weight[0]))
+    finally:
+        refmap.close()
+    return null_score(peaks, q, median)
+
+
 def leave_one_out_models(
     runs: list[tuple[Run, float]],
     scales: list[float],
     names: list[str],
     altitude_m: float,
     spacing_m: float,
+    wrong_scores: list[npt.NDArray[np.float64]] | None = None,
 ) -> list[CrossDateModel | None]:
     """Each place's model, fitted on the other places (None where its scale is NaN).
 
@@ -97,6 +136,7 @@ def leave_one_out_models(
         names: The places' names (recorded as the places that fitted each model).
         altitude_m: The maps' altitude [m] and ...
         spacing_m: ... grid spacing [m], which scale the longest lag fitted (`map_scale`).
+        wrong_scores: Each place's `wrong_map_scores`; None: no null margin is fitted.
     """
     max_lag_m = CROSS_DATE_MAX_LAG_M * map_scale(altitude_m, spacing_m)
     out: list[CrossDateModel | None] = []
@@ -108,5 +148,8 @@ def leave_one_out_models(
         beta, rate = fit_cross_date_model(
             [[runs[j][0]] for j in others], [runs[j][1] for j in others], scale, max_lag_m
         )
-        out.append(CrossDateModel(scale, beta, rate, tuple(names[j] for j in others)))
+        margin = math.nan
+        if wrong_scores is not None:
+            margin = fit_null_margin([wrong_scores[j] for j in others])
+        out.append(CrossDateModel(scale, beta, rate, tuple(names[j] for j in others), margin))
     return out

@@ -57,7 +57,7 @@ def test_calibration_round_trips_through_the_manifest(tmp_path: Path) -> None:
 
 def test_recalibration_keeps_the_cross_date_model(tmp_path: Path) -> None:
     (tmp_path / MANIFEST).write_text(json.dumps({"format_version": 1}))
-    model = CrossDateModel(0.5, 0.9, 0.05, ("elsewhere",))
+    model = CrossDateModel(0.5, 0.9, 0.05, ("elsewhere",), null_margin=2.5)
     store_cross_date_model(tmp_path, model)
     assert _read_back(tmp_path) is None  # a cross-date model alone is no calibration
     store_calibration(tmp_path, CAL)
@@ -77,6 +77,9 @@ def test_a_cross_date_scale_alone_keeps_the_same_date_correlation(tmp_path: Path
     cfg = cross_date_settings(NavigatorConfig(), model)
     assert cfg.cov_scale == 0.25 and cfg.fix_coloured_fraction is None
     fitted = cross_date_settings(NavigatorConfig(), CrossDateModel(0.25, 0.9, 0.05))
+    assert fitted.localizer.null_margin == NavigatorConfig().localizer.null_margin
+    margin = cross_date_settings(NavigatorConfig(), CrossDateModel(0.25, null_margin=3.0))
+    assert margin.localizer.null_margin == 3.0 and margin.fix_coloured_fraction is None
     assert fitted.fix_coloured_fraction == 0.9 and fitted.fix_decorrelation_per_m == (0.05, 0.05)
     assert fitted.fix_view_fraction == 0.0 and fitted.fix_rho_max == CROSS_DATE_RHO_MAX
 

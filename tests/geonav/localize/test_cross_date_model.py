@@ -10,7 +10,9 @@ import pytest
 from geonav.localize.cross_date_model import (
     CrossDateModel,
     fit_cross_date_model,
+    fit_null_margin,
     lag_correlations,
+    null_score,
 )
 
 
@@ -57,3 +59,19 @@ def test_too_few_fixes_fit_nothing_and_a_bad_scale_is_refused() -> None:
     assert all(math.isnan(v) for v in fit_cross_date_model([few], [0.5], 1.0))
     with pytest.raises(ValueError, match="cov_scale"):
         CrossDateModel(0.0)
+
+
+def test_null_scores_and_the_margin_they_fit() -> None:
+    # The localizer's bar is q + margin (q - median): a view at q + 2 (q - median) scores 2,
+    # and passes with any margin below 2.
+    q, med = 0.4, 0.3
+    assert null_score([0.6, 0.4, 0.3], q, med) == pytest.approx([2.0, 0.0, -1.0])
+    assert np.all(np.isnan(null_score([0.5], 0.3, 0.3)))  # no spread: no score
+    rng = np.random.default_rng(0)
+    scores = [rng.normal(0, 1, 5000), rng.normal(0.5, 1, 5000)]
+    pooled = np.concatenate(scores)
+    margin = fit_null_margin(scores)
+    assert np.mean(pooled > margin) == pytest.approx(0.001, abs=0.0005)
+    assert fit_null_margin([np.array([-3.0, -2.0])]) == 0.0  # never below the null's q
+    assert math.isnan(fit_null_margin([np.array([np.nan])]))
+    assert math.isnan(fit_null_margin([]))

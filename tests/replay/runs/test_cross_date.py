@@ -16,9 +16,10 @@ from geonav.errors import InputError
 from geonav.evaluate import chi2_band_95
 from geonav.imaging.camera import NadirCamera
 from geonav.localize.calibration_store import cross_date_model
+from geonav.localize.cross_date_model import fit_null_margin
 from geonav.refmap.store import ReferenceMap
 from replay.runs.cross_date import evaluate_pairs, report_markdown
-from replay.runs.cross_date_fit import leave_one_out_scales
+from replay.runs.cross_date_fit import leave_one_out_scales, wrong_map_scores
 from replay.runs.cross_date_nav import nav_row, pooled_navigation, start_offsets_m
 from replay.runs.image_pairs import find_pairs, local_ortho, pair_path
 from tests.conftest import textured
@@ -220,6 +221,11 @@ def test_cross_date_eval_end_to_end(tmp_path: Path) -> None:
         list(chi2_band_95(2, pooled_s["frames_with_pose"]))
     )
     assert "| **all** | pca | B, start +-10 m |" in md and "| north | pca | A (same date) |" in md
+    # A path shorter than a footprint has no null (nothing far enough to show other
+    # ground): no score, so no null margin is fitted and the localizer's default stays.
+    other = wrong_map_scores(out / "north" / "map_pca", out / "south" / "flight_B")
+    assert len(other) == rows["north"]["frames"] and np.all(np.isnan(other))
+    assert math.isnan(fit_null_margin([other]))
 
 
 def test_cli_eval_pairs_bad_input(tmp_path: Path) -> None:

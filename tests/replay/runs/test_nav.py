@@ -34,6 +34,7 @@ from geonav.world.build import write_world
 from replay.flight.events import flight_events
 from replay.flight.reader import Flight
 from replay.flight.tum import read_tum
+from replay.runs.cross_date_fit import wrong_map_scores
 from replay.runs.faults import Faults
 from replay.runs.nav import nav_flight
 from replay.runs.nav_fixes import fuse_config_for
@@ -417,6 +418,12 @@ def test_over_the_wrong_map_it_coasts_on_the_imu_and_says_so(
     _, hi = met["nees_band_95_effective"]
     assert met["nees_mean"] < hi, met["nees_mean"]
     assert met["coverage_3sigma"] > 0.9
+    # What `geonav eval --pairs` fits the null margin across dates on: in units of the
+    # map's null, the other world's views score below its 99.9% quantile, the map's own
+    # above it by more than its spread (measured: at most -0.18; 1.22 for 95% of them).
+    other_scores = wrong_map_scores(m, wrong, every=4)
+    own_scores = wrong_map_scores(m, world[1], every=8)
+    assert np.max(other_scores) < 0.0 and np.quantile(own_scores, 0.05) > 1.0
 
 
 def test_a_run_of_scattered_fixes_before_the_start_is_no_start_up(
