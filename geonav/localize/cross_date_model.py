@@ -15,8 +15,7 @@ flights across dates over *other* places (`geonav eval --pairs`, leave one place
   every lag out to `CROSS_DATE_MAX_LAG_M` times the map's scale, fitted as the
   calibration fits its rendered sequences (`fit_error_model`), beta chosen among the
   models that fit the correlations so that estimates from windows of
-  `CROSS_DATE_WINDOWS` consecutive fixes are consistent.
-
+  `CROSS_DATE_WINDOWS` consecutive fixes are consistent;
 - the localizer's null margin (`LocalizerConfig.null_margin`) from flights of the
   other places over a *wrong* map (the next place's imagery under their path): the
   `NULL_MARGIN_QUANTILE` of their best weights over the whole map, each in units of that
@@ -43,7 +42,8 @@ from geonav.localize.error_model import fit_error_model
 FloatArray = npt.NDArray[np.float64]
 Run = tuple[FloatArray, FloatArray]
 """One flight's fix errors (k, 2) and variances (k, 2), along and cross track [m, m^2],
-NaN where no fix was accepted, in the order flown at a constant step."""
+NaN where no fix was accepted, in the order flown; its lags are counted in frames at the
+flight's median step (the hover and ramp frames at its ends, slower, are few)."""
 
 CROSS_DATE_MAX_LAG_M = 40.0
 """Fit the correlations out to this lag, times the map's scale (`map_scale`) [m]."""
@@ -94,7 +94,8 @@ class CrossDateModel:
             "null_margin": self.null_margin,
             "method": (
                 "leave one place out: the other places' pooled NEES of accepted fixes = 2; "
-                "beta and a from their fix errors' correlations along the flight"
+                "beta and a from their fix errors' correlations along the flight; the null "
+                "margin from their flights over the wrong map"
             ),
         }
 

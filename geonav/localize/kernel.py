@@ -226,6 +226,36 @@ NULL_VIEWS = 400
 """Reference views whose best weight elsewhere makes the null (`null_peak_weight`)."""
 
 
+def null_quantiles(
+    codes: npt.ArrayLike,
+    station_m: npt.ArrayLike,
+    far_m: float,
+    quantile: float,
+    n: int = NULL_VIEWS,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """(q, median) of the map's null: its `quantile` and its median.
+
+    The null is the best weight a view gets from references that do not show it (see
+    `null_peak_weight`); NaNs when no reference is `far_m` from another.
+    """
+    y = np.asarray(codes, dtype=np.float32)
+    st = np.asarray(station_m, dtype=np.float64)
+    far_any = (st - st.min() >= far_m) | (st.max() - st >= far_m)
+    candidates = np.flatnonzero(far_any)
+    if not len(candidates):
+        return math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(candidates, min(n, len(candidates)), replace=False)
+    peaks = []
+    for chunk in np.array_split(idx, max(1, len(idx) // 100)):
+        w = y[chunk] @ y.T
+        far = np.abs(st[chunk][:, None] - st[None, :]) >= far_m
+        peaks.append(np.where(far, w, -np.inf).max(axis=1))
+    null = np.concatenate(peaks)
+    return float(np.quantile(null, quantile)), float(np.median(null))
+
+
 def null_peak_weight(
     codes: npt.ArrayLike,
     station_m: npt.ArrayLike,
@@ -252,19 +282,5 @@ def null_peak_weight(
         margin: Return q + margin (q - median) instead, q the quantile, median the
             null's median.
     """
-    y = np.asarray(codes, dtype=np.float32)
-    st = np.asarray(station_m, dtype=np.float64)
-    far_any = (st - st.min() >= far_m) | (st.max() - st >= far_m)
-    candidates = np.flatnonzero(far_any)
-    if not len(candidates):
-        return math.nan
-    rng = np.random.default_rng(seed)
-    idx = rng.choice(candidates, min(n, len(candidates)), replace=False)
-    peaks = []
-    for chunk in np.array_split(idx, max(1, len(idx) // 100)):
-        w = y[chunk] @ y.T
-        far = np.abs(st[chunk][:, None] - st[None, :]) >= far_m
-        peaks.append(np.where(far, w, -np.inf).max(axis=1))
-    null = np.concatenate(peaks)
-    q = float(np.quantile(null, quantile))
-    return q + margin * (q - float(np.median(null)))
+    q, median = null_quantiles(codes, station_m, far_m, quantile, n, seed)
+    return q + margin * (q - median)

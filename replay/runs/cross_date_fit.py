@@ -92,7 +92,7 @@ def wrong_map_scores(map_dir: Path, flight_dir: Path, every: int = 1) -> npt.NDA
     For a flight over other imagery; as a `null_score` of the map's null (the one the
     localizer computes when it opens the map): the margin such a view would pass with.
     """
-    from geonav.localize.kernel import null_peak_weight
+    from geonav.localize.kernel import null_quantiles
     from geonav.localize.localizer import Localizer
     from geonav.refmap.store import ReferenceMap
 
@@ -103,8 +103,7 @@ def wrong_map_scores(map_dir: Path, flight_dir: Path, every: int = 1) -> npt.NDA
             return np.zeros(0)
         codes, station = refmap.codes(), refmap.grid.station_m
         far = refmap.camera.footprint_m(refmap.altitude_m)[1]
-        q = null_peak_weight(codes, station, far, quantile)
-        median = 2.0 * q - null_peak_weight(codes, station, far, quantile, margin=1.0)
+        q, median = null_quantiles(codes, station, far, quantile)
         loc = Localizer(refmap, config=LocalizerConfig(heading=False, null_quantile=None))
         whole = slice(0, len(refmap))
         peaks = []
