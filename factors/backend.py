@@ -167,6 +167,10 @@ class Backend(Protocol):
         """
         ...
 
+    def joint_marginal_covariance(self, keys: Sequence[int]) -> FloatArray:
+        """Joint marginal covariance of `keys`, their tangent blocks in that order."""
+        ...
+
 
 def _isam_params(config: IsamConfig, factorization: str) -> gtsam.ISAM2Params:
     p = gtsam.ISAM2Params()
@@ -276,6 +280,11 @@ class Isam2Backend(_Recovering):
         out: FloatArray = np.asarray(self._isam.marginalCovariance(key))
         return out
 
+    def joint_marginal_covariance(self, keys: Sequence[int]) -> FloatArray:
+        """Joint marginal covariance of `keys`, their tangent blocks in that order."""
+        out: FloatArray = np.asarray(self._isam.jointMarginalCovariance(list(keys)).fullMatrix())
+        return out
+
 
 # -- fixed lag -------------------------------------------------------------------------------
 
@@ -380,6 +389,12 @@ class FixedLagBackend(_Recovering):
         out: FloatArray = np.asarray(self._smoother.marginalCovariance(key))
         return out
 
+    def joint_marginal_covariance(self, keys: Sequence[int]) -> FloatArray:
+        """Joint marginal covariance of `keys` (in the window), blocks in that order."""
+        isam = self._smoother.getISAM2()
+        out: FloatArray = np.asarray(isam.jointMarginalCovariance(list(keys)).fullMatrix())
+        return out
+
 
 # -- batch -----------------------------------------------------------------------------------
 
@@ -457,6 +472,14 @@ class BatchBackend(_Recovering):
         if self._marginals is None:
             self._marginals = self._eliminate()
         out: FloatArray = np.asarray(self._marginals.marginalCovariance(key))
+        return out
+
+    def joint_marginal_covariance(self, keys: Sequence[int]) -> FloatArray:
+        """Joint marginal covariance of `keys` at the last result, blocks in that order."""
+        if self._marginals is None:
+            self._marginals = self._eliminate()
+        joint = self._marginals.jointMarginalCovariance(list(keys))
+        out: FloatArray = np.asarray(joint.fullMatrix())
         return out
 
     def _eliminate(self) -> gtsam.ISAM2:

@@ -16,7 +16,9 @@ online back end in order. Roll and pitch get a loose prior when the start was mo
 
 Online, every later keyframe is added to the online back end (the fixed-lag smoother by
 default, or full-history iSAM2) after a chi-square gate of its fix against the IMU
-prediction; its state is what was known at its own time (causal). With ``keep_graph``
+prediction (plus, for a fix whose error chains to the previous one's, the error state it
+carries over: `geonav.nav.predicted_fix`); its state is what was known at its own time
+(causal). With ``keep_graph``
 every factor is also kept, and `smooth` solves them all at once by batch
 Levenberg-Marquardt (offline). Without it, what no later keyframe needs is forgotten
 (`forget`): memory is bounded by the smoother's lag, not by the flight.
@@ -49,6 +51,7 @@ from factors.noise_models import xyyaw_cov_enu, yaw_gradient, yaw_of
 from geonav.nav.config import FuseConfig
 from geonav.nav.fix_table import GrowingFixes
 from geonav.nav.keyframe_factors import AltitudeBuffer, Keyframe, KeyframeFactors
+from geonav.nav.predicted_fix import PredictedFix, predicted_fix
 from geonav.nav.startup import AlignmentError, align, start_up
 from geonav.records import Alignment
 
@@ -231,20 +234,45 @@ class Fuser:
         kf.cov_pose = self.backend.marginal_covariance(X(k))
         kf.cov_vel = self.backend.marginal_covariance(V(k))
 
+    @staticmethod
+    def _preint_cov(pose: gtsam.Pose3, pim: gtsam.PreintegratedCombinedMeasurements) -> FloatArray:
+        """The preintegration's own (x, y, yaw) covariance in the world (3, 3)."""
+        pre = pim.preintMeasCov()
+        r = pose.rotation().matrix()
+        out = np.zeros((3, 3))
+        out[0:2, 0:2] = (r @ pre[3:6, 3:6] @ r.T)[0:2, 0:2]
+        g = yaw_gradient(pose.rotation())
+        out[2, 2] = float(g @ pre[0:3, 0:3] @ g)
+        return out
+
     def _predicted_cov(self, prev: Keyframe, kf: Keyframe, n: int) -> FloatArray:
         assert prev.state is not None and prev.cov_pose is not None  # noqa: S101
         assert prev.cov_vel is not None and kf.pim is not None  # noqa: S101
         pose = prev.state.pose()
-        cov = xyyaw_cov_enu(pose, prev.cov_pose)
+        cov = xyyaw_cov_enu(pose, prev.cov_pose) + self._preint_cov(pose, kf.pim)
         dt = (kf.t_ns - prev.t_ns) * 1e-9
         cov[0:2, 0:2] += dt * dt * prev.cov_vel[0:2, 0:2]
-        pre = kf.pim.preintMeasCov()
-        r = pose.rotation().matrix()
-        cov[0:2, 0:2] += (r @ pre[3:6, 3:6] @ r.T)[0:2, 0:2]
-        g = yaw_gradient(pose.rotation())
-        cov[2, 2] += float(g @ pre[0:3, 0:3] @ g)
         cov = 0.5 * (cov + cov.T)  # GTSAM's marginals are symmetric to rounding only
         return cov[:n, :n]
+
+    def _expected_fix(
+        self, k: int, prev: Keyframe, kf: Keyframe, fix_cov: FloatArray
+    ) -> PredictedFix | None:
+        """Keyframe k's fix as the graph expects it, with the error state it chains to.
+
+        None when the fix would not chain to one (`geonav.nav.predicted_fix`).
+        """
+        chained = self.factors.chained_error(kf.fix, kf.t_ns)
+        if chained is None:
+            return None
+        e_key, rho = chained
+        assert prev.state is not None and prev.bias is not None  # noqa: S101
+        assert kf.pim is not None  # noqa: S101
+        joint = self.backend.joint_marginal_covariance([X(k - 1), V(k - 1), e_key])
+        e = self.backend.estimate([e_key]).atVector(e_key)
+        preint = self._preint_cov(prev.state.pose(), kf.pim)
+        beta = self.cfg.fix_coloured_fraction
+        return predicted_fix(kf.pim, prev.state, prev.bias, joint, e, rho, beta, fix_cov, preint)
 
     def _step(self, k: int, prev: Keyframe, kf: Keyframe, reacquire: bool = True) -> None:
         assert prev.state is not None and prev.bias is not None  # noqa: S101
@@ -253,10 +281,14 @@ class Fuser:
         with_fix, robust = kf.fix >= 0, True
         if with_fix and self.cfg.gate_probability is not None:
             fix = self.factors.fix_factor(kf.fix)
-            pose = pred.pose()
-            mean = np.array([pose.x(), pose.y(), yaw_of(pose.rotation())])[: fix.dim]
-            cov = self._predicted_cov(prev, kf, fix.dim)
-            res = gate(mean, cov, fix.mean, fix.cov, self.cfg.gate_probability)
+            expected = self._expected_fix(k, prev, kf, fix.cov)
+            if expected is None:
+                pose = pred.pose()
+                mean = np.array([pose.x(), pose.y(), yaw_of(pose.rotation())])[: fix.dim]
+                cov, cov_fix = self._predicted_cov(prev, kf, fix.dim), fix.cov
+            else:
+                mean, cov, cov_fix = expected.mean, expected.cov, expected.cov_fix
+            res = gate(mean, cov, fix.mean, cov_fix, self.cfg.gate_probability)
             kf.gate_d2 = res.d2
             stale = (kf.t_ns - self.last_accepted_ns) * 1e-9 > self.cfg.gate_reacquire_s
             if res.accepted:

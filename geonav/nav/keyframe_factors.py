@@ -233,6 +233,14 @@ class KeyframeFactors:
         rho = float(col[i])
         return min(1.0, max(0.0, rho)) if math.isfinite(rho) else None
 
+    def chained_error(self, i: int, t_ns: int) -> tuple[int, float] | None:
+        """The error state fix row i at `t_ns` would chain to, and rho; None: it would not."""
+        rho = self._rho_prev(i)
+        prev = self._e_prev
+        if rho is None or rho <= 0.0 or prev is None or not self._chained(t_ns, prev):
+            return None
+        return int(E(prev[0])), rho
+
     def _chained(self, t_ns: int, prev: tuple[int, int] | None) -> bool:
         """Is there a previous error state a fix at `t_ns` chains to (inside half the lag)?"""
         return prev is not None and (t_ns - prev[1]) * 1e-9 < 0.5 * self.cfg.fixed_lag.lag_s

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 
 import gtsam
@@ -110,6 +111,17 @@ def test_the_three_back_ends_agree() -> None:
         assert np.allclose(
             backend.marginal_covariance(last), batch.marginal_covariance(last), rtol=0.02, atol=1e-9
         )
+    # Joint marginals: the batch's against gtsam.Marginals on its graph; the others' against
+    # the batch's; the diagonal blocks are the single marginals.
+    keys = [X(n - 2), V(n - 1), X(n - 1)]
+    ref_joint = gtsam.Marginals(batch.graph, batch.estimate()).jointMarginalCovariance(keys)
+    ref_joint = ref_joint.fullMatrix()
+    assert ref_joint.shape == (15, 15)
+    for backend in (isam, lag, batch):
+        joint = backend.joint_marginal_covariance(keys)
+        assert np.allclose(joint, ref_joint, rtol=0.02, atol=1e-9)
+        assert np.allclose(joint[9:, 9:], backend.marginal_covariance(X(n - 1)), rtol=1e-6)
+        assert abs(joint[0, 9]) > 1e-3 * math.sqrt(joint[0, 0] * joint[9, 9])  # coupled
     # The fixed-lag smoother keeps a bounded window: lag 2 s + up to 1 s batching.
     assert lag.estimate().size() <= 3 * (3.0 / DT + 2)
     assert isam.estimate().size() == 3 * n

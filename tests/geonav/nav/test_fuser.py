@@ -8,6 +8,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 
 from factors.imu import ImuNoise
@@ -29,6 +30,7 @@ logger = logging.getLogger(__name__)
 
 CORNERS_XY = [[0.0, 0.0], [250.0, 0.0], [250.0, 150.0]]
 GAP_S = (40.0, 70.0)  # fixes withheld (30 s)
+FloatArray = npt.NDArray[np.float64]
 CHI2_2DOF_3SIGMA = chi2_quantile(0.9973, 2)
 
 
@@ -317,15 +319,7 @@ def test_fixes_erring_together_for_tens_of_metres_are_fused_consistently(sim: Si
     # and no worse than its fixes (NEES 1.98, RMSE 1.35 m, every keyframe inside 3 sigma).
     from geonav.nav.fix_table import GrowingFixes
 
-    t = sim.fixes.t_ns
-    truth = sim.traj.world_t_body(t * 1e-9)[:, :2]
-    rho = np.exp(-np.r_[0.0, np.hypot(*np.diff(truth, axis=0).T)] / 30.0)
-    rng = np.random.default_rng(1)
-    col = np.zeros((len(t), 2))
-    col[0] = rng.normal(0, 1, 2)
-    for i in range(1, len(t)):
-        col[i] = rho[i] * col[i - 1] + math.sqrt(1 - rho[i] ** 2) * rng.normal(0, 1, 2)
-    err = math.sqrt(0.9) * col + math.sqrt(0.1) * rng.normal(0, 1, (len(t), 2))
+    t, truth, err, rho = _correlated_fixes(sim, 30.0, seed=1)
     fix_rmse = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
 
     def fused(modelled: bool) -> tuple[float, float, float]:
@@ -344,6 +338,54 @@ def test_fixes_erring_together_for_tens_of_metres_are_fused_consistently(sim: Si
     assert rmse < fix_rmse and 1.0 < nees < 4.0 and inside > 0.95
     _, nees_w, inside_w = fused(False)
     assert nees_w > 10.0 and inside_w < 0.8
+
+
+def _correlated_fixes(
+    sim: SimFlight, length_m: float, seed: int
+) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray, FloatArray]:
+    """Fix times, truth, errors (0.9 of a 1 m error correlated over `length_m`), rho."""
+    t = sim.fixes.t_ns
+    truth = sim.traj.world_t_body(t * 1e-9)[:, :2]
+    rho = np.exp(-np.r_[0.0, np.hypot(*np.diff(truth, axis=0).T)] / length_m)
+    rng = np.random.default_rng(seed)
+    col = np.zeros((len(t), 2))
+    col[0] = rng.normal(0, 1, 2)
+    for i in range(1, len(t)):
+        col[i] = rho[i] * col[i - 1] + math.sqrt(1 - rho[i] ** 2) * rng.normal(0, 1, 2)
+    err = math.sqrt(0.9) * col + math.sqrt(0.1) * rng.normal(0, 1, (len(t), 2))
+    return t, truth, err, rho
+
+
+def test_the_gate_expects_the_error_state_correlated_fixes_carry(sim: SimFlight) -> None:
+    # Fixes erring together over 30 m: the gate's prediction is the position plus the
+    # error state the fix chains to, with their joint covariance and the fix's fresh
+    # error (1 - beta rho^2) R. Its squared distances are then chi-square with 2 dof
+    # (mean 2); against the position alone and the fix's whole covariance they would
+    # average far less (the carried error counted as new), and a fix that jumps 3 m
+    # away from its predecessors would pass (d2 about 8 against a bound of 18.4).
+    from geonav.nav.fix_table import GrowingFixes
+
+    t, truth, err, rho = _correlated_fixes(sim, 30.0, seed=2)
+    jump = int(np.searchsorted(t, t[0] + 30e9))  # a moment of steady tracking
+    err_jumped = err.copy()
+    err_jumped[jump] += (3.0, 0.0)
+    cfg = FuseConfig(fix_coloured_fraction=0.9)
+
+    def run(e: FloatArray) -> FusionResult:
+        fixes = GrowingFixes()
+        for i in range(len(t)):
+            r = 0.0 if i == 0 else float(rho[i])
+            fixes.append(int(t[i]), truth[i] + e[i], np.eye(2), math.nan, math.nan, rho_prev=r)
+        return fuse_fixes(sim.imu, fixes, sim.altitude, sim.noise, config=cfg)  # type: ignore[arg-type]
+
+    res = run(err)
+    d2 = res.gate_d2[np.isfinite(res.gate_d2)]
+    logger.info("gate d2: mean %.2f over %d fixes", d2.mean(), len(d2))
+    assert len(d2) > 100 and 1.5 < d2.mean() < 2.7
+    jumped = run(err_jumped)
+    k = int(np.flatnonzero(jumped.fix_index == jump)[0])
+    assert jumped.gate_d2[k] > chi2_quantile(0.9999, 2) and not jumped.fix_accepted[k]
+    assert res.fix_accepted[int(np.flatnonzero(res.fix_index == jump)[0])]
 
 
 def test_no_motion_no_heading(sim: SimFlight) -> None:

@@ -1,0 +1,114 @@
+"""What the graph expects the next fix to be, error state included, for the gate.
+
+A fix whose error correlates with the previous used fix's (`factors.fix_error`) is
+predicted as z_k = t_xy(X_k) + rho e_j + n_k: the IMU's prediction of the position plus
+the part of the previous fix's error that carries over. Gating it against the position
+alone, with the fix's whole covariance, lets a fix that jumps away from its predecessors
+by several times the fresh part of its error pass, and the error state then carries the
+jump for as long as it stays correlated. Here the prediction is the position and the
+error state together, its covariance from their joint marginal (the fixes see only their
+sum, so the two are strongly anti-correlated) and the fresh part of the fix's error,
+(1 - beta rho^2) R.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import gtsam
+import numpy as np
+import numpy.typing as npt
+
+from factors.noise_models import wrap_angle, yaw_of
+
+FloatArray = npt.NDArray[np.float64]
+
+EPS = 1e-6
+"""Step of the numerical Jacobian of the prediction (tangent units) [-]."""
+
+
+@dataclass(frozen=True, slots=True)
+class PredictedFix:
+    """The expected fix and its covariances, for `factors.kernel_pose.gate`."""
+
+    mean: FloatArray
+    """World x, y [m] (and yaw [rad]): what the fix should be."""
+    cov: FloatArray
+    """The prediction's covariance, error state included (n, n)."""
+    cov_fix: FloatArray
+    """The fix's fresh error: its covariance less the part the error state predicts."""
+
+
+def _xy_yaw(pim: Any, pose: gtsam.Pose3, vel: FloatArray, bias: Any) -> FloatArray:
+    p = pim.predict(gtsam.NavState(pose, vel), bias).pose()
+    return np.array([p.x(), p.y(), yaw_of(p.rotation())])
+
+
+def prediction_jacobian(
+    pim: Any, state: gtsam.NavState, bias: gtsam.imuBias.ConstantBias
+) -> FloatArray:
+    """d(x, y, yaw of the prediction) / d(pose tangent, velocity) at `state` (3, 9).
+
+    The pose tangent is GTSAM's (rotation, then body-frame translation); central
+    differences of `pim.predict`.
+    """
+    pose, vel = state.pose(), np.asarray(state.velocity(), dtype=np.float64)
+    jac = np.zeros((3, 9))
+    for i in range(9):
+        d = np.zeros(9)
+        d[i] = EPS
+        if i < 6:
+            hi = _xy_yaw(pim, pose.retract(d[:6]), vel, bias)
+            lo = _xy_yaw(pim, pose.retract(-d[:6]), vel, bias)
+        else:
+            hi = _xy_yaw(pim, pose, vel + d[6:], bias)
+            lo = _xy_yaw(pim, pose, vel - d[6:], bias)
+        diff = hi - lo
+        diff[2] = wrap_angle(float(diff[2]))
+        jac[:, i] = diff / (2 * EPS)
+    return jac
+
+
+def predicted_fix(
+    pim: Any,
+    state: gtsam.NavState,
+    bias: gtsam.imuBias.ConstantBias,
+    joint_cov: npt.ArrayLike,
+    error_xy_m: npt.ArrayLike,
+    rho: float,
+    coloured_fraction: float,
+    fix_cov: npt.ArrayLike,
+    preint_cov: npt.ArrayLike,
+) -> PredictedFix:
+    """The fix keyframe k should see, from keyframe k - 1 and the previous error state.
+
+    Args:
+        pim: The IMU from keyframe k - 1 to k (`predict` is used).
+        state: Keyframe k - 1's estimate.
+        bias: Its bias estimate.
+        joint_cov: Joint marginal covariance of keyframe k - 1's pose (6), velocity (3)
+            and the previous error state (2), in that order (11, 11).
+        error_xy_m: The previous error state's estimate (2,) [m].
+        rho: Correlation of this fix's error with it [-].
+        coloured_fraction: beta, the correlated part of a fix's error variance [-].
+        fix_cov: The fix's covariance (n, n), n = 2 (x, y) or 3 (with yaw).
+        preint_cov: The preintegration's own (x, y, yaw) covariance in the world (3, 3).
+    """
+    r = np.asarray(fix_cov, dtype=np.float64)
+    n = r.shape[0]
+    e = np.asarray(error_xy_m, dtype=np.float64)
+    jac = np.zeros((3, 11))
+    jac[:, :9] = prediction_jacobian(pim, state, bias)
+    jac[0:2, 9:11] = rho * np.eye(2)
+    mean = _xy_yaw(pim, state.pose(), np.asarray(state.velocity()), bias)
+    mean[0:2] += rho * e
+    j = np.asarray(joint_cov, dtype=np.float64)
+    cov = jac @ j @ jac.T + np.asarray(preint_cov, dtype=np.float64)
+    cov = 0.5 * (cov + cov.T)
+    fresh = r.copy()
+    fresh[0:2, 0:2] *= max(0.0, 1.0 - coloured_fraction * rho * rho)
+    if not math.isfinite(float(np.sum(cov))):
+        raise ValueError("the predicted fix's covariance is not finite")
+    return PredictedFix(mean[:n], cov[:n, :n], fresh)
