@@ -7,6 +7,7 @@ every assertion is against the simulator's ground truth.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import shutil
 import subprocess
@@ -43,6 +44,8 @@ from replay.sim.flight import SimConfig, simulate_flight
 from replay.sim.trajectory import TrajectoryConfig
 from replay.viz import rerun_paths as P
 from tests.replay.runs.contract import METRIC_KEYS
+
+logger = logging.getLogger(__name__)
 
 GEONAV = [sys.executable, "-m", "replay.cli"]
 
@@ -84,7 +87,7 @@ def _errors(frames: list[NavFrame], flight: Path) -> tuple[np.ndarray, np.ndarra
     return np.hypot(*(xy - tr.world_xy).T), tr.valid
 
 
-def test_nav_runs_record_what_the_truth_says_and_offline_improves_on_online(
+def test_nav_runs_record_what_the_truth_says_online_and_offline(
     world: tuple[Path, Path], tmp_path: Path
 ) -> None:
     m, flight = world
@@ -104,15 +107,26 @@ def test_nav_runs_record_what_the_truth_says_and_offline_improves_on_online(
     e = np.hypot(*(p[:, :2] - truth_at(gt, t).world_xy).T)
     assert math.isclose(float(np.sqrt(np.mean(e**2))), on["rmse_horizontal_m"], rel_tol=1e-6)
     assert on["rmse_horizontal_m"] < 0.6 and on["rmse_yaw_deg"] < 1.0
+    logger.info(
+        "online %.3f m (NEES %.2f), offline %.3f m (NEES %.2f), fixes %.3f m",
+        on["rmse_horizontal_m"],
+        on["nees_mean"],
+        off["rmse_horizontal_m"],
+        off["nees_mean"],
+        on["localizer_rmse_horizontal_m"],
+    )
     # The PCA fixes of this small world are biased for metres at a time (their errors
     # stay correlated): fusion cannot average that away and does not beat them here
-    # (measured 2026-12-20: 0.407 m online, 0.353 m offline, against fixes of 0.307 m),
-    # and its covariance is overconfident (NEES 5.2 online, 15.0 offline, 2 dof). The
-    # bounds below guard those figures; they do not claim consistency.
-    assert on["rmse_horizontal_m"] < 0.45
+    # (measured 2026-12-21: 0.341 m online, 0.359 m offline, against used fixes of
+    # 0.289 m), and its covariance is overconfident (NEES 3.4 online, 13.1 offline, 2
+    # dof). Smoothing a bias that the fixes share does not remove it, so offline is not
+    # better here (it was, 0.353 against 0.407 m, before the gate expected the error
+    # state: the online track improved). The bounds below guard those figures; they do
+    # not claim consistency.
+    assert on["rmse_horizontal_m"] < 0.40 and off["rmse_horizontal_m"] < 0.40
     assert on["rmse_horizontal_m"] < 1.4 * on["localizer_rmse_horizontal_m"]
-    assert off["rmse_horizontal_m"] < on["rmse_horizontal_m"]
-    assert on["nees_mean"] < 8.0 and off["nees_mean"] < 25.0
+    assert off["rmse_horizontal_m"] < 1.1 * on["rmse_horizontal_m"]
+    assert on["nees_mean"] < 5.0 and off["nees_mean"] < 20.0
     assert on["localizer_success_rate"] > 0.8
     # NEES as reported is the NEES of the frames' own covariances.
     fr = read_nav_frames(online / "frames.jsonl")
