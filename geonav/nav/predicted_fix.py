@@ -2,13 +2,15 @@
 
 A fix whose error correlates with the previous used fix's (`factors.fix_error`) is
 predicted as z_k = t_xy(X_k) + rho e_j + n_k: the IMU's prediction of the position plus
-the part of the previous fix's error that carries over. Gating it against the position
-alone, with the fix's whole covariance, lets a fix that jumps away from its predecessors
-by several times the fresh part of its error pass, and the error state then carries the
-jump for as long as it stays correlated. Here the prediction is the position and the
-error state together, its covariance from their joint marginal (the fixes see only their
-sum, so the two are strongly anti-correlated) and the fresh part of the fix's error,
-(1 - beta rho^2) R.
+the part of the previous fix's error that carries over. A gate against the position
+alone, with the fix's whole covariance, would count the carried part as new and let a
+fix that jumps away from its predecessors by several times its fresh error pass; the
+error state would then carry the jump for as long as it stays correlated. Here the
+prediction is the position and the error state together, its covariance from their
+joint marginal (the fixes see only their sum, so the two are strongly anti-correlated)
+plus the fresh part of the fix's error, (1 - beta rho^2) R. The view part of the error
+(`FixModel.view_fraction`), where there is one, is left in the fresh part (not
+predicted): the gate errs on the side of taking the fix.
 """
 
 from __future__ import annotations
