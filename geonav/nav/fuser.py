@@ -47,11 +47,16 @@ from factors.imu import (
     preintegration_params,
 )
 from factors.kernel_pose import gate
-from factors.noise_models import xyyaw_cov_enu, yaw_gradient, yaw_of
 from geonav.nav.config import FuseConfig
 from geonav.nav.fix_table import GrowingFixes
 from geonav.nav.keyframe_factors import AltitudeBuffer, Keyframe, KeyframeFactors
-from geonav.nav.predicted_fix import PredictedFix, predicted_fix
+from geonav.nav.predicted_fix import (
+    PredictedFix,
+    position_fix,
+    predicted_cov,
+    predicted_fix,
+    preint_cov,
+)
 from geonav.nav.startup import AlignmentError, align, start_up
 from geonav.records import Alignment
 
@@ -234,27 +239,6 @@ class Fuser:
         kf.cov_pose = self.backend.marginal_covariance(X(k))
         kf.cov_vel = self.backend.marginal_covariance(V(k))
 
-    @staticmethod
-    def _preint_cov(pose: gtsam.Pose3, pim: gtsam.PreintegratedCombinedMeasurements) -> FloatArray:
-        """The preintegration's own (x, y, yaw) covariance in the world (3, 3)."""
-        pre = pim.preintMeasCov()
-        r = pose.rotation().matrix()
-        out = np.zeros((3, 3))
-        out[0:2, 0:2] = (r @ pre[3:6, 3:6] @ r.T)[0:2, 0:2]
-        g = yaw_gradient(pose.rotation())
-        out[2, 2] = float(g @ pre[0:3, 0:3] @ g)
-        return out
-
-    def _predicted_cov(self, prev: Keyframe, kf: Keyframe, n: int) -> FloatArray:
-        assert prev.state is not None and prev.cov_pose is not None  # noqa: S101
-        assert prev.cov_vel is not None and kf.pim is not None  # noqa: S101
-        pose = prev.state.pose()
-        cov = xyyaw_cov_enu(pose, prev.cov_pose) + self._preint_cov(pose, kf.pim)
-        dt = (kf.t_ns - prev.t_ns) * 1e-9
-        cov[0:2, 0:2] += dt * dt * prev.cov_vel[0:2, 0:2]
-        cov = 0.5 * (cov + cov.T)  # GTSAM's marginals are symmetric to rounding only
-        return cov[:n, :n]
-
     def _expected_fix(
         self, k: int, prev: Keyframe, kf: Keyframe, fix_cov: FloatArray
     ) -> PredictedFix | None:
@@ -270,7 +254,7 @@ class Fuser:
         assert kf.pim is not None  # noqa: S101
         joint = self.backend.joint_marginal_covariance([X(k - 1), V(k - 1), e_key])
         e = self.backend.estimate([e_key]).atVector(e_key)
-        preint = self._preint_cov(prev.state.pose(), kf.pim)
+        preint = preint_cov(prev.state.pose(), kf.pim)
         beta = self.cfg.fix_coloured_fraction
         return predicted_fix(kf.pim, prev.state, prev.bias, joint, e, rho, beta, fix_cov, preint)
 
@@ -283,12 +267,10 @@ class Fuser:
             fix = self.factors.fix_factor(kf.fix)
             expected = self._expected_fix(k, prev, kf, fix.cov)
             if expected is None:
-                pose = pred.pose()
-                mean = np.array([pose.x(), pose.y(), yaw_of(pose.rotation())])[: fix.dim]
-                cov, cov_fix = self._predicted_cov(prev, kf, fix.dim), fix.cov
-            else:
-                mean, cov, cov_fix = expected.mean, expected.cov, expected.cov_fix
-            res = gate(mean, cov, fix.mean, cov_fix, self.cfg.gate_probability)
+                expected = position_fix(prev, kf, pred.pose(), fix.cov)
+            res = gate(
+                expected.mean, expected.cov, fix.mean, expected.cov_fix, self.cfg.gate_probability
+            )
             kf.gate_d2 = res.d2
             stale = (kf.t_ns - self.last_accepted_ns) * 1e-9 > self.cfg.gate_reacquire_s
             if res.accepted:
@@ -381,7 +363,7 @@ class Fuser:
         pim = self.preintegrate(t_ns)
         assert pim is not None  # noqa: S101
         pred = pim.predict(prev.state, prev.bias)
-        cov = self._predicted_cov(prev, Keyframe(t_ns, -1, pim), 3)
+        cov = predicted_cov(prev, Keyframe(t_ns, -1, pim), 3)
         return pred, cov, pim
 
     def push(

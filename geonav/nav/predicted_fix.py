@@ -10,7 +10,8 @@ prediction is the position and the error state together, its covariance from the
 joint marginal (the fixes see only their sum, so the two are strongly anti-correlated)
 plus the fresh part of the fix's error, (1 - beta rho^2) R. The view part of the error
 (`FixModel.view_fraction`), where there is one, is left in the fresh part (not
-predicted): the gate errs on the side of taking the fix.
+predicted): the gate errs on the side of taking the fix. A fix with no error state to
+chain to is expected at the predicted pose (`position_fix`, `predicted_cov`).
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ import gtsam
 import numpy as np
 import numpy.typing as npt
 
-from factors.noise_models import wrap_angle, yaw_of
+from factors.noise_models import wrap_angle, xyyaw_cov_enu, yaw_gradient, yaw_of
+from geonav.nav.keyframe_factors import Keyframe
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -114,3 +116,40 @@ def predicted_fix(
     if not math.isfinite(float(np.sum(cov))):
         raise ValueError("the predicted fix's covariance is not finite")
     return PredictedFix(mean[:n], cov[:n, :n], fresh)
+
+
+def preint_cov(pose: gtsam.Pose3, pim: gtsam.PreintegratedCombinedMeasurements) -> FloatArray:
+    """The preintegration's own (x, y, yaw) covariance in the world, from `pose` (3, 3)."""
+    pre = pim.preintMeasCov()
+    r = pose.rotation().matrix()
+    out = np.zeros((3, 3))
+    out[0:2, 0:2] = (r @ pre[3:6, 3:6] @ r.T)[0:2, 0:2]
+    g = yaw_gradient(pose.rotation())
+    out[2, 2] = float(g @ pre[0:3, 0:3] @ g)
+    return out
+
+
+def predicted_cov(prev: Keyframe, kf: Keyframe, n: int) -> FloatArray:
+    """Covariance of the IMU's (x, y, yaw) prediction at `kf` from the solved `prev` (n, n).
+
+    Its pose marginal, its velocity's over the interval and the preintegration's own; the
+    cross terms between pose and velocity are left out.
+    """
+    assert prev.state is not None and prev.cov_pose is not None  # noqa: S101
+    assert prev.cov_vel is not None and kf.pim is not None  # noqa: S101
+    pose = prev.state.pose()
+    cov = xyyaw_cov_enu(pose, prev.cov_pose) + preint_cov(pose, kf.pim)
+    dt = (kf.t_ns - prev.t_ns) * 1e-9
+    cov[0:2, 0:2] += dt * dt * prev.cov_vel[0:2, 0:2]
+    cov = 0.5 * (cov + cov.T)  # GTSAM's marginals are symmetric to rounding only
+    return cov[:n, :n]
+
+
+def position_fix(
+    prev: Keyframe, kf: Keyframe, predicted: gtsam.Pose3, fix_cov: npt.ArrayLike
+) -> PredictedFix:
+    """The expected fix of a fix with no error state to chain to: the predicted pose."""
+    r = np.asarray(fix_cov, dtype=np.float64)
+    n = r.shape[0]
+    mean = np.array([predicted.x(), predicted.y(), yaw_of(predicted.rotation())])[:n]
+    return PredictedFix(mean, predicted_cov(prev, kf, n), r)
