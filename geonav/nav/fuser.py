@@ -18,9 +18,8 @@ Online, every later keyframe is added to the online back end (the fixed-lag smoo
 default, or full-history iSAM2) after a chi-square gate of its fix against the IMU
 prediction (plus, for a fix whose error chains to the previous one's, the error state it
 carries over: `geonav.nav.predicted_fix`); its state is what was known at its own time
-(causal). With ``keep_graph``
-every factor is also kept, and `smooth` solves them all at once by batch
-Levenberg-Marquardt (offline). Without it, what no later keyframe needs is forgotten
+(causal). With ``keep_graph`` every factor is also kept, and `smooth` solves them all at
+once by batch Levenberg-Marquardt (offline). Without it, what no later keyframe needs is forgotten
 (`forget`): memory is bounded by the smoother's lag, not by the flight.
 
 Covariances are reported by `geonav.nav.fix_stream` and the navigator in the world frame:
