@@ -19,8 +19,8 @@ default, or full-history iSAM2) after a chi-square gate of its fix against the I
 prediction (plus, for a fix whose error chains to the previous one's, the error state it
 carries over: `geonav.nav.predicted_fix`); its state is what was known at its own time
 (causal). With ``keep_graph`` every factor is also kept, and `smooth` solves them all at
-once by batch Levenberg-Marquardt (offline). Without it, what no later keyframe needs is forgotten
-(`forget`): memory is bounded by the smoother's lag, not by the flight.
+once by batch Levenberg-Marquardt (offline). Without it, what no later keyframe needs is
+forgotten (`forget`): memory is bounded by the smoother's lag, not by the flight.
 
 Covariances are reported by `geonav.nav.fix_stream` and the navigator in the world frame:
 ENU position (3x3, via `factors.noise_models.position_cov_enu`) and the yaw sigma.
