@@ -1,8 +1,9 @@
 """Back ends behind one small interface: iSAM2, batch Levenberg-Marquardt, fixed-lag smoother.
 
 Every back end takes new factors, initial values for new variables and their timestamps
-(`Backend.add`), solves on `Backend.update`, and answers `estimate` and
-`marginal_covariance`. Which one:
+(`Backend.add`), solves on `Backend.update`, and answers `estimate`,
+`marginal_covariance` and `joint_marginal_covariance` (read from the eliminated iSAM2
+each keeps). Which one:
 
 - `FixedLagBackend` (online default): ``gtsam.IncrementalFixedLagSmoother`` keeps the
   variables of the last `FixedLagConfig.lag_s` seconds and marginalizes older ones, so
@@ -215,6 +216,21 @@ class _Recovering:
         """The factorization in use now (CHOLESKY may have been switched to QR)."""
         return self._recovery.factorization
 
+    def _eliminated(self) -> gtsam.ISAM2:
+        """The eliminated system the marginals are read from."""
+        raise NotImplementedError
+
+    def marginal_covariance(self, key: int) -> FloatArray:
+        """Marginal covariance of `key` in its tangent space."""
+        out: FloatArray = np.asarray(self._eliminated().marginalCovariance(key))
+        return out
+
+    def joint_marginal_covariance(self, keys: Sequence[int]) -> FloatArray:
+        """Joint marginal covariance of `keys`, their tangent blocks in that order."""
+        joint = self._eliminated().jointMarginalCovariance(list(keys))
+        out: FloatArray = np.asarray(joint.fullMatrix())
+        return out
+
 
 class Isam2Backend(_Recovering):
     """Full-history iSAM2."""
@@ -275,15 +291,8 @@ class Isam2Backend(_Recovering):
             return self._isam.calculateEstimate()
         return self._isam.calculateEstimate(list(keys))
 
-    def marginal_covariance(self, key: int) -> FloatArray:
-        """Marginal covariance of `key` in its tangent space."""
-        out: FloatArray = np.asarray(self._isam.marginalCovariance(key))
-        return out
-
-    def joint_marginal_covariance(self, keys: Sequence[int]) -> FloatArray:
-        """Joint marginal covariance of `keys`, their tangent blocks in that order."""
-        out: FloatArray = np.asarray(self._isam.jointMarginalCovariance(list(keys)).fullMatrix())
-        return out
+    def _eliminated(self) -> gtsam.ISAM2:
+        return self._isam
 
 
 # -- fixed lag -------------------------------------------------------------------------------
@@ -384,16 +393,9 @@ class FixedLagBackend(_Recovering):
                 out.insert(key, value)
         return out
 
-    def marginal_covariance(self, key: int) -> FloatArray:
-        """Marginal covariance of `key` (it must still be in the window)."""
-        out: FloatArray = np.asarray(self._smoother.marginalCovariance(key))
-        return out
-
-    def joint_marginal_covariance(self, keys: Sequence[int]) -> FloatArray:
-        """Joint marginal covariance of `keys` (in the window), blocks in that order."""
-        isam = self._smoother.getISAM2()
-        out: FloatArray = np.asarray(isam.jointMarginalCovariance(list(keys)).fullMatrix())
-        return out
+    def _eliminated(self) -> gtsam.ISAM2:
+        # the smoother's own marginalCovariance reads this one; keys must be in the window
+        return self._smoother.getISAM2()
 
 
 # -- batch -----------------------------------------------------------------------------------
@@ -462,25 +464,13 @@ class BatchBackend(_Recovering):
         """The last optimized values (all of them, whatever `keys` says)."""
         return self._result
 
-    def marginal_covariance(self, key: int) -> FloatArray:
-        """Marginal covariance of `key` at the last result.
-
-        The graph is eliminated once per update, by a batch iSAM2 step at the result with
-        the configured factorization (gtsam.Marginals in Python offers Cholesky only, which
-        was seen to throw where QR does not), falling back to QR.
-        """
+    def _eliminated(self) -> gtsam.ISAM2:
+        # Marginals at the last result: the graph is eliminated once per update, by a batch
+        # iSAM2 step at the result with the configured factorization (gtsam.Marginals in
+        # Python offers Cholesky only, which was seen to throw where QR does not).
         if self._marginals is None:
             self._marginals = self._eliminate()
-        out: FloatArray = np.asarray(self._marginals.marginalCovariance(key))
-        return out
-
-    def joint_marginal_covariance(self, keys: Sequence[int]) -> FloatArray:
-        """Joint marginal covariance of `keys` at the last result, blocks in that order."""
-        if self._marginals is None:
-            self._marginals = self._eliminate()
-        joint = self._marginals.jointMarginalCovariance(list(keys))
-        out: FloatArray = np.asarray(joint.fullMatrix())
-        return out
+        return self._marginals
 
     def _eliminate(self) -> gtsam.ISAM2:
         # LM damps every variable, so a rank-deficient graph optimizes without complaint and
