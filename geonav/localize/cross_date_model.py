@@ -54,6 +54,9 @@ CROSS_DATE_RHO_MAX = 0.999
 """Largest correlation of the error state from one fix to the next across dates [-]."""
 NULL_MARGIN_QUANTILE = 0.999
 """The fitted null margin lets this share of views of the wrong imagery through [-]."""
+TRUE_MARGIN_QUANTILE = 0.05
+"""Where views of the right imagery are known, the share of them the margin, raised
+toward them, may refuse (`fit_null_margin`) [-]."""
 
 
 @dataclass(frozen=True)
@@ -173,9 +176,31 @@ def null_score(peak_weight: npt.ArrayLike, null_q: float, null_median: float) ->
     return (w - null_q) / spread
 
 
-def fit_null_margin(scores: list[FloatArray], quantile: float = NULL_MARGIN_QUANTILE) -> float:
-    """The margin that refuses all but `quantile` of the pooled scores; NaN without any."""
+def fit_null_margin(
+    scores: list[FloatArray],
+    quantile: float = NULL_MARGIN_QUANTILE,
+    true_scores: list[FloatArray] | None = None,
+    true_quantile: float = TRUE_MARGIN_QUANTILE,
+) -> float:
+    """The margin that refuses all but `quantile` of the pooled wrong views' scores.
+
+    With `true_scores` (views of the right imagery over their own maps, in the same
+    units) whose `true_quantile` lies above that, the margin is raised halfway to it: the
+    widest gap on both sides. A new place's wrong views can score above the few places'
+    fitted (a wrong view that passes is a wrong fix; a true one refused, a fix fewer).
+    NaN without any wrong score.
+    """
+    v = _pooled(scores)
+    if not v.size:
+        return math.nan
+    margin = max(0.0, float(np.quantile(v, quantile)))
+    t = _pooled(true_scores or [])
+    if t.size:
+        margin = max(margin, 0.5 * (margin + float(np.quantile(t, true_quantile))))
+    return margin
+
+
+def _pooled(scores: list[FloatArray]) -> FloatArray:
     parts = [np.asarray(s, dtype=np.float64).reshape(-1) for s in scores]
     v = np.concatenate(parts) if parts else np.zeros(0)
-    v = v[np.isfinite(v)]
-    return max(0.0, float(np.quantile(v, quantile))) if v.size else math.nan
+    return v[np.isfinite(v)]

@@ -70,6 +70,7 @@ from replay.runs.cross_date_fit import (
     leave_one_out_models,
     leave_one_out_scales,
     place_runs,
+    true_map_scores,
     wrong_map_scores,
 )
 from replay.runs.cross_date_nav import (
@@ -373,19 +374,19 @@ def fit_models(
     The scale from the places' NEES (`leave_one_out_scales`), the correlation from their
     runs across dates (``OUT/PLACE/localize_ENC_B``, `leave_one_out_models`), the null
     margin from their flights over the wrong map where there are some
-    (`wrong_map_scores`); `rows` (each place's ``cross_date`` figures) get the model's
-    figures.
+    (`wrong_map_scores`) and those runs (`true_map_scores`); `rows` (each place's
+    ``cross_date`` figures) get the model's figures.
     """
     from geonav.localize.calibration_store import store_cross_date_model
 
     scales = leave_one_out_scales([r["nees_raw"] for r in rows], [r["accepted"] for r in rows])
     runs = [place_runs(out / n / f"localize_{enc}_B", out / n / "flight_B") for n in names]
-    wrong = None
+    wrong = true = None
     if all((out / n / "flight_wrong_map").is_dir() for n in names) and len(names) >= 2:
-        wrong = [
-            wrong_map_scores(out / n / f"map_{enc}", out / n / "flight_wrong_map") for n in names
-        ]
-    models = leave_one_out_models(runs, scales, names, altitude_m, spacing_m, wrong)
+        d = [(out / n / f"map_{enc}", out / n) for n in names]
+        wrong = [wrong_map_scores(m, p / "flight_wrong_map") for m, p in d]
+        true = [true_map_scores(m, p / f"localize_{enc}_B") for m, p in d]
+    models = leave_one_out_models(runs, scales, names, altitude_m, spacing_m, wrong, true)
     for n, r, s, model in zip(names, rows, scales, models, strict=True):
         r["cross_date_cov_scale"] = s
         r["nees_cross_date_calibration"] = r["nees_raw"] / s if s > 0 else math.nan

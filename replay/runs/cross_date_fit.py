@@ -5,7 +5,8 @@ truth); `place_runs` reads one such run back as the fix errors and variances alo
 across the track (`geonav.localize.cross_date_model.Run`), and `leave_one_out_models` fits,
 for each place, a `CrossDateModel` on the *other* places: the covariance scale that makes
 their pooled NEES 2, the correlation of their errors along the flight, and, from their
-flights over the wrong map (`wrong_map_scores`), the localizer's null margin.
+flights over the wrong map (`wrong_map_scores`) and over their own (`true_map_scores`),
+the localizer's null margin.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from geonav.localize.cross_date_model import (
     null_score,
 )
 from geonav.localize.fixes import read_fixes_jsonl
+from geonav.refmap.store import ReferenceMap
 from replay.flight.reader import Flight, FlightLogError
 
 
@@ -86,24 +88,30 @@ def place_runs(run_dir: Path, flight_dir: Path) -> tuple[Run, float]:
     return (err, var), step
 
 
+def _map_null(refmap: ReferenceMap) -> tuple[float, float] | None:
+    """The map's null (q, median) as the localizer computes it; None: none."""
+    from geonav.localize.kernel import null_quantiles
+
+    quantile = LocalizerConfig().null_quantile
+    if quantile is None or not refmap.has_codes:
+        return None
+    far = refmap.camera.footprint_m(refmap.altitude_m)[1]
+    return null_quantiles(refmap.codes(), refmap.grid.station_m, far, quantile)
+
+
 def wrong_map_scores(map_dir: Path, flight_dir: Path, every: int = 1) -> npt.NDArray[np.float64]:
     """The best weight over the whole map of every `every`-th frame of a flight.
 
     For a flight over other imagery; as a `null_score` of the map's null (the one the
     localizer computes when it opens the map): the margin such a view would pass with.
     """
-    from geonav.localize.kernel import null_quantiles
     from geonav.localize.localizer import Localizer
-    from geonav.refmap.store import ReferenceMap
 
     refmap = ReferenceMap.open(map_dir)
     try:
-        quantile = LocalizerConfig().null_quantile
-        if quantile is None or not refmap.has_codes:
+        null = _map_null(refmap)
+        if null is None:
             return np.zeros(0)
-        codes, station = refmap.codes(), refmap.grid.station_m
-        far = refmap.camera.footprint_m(refmap.altitude_m)[1]
-        q, median = null_quantiles(codes, station, far, quantile)
         loc = Localizer(refmap, config=LocalizerConfig(heading=False, null_quantile=None))
         whole = slice(0, len(refmap))
         peaks = []
@@ -116,7 +124,25 @@ def wrong_map_scores(map_dir: Path, flight_dir: Path, every: int = 1) -> npt.NDA
                     peaks.append(float(fix.top_weight[0]))
     finally:
         refmap.close()
-    return null_score(peaks, q, median)
+    return null_score(peaks, *null)
+
+
+def true_map_scores(map_dir: Path, run_dir: Path) -> npt.NDArray[np.float64]:
+    """The peak weights of a `geonav localize` run over its own map, as `null_score`s.
+
+    For the right imagery (windows on the truth): the margin its views pass with.
+    """
+    frames = run_dir / "frames.jsonl"
+    try:
+        peaks = [float(f.top_weight[0]) for f in read_fixes_jsonl(frames) if len(f.top_weight)]
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{frames}: not a readable localizer run ({exc})") from None
+    refmap = ReferenceMap.open(map_dir)
+    try:
+        null = _map_null(refmap)
+    finally:
+        refmap.close()
+    return np.zeros(0) if null is None else null_score(peaks, *null)
 
 
 def leave_one_out_models(
@@ -126,6 +152,7 @@ def leave_one_out_models(
     altitude_m: float,
     spacing_m: float,
     wrong_scores: list[npt.NDArray[np.float64]] | None = None,
+    true_scores: list[npt.NDArray[np.float64]] | None = None,
 ) -> list[CrossDateModel | None]:
     """Each place's model, fitted on the other places (None where its scale is NaN).
 
@@ -136,6 +163,8 @@ def leave_one_out_models(
         altitude_m: The maps' altitude [m] and ...
         spacing_m: ... grid spacing [m], which scale the longest lag fitted (`map_scale`).
         wrong_scores: Each place's `wrong_map_scores`; None: no null margin is fitted.
+        true_scores: Each place's `true_map_scores`, which the margin may be raised
+            toward (`fit_null_margin`); None: the wrong views' alone.
     """
     max_lag_m = CROSS_DATE_MAX_LAG_M * map_scale(altitude_m, spacing_m)
     out: list[CrossDateModel | None] = []
@@ -149,6 +178,7 @@ def leave_one_out_models(
         )
         margin = math.nan
         if wrong_scores is not None:
-            margin = fit_null_margin([wrong_scores[j] for j in others])
+            true = None if true_scores is None else [true_scores[j] for j in others]
+            margin = fit_null_margin([wrong_scores[j] for j in others], true_scores=true)
         out.append(CrossDateModel(scale, beta, rate, tuple(names[j] for j in others), margin))
     return out

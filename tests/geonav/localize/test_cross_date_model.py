@@ -75,3 +75,12 @@ def test_null_scores_and_the_margin_they_fit() -> None:
     assert fit_null_margin([np.array([-3.0, -2.0])]) == 0.0  # never below the null's q
     assert math.isnan(fit_null_margin([np.array([np.nan])]))
     assert math.isnan(fit_null_margin([]))
+    # Views of the right imagery well above the wrong ones: the margin goes halfway from the
+    # wrong views' 99.9% to the right views' 5%, so a new place's wrong views, scoring a
+    # little higher, are still refused. Overlapping ones leave it where the wrong set it.
+    right = [rng.normal(6.0, 1.0, 5000)]
+    raised = fit_null_margin(scores, true_scores=right)
+    assert raised == pytest.approx(0.5 * (margin + np.quantile(right[0], 0.05)))
+    assert margin + 0.5 < raised < np.quantile(right[0], 0.05)
+    assert fit_null_margin(scores, true_scores=[rng.normal(1.0, 1.0, 5000)]) == margin
+    assert fit_null_margin(scores, true_scores=[np.array([np.nan])]) == margin

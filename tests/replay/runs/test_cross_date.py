@@ -19,7 +19,7 @@ from geonav.localize.calibration_store import cross_date_model
 from geonav.localize.cross_date_model import fit_null_margin
 from geonav.refmap.store import ReferenceMap
 from replay.runs.cross_date import evaluate_pairs, report_markdown
-from replay.runs.cross_date_fit import leave_one_out_scales, wrong_map_scores
+from replay.runs.cross_date_fit import leave_one_out_scales, true_map_scores, wrong_map_scores
 from replay.runs.cross_date_nav import nav_row, pooled_navigation, start_offsets_m
 from replay.runs.image_pairs import find_pairs, local_ortho, pair_path
 from tests.conftest import textured
@@ -226,6 +226,8 @@ def test_cross_date_eval_end_to_end(tmp_path: Path) -> None:
     other = wrong_map_scores(out / "north" / "map_pca", out / "south" / "flight_B")
     assert len(other) == rows["north"]["frames"] and np.all(np.isnan(other))
     assert math.isnan(fit_null_margin([other]))
+    own = true_map_scores(out / "north" / "map_pca", out / "north" / "localize_pca_B")
+    assert len(own) == rows["north"]["frames"] and np.all(np.isnan(own))
 
 
 def test_cli_eval_pairs_bad_input(tmp_path: Path) -> None:
