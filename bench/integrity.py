@@ -13,13 +13,13 @@ band, 3-sigma coverage, fixes used beyond 5 sigma, frames searching and lost, pl
 the fused RMSE is not above the localizer's) and the same per place; it is also written to
 ``OUT/integrity.json`` beside each set's ``report.md`` and ``cross_date.json``.
 
-Run `.venv/bin/python bench/integrity.py [--sets levir,sztaki] [--places N] [--out DIR]
-[--keep] [--calibration-views 0]`. Slow on 2 cores: one LEVIR-CD place with
-`--calibration-views 0` (so without the wrong map, which needs two places) took 5.3 minutes
-on 2 busy cores, so `--sets levir --places 2` (the fewest for the leave-one-out scale and
-the wrong map) takes about 12 minutes; a SZTAKI place has a twice larger map and flights of
-about 2400 frames (1.1 km) against LEVIR-CD's 257, so expect roughly ten times that per
-place. Without `--keep` the maps, flights and runs of a set are deleted once it is done and
+Run `.venv/bin/python bench/integrity.py [--sets levir,sztaki] [--places N]
+[--place-names A,B,...] [--out DIR] [--keep] [--calibration-views 0]`. Slow on 2 cores: one
+LEVIR-CD place with `--calibration-views 0` (so without the wrong map, which needs two
+places) took 5.3 minutes on 2 busy cores, so `--sets levir --places 2` (the fewest for the
+leave-one-out scale and the wrong map) takes about 12 minutes; three SZTAKI places (flights
+of 620 frames, 600 m, maps of 6,000 references) took 14 minutes on 2 idle cores. Without
+`--keep` the maps, flights and runs of a set are deleted once it is done and
 only its reports kept (on a failure everything is kept).
 """
 
@@ -33,6 +33,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from geonav.errors import InputError
 from replay.runs.cross_date import REPORT, RESULTS, evaluate_pairs, renavigate
 from replay.runs.cross_date_nav import NAV_KEYS, NAV_KINDS, SAME_DATE_KEY
 
@@ -129,12 +130,19 @@ def _prune(folder: Path) -> None:
             p.unlink()
 
 
+def _names(arg: str | None) -> tuple[str, ...] | None:
+    return None if arg is None else tuple(s.strip() for s in arg.split(",") if s.strip())
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--sets", default=",".join(SETS), help="comma-separated: levir, sztaki")
     ap.add_argument("--places", type=int, default=None, help="only the first N places of each")
+    ap.add_argument(
+        "--place-names", default=None, help="comma-separated: only these places (of one set)"
+    )
     ap.add_argument("--out", type=Path, default=Path("bench_out/integrity"), help="output folder")
     ap.add_argument("--keep", action="store_true", help="keep the maps, flights and runs")
     ap.add_argument("--encoder", default="pca", choices=["pca", "ae"], help="the encoder")
@@ -182,21 +190,26 @@ def main() -> int:
     for name in names:
         cfg = dict(SETS[name])
         folder = args.out / name
-        if args.renavigate:
-            out["sets"][name] = _set_row(renavigate(folder))
-            continue
-        res = evaluate_pairs(  # on failure, everything is kept to look at
-            cfg.pop("root"),
-            folder,
-            encoders=(args.encoder,),
-            input_norm=args.input_norm,
-            code_dim=args.code_dim,
-            navigate=kinds,
-            seed=args.seed,
-            calibration_views=args.calibration_views,
-            max_pairs=args.places,
-            **cfg,
-        )
+        try:
+            if args.renavigate:
+                out["sets"][name] = _set_row(renavigate(folder))
+                continue
+            res = evaluate_pairs(  # on failure, everything is kept to look at
+                cfg.pop("root"),
+                folder,
+                encoders=(args.encoder,),
+                input_norm=args.input_norm,
+                code_dim=args.code_dim,
+                navigate=kinds,
+                seed=args.seed,
+                calibration_views=args.calibration_views,
+                max_pairs=args.places,
+                place_names=_names(args.place_names),
+                **cfg,
+            )
+        except InputError as exc:
+            print(exc, file=sys.stderr)
+            return 2
         if not args.keep:
             _prune(folder)
         out["sets"][name] = _set_row(res)

@@ -167,6 +167,7 @@ def evaluate_pairs(
     spacing_m: float = 0.5,
     lateral_m: float = 5.0,
     max_pairs: int | None = None,
+    place_names: tuple[str, ...] | None = None,
     cruise_speed_mps: float | None = None,
     max_path_m: float | None = None,
     progress: bool = False,
@@ -195,6 +196,7 @@ def evaluate_pairs(
         spacing_m: The reference grid's step along and across the path [m].
         lateral_m: The reference grid's largest lateral offset on either side [m].
         max_pairs: Only the first this many pairs (in name order); None: all.
+        place_names: Only the pairs of these names (before `max_pairs`); None: all.
         cruise_speed_mps: The flights' cruise speed [m/s]; None: the simulator's.
         max_path_m: Fly at most this much of each path (from its start) [m]; None: all.
         progress: Show progress bars.
@@ -228,7 +230,13 @@ def evaluate_pairs(
     kinds = _navigate_kinds(navigate)
     grid = GridConfig(spacing_m=spacing_m, lateral_m=lateral_m)
     footprint = NadirCamera().footprint_m(altitude_m)
-    pairs = find_pairs(root)[:max_pairs]
+    pairs = find_pairs(root)
+    if place_names is not None:
+        missing = sorted(set(place_names) - {p.name for p in pairs})
+        if missing:
+            raise InputError(f"{root}: no pairs named {', '.join(missing)}")
+        pairs = [p for p in pairs if p.name in place_names]
+    pairs = pairs[:max_pairs]
     wrong_map = "wrong_map" in kinds and len(pairs) >= 2
     if "wrong_map" in kinds and not wrong_map:
         logger.warning("%s: one pair only, no flight over the wrong map", root)
