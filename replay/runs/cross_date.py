@@ -195,8 +195,8 @@ def evaluate_pairs(
         altitude_m: Flight altitude above the ground, of the maps and the flights [m].
         spacing_m: The reference grid's step along and across the path [m].
         lateral_m: The reference grid's largest lateral offset on either side [m].
-        max_pairs: Only the first this many pairs (in name order); None: all.
-        place_names: Only the pairs of these names (before `max_pairs`); None: all.
+        max_pairs: Only the first this many pairs (in name order, of `place_names`).
+        place_names: Only the pairs of these names; None: all.
         cruise_speed_mps: The flights' cruise speed [m/s]; None: the simulator's.
         max_path_m: Fly at most this much of each path (from its start) [m]; None: all.
         progress: Show progress bars.
@@ -230,19 +230,12 @@ def evaluate_pairs(
     kinds = _navigate_kinds(navigate)
     grid = GridConfig(spacing_m=spacing_m, lateral_m=lateral_m)
     footprint = NadirCamera().footprint_m(altitude_m)
-    pairs = find_pairs(root)
-    if place_names is not None:
-        missing = sorted(set(place_names) - {p.name for p in pairs})
-        if missing:
-            raise InputError(f"{root}: no pairs named {', '.join(missing)}")
-        pairs = [p for p in pairs if p.name in place_names]
-    pairs = pairs[:max_pairs]
+    pairs = find_pairs(root, place_names)[:max_pairs]
     wrong_map = "wrong_map" in kinds and len(pairs) >= 2
     if "wrong_map" in kinds and not wrong_map:
         logger.warning("%s: one pair only, no flight over the wrong map", root)
         kinds = tuple(k for k in kinds if k != "wrong_map")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    (out := Path(out)).mkdir(parents=True, exist_ok=True)
     places: dict[str, Any] = {}
     t_start = time.perf_counter()
     for k, pair in enumerate(tqdm(pairs, desc="pairs", unit="pair", disable=not progress)):
@@ -381,9 +374,8 @@ def fit_models(
 
     The scale from the places' NEES (`leave_one_out_scales`), the correlation from their
     runs across dates (``OUT/PLACE/localize_ENC_B``, `leave_one_out_models`), the null
-    margin from their flights over the wrong map where there are some
-    (`wrong_map_scores`) and those runs (`true_map_scores`); `rows` (each place's
-    ``cross_date`` figures) get the model's figures.
+    margin from those runs and flights over the wrong map (`true_map_scores`,
+    `wrong_map_scores`); `rows` (each place's ``cross_date`` figures) get its figures.
     """
     from geonav.localize.calibration_store import store_cross_date_model
 

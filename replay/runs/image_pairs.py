@@ -47,28 +47,34 @@ class ImagePair:
     """The other date (the live views)."""
 
 
-def find_pairs(root: Path | str) -> list[ImagePair]:
-    """The image pairs of a folder, in the order of their names.
+def find_pairs(root: Path | str, names: tuple[str, ...] | None = None) -> list[ImagePair]:
+    """The image pairs of a folder (only those `names`, if given), in the order of their names.
 
     Two layouts: LEVIR-CD's, ``A/`` and ``B/`` holding images of the same names (A the
     reference date); SZTAKI's, one folder per place holding ``im1`` (the older date, taken
     as A) and ``im2`` (the newer, B), each with an image suffix. Other files are ignored.
 
     Raises:
-        InputError: The folder is laid out neither way, a pair lacks its other date, or
-            there is no pair.
+        InputError: The folder is laid out neither way, a pair lacks its other date,
+            there is no pair, or none of a name asked for.
     """
     root = Path(root)
     a_dir, b_dir = root / "A", root / "B"
     if a_dir.is_dir() and b_dir.is_dir():
-        return _levir_pairs(a_dir, b_dir)
-    pairs = _sztaki_pairs(root) if root.is_dir() else []
+        pairs = _levir_pairs(a_dir, b_dir)
+    else:
+        pairs = _sztaki_pairs(root) if root.is_dir() else []
     if not pairs:
         raise InputError(
             f"{root}: expected folders A/ and B/ with images of the same names, or folders "
             "PLACE/ each with im1.png and im2.png"
         )
-    return pairs
+    if names is None:
+        return pairs
+    missing = sorted(set(names) - {p.name for p in pairs})
+    if missing:
+        raise InputError(f"{root}: no pairs named {', '.join(missing)}")
+    return [p for p in pairs if p.name in names]
 
 
 def _levir_pairs(a_dir: Path, b_dir: Path) -> list[ImagePair]:
