@@ -18,7 +18,8 @@ Run `.venv/bin/python bench/integrity.py [--sets levir,sztaki] [--places N]
 LEVIR-CD place with `--calibration-views 0` (so without the wrong map, which needs two
 places) took 5.3 minutes on 2 busy cores, so `--sets levir --places 2` (the fewest for the
 leave-one-out scale and the wrong map) takes about 12 minutes; three SZTAKI places (flights
-of 620 frames, 600 m, maps of 6,000 references) took 14 minutes on 2 idle cores. Without
+of 620 frames, 600 m, maps of 6,000 references) took 14 minutes on 2 idle cores, all ten
+61 minutes. Without
 `--keep` the maps, flights and runs of a set are deleted once it is done and
 only its reports kept (on a failure everything is kept).
 """

@@ -76,6 +76,7 @@ def test_sztaki_places_at_300_m_fly_east_and_a_small_tile_is_refused(tmp_path: P
     ):
         with pytest.raises(InputError, match=needle):
             evaluate_pairs(tmp_path / "levir", tmp_path / "out", **kw)
+    assert [p.name for p in find_pairs(tmp_path / "sz", ("Tiszadob_3",))] == ["Tiszadob_3"]
     with pytest.raises(InputError, match=r"sz: no pairs named Szada_9$"):
         evaluate_pairs(tmp_path / "sz", tmp_path / "out", place_names=("Szada_2", "Szada_9"))
 
