@@ -91,6 +91,30 @@ class ImuNoise:
         return replace(cls(**values), **overrides)
 
 
+NOISE_FLOOR = ImuNoise(
+    gyro_noise_density_radps_rthz=1e-5,
+    gyro_random_walk_radps2_rthz=1e-6,
+    accel_noise_density_mps2_rthz=1e-4,
+    accel_random_walk_mps3_rthz=1e-5,
+)
+"""Smallest noise a graph can take: a perfect (simulated) IMU has zero densities, which
+would make the IMU factors' covariance singular."""
+
+
+def floored(noise: ImuNoise) -> ImuNoise:
+    """`noise` with every density raised to at least `NOISE_FLOOR`'s."""
+    names = (
+        "gyro_noise_density_radps_rthz",
+        "gyro_random_walk_radps2_rthz",
+        "accel_noise_density_mps2_rthz",
+        "accel_random_walk_mps3_rthz",
+    )
+    low = {n: getattr(NOISE_FLOOR, n) for n in names if getattr(noise, n) < getattr(NOISE_FLOOR, n)}
+    if low:
+        logger.warning("IMU noise below the floor, raised to it: %s", low)
+    return replace(noise, **low)
+
+
 def preintegration_params(
     noise: ImuNoise,
     body_T_imu: gtsam.Pose3 | None = None,

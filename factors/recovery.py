@@ -25,6 +25,7 @@ logger = logging.getLogger(__name__)
 
 _INDETERMINATE = re.compile(r"Indetermina(?:nt|te) linear system", re.IGNORECASE)
 _NEAR_VARIABLE = re.compile(r"near\s+variable\s+(\d+)", re.IGNORECASE)
+_KEY_QUOTED = re.compile(r"key\s+[\"']([^\"']+)[\"']", re.IGNORECASE)
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,6 +62,19 @@ def parse_indeterminate_key(message: str) -> int | None:
         return None
     m = _NEAR_VARIABLE.search(message)
     return int(m.group(1)) if m else None
+
+
+def named_key(message: str) -> str:
+    r"""The variable a GTSAM error message names, as its formatter writes it (``x12``), or "".
+
+    Indeterminate systems name it by number ("near variable 8646911284551352332"); missing
+    keys quote it ("the key \"x7\"", "for key 'x7'").
+    """
+    key = parse_indeterminate_key(message)
+    if key is not None:
+        return key_name(key)
+    m = _KEY_QUOTED.search(message)
+    return m.group(1) if m else ""
 
 
 def is_indeterminate(exc: BaseException) -> bool:

@@ -338,6 +338,34 @@ class Alignment:
 
 
 @dataclass(frozen=True, slots=True)
+class SolverRecovery:
+    """What the graph did about one GTSAM failure (`geonav.nav.solver_restart`)."""
+
+    t_ns: int
+    """Time of the keyframe being solved [ns] (-1: the offline smoothing)."""
+    keyframe: int
+    """Its index (-1: the offline smoothing)."""
+    key: str
+    """The variable GTSAM named (``x45``), or ""."""
+    cause: str
+    """GTSAM's message (its first line)."""
+    action: str
+    """``prior on x45`` and ``QR`` (the back end's own, `factors.recovery`),
+    ``restarted from x44`` (a new smoother from the last solved keyframe), ``... without
+    its fix``, ``online states kept`` (offline smoothing failed)."""
+
+    def to_json(self) -> dict[str, object]:
+        """A JSON-ready dict."""
+        return {
+            "t_ns": self.t_ns,
+            "keyframe": self.keyframe,
+            "key": self.key,
+            "cause": self.cause,
+            "action": self.action,
+        }
+
+
+@dataclass(frozen=True, slots=True)
 class FusionResult:
     """Fused states at every keyframe.
 
@@ -373,8 +401,8 @@ class FusionResult:
     """"online" or "offline"."""
     alignment: Alignment
     """How the run started."""
-    recoveries: tuple[str, ...] = ()
-    """Recoveries from indeterminate systems (factors.backend)."""
+    recoveries: tuple[SolverRecovery, ...] = ()
+    """What was done about GTSAM failures, in order."""
     dropped_fixes: int = 0
     """Fixes outside the IMU's time span, not used."""
     smoothing_s: float = 0.0

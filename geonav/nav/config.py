@@ -84,6 +84,10 @@ class FuseConfig:
     """When fixes keep coming but none passed the gate for this long, the estimate has
     drifted off: the next fix (if `Fuser.push` allows it to re-acquire) is accepted
     without the robust loss [s]."""
+    restart_inflation: float = 2.0
+    """When GTSAM fails in the online smoother, it restarts from the last solved keyframe
+    under priors with its marginal covariance times this (variance) [-]
+    (`geonav.nav.solver_restart`)."""
     altitude_sigma_m: float = 0.5
     """Sigma of one white altitude factor (noise and drift of the source) [m]: online, and
     offline without an offset state."""
@@ -128,6 +132,8 @@ class FuseConfig:
             raise ValueError(f"fix_loss must be one of {ROBUST_LOSSES} or None")
         if self.gate_probability is not None and not 0 < self.gate_probability < 1:
             raise ValueError(f"gate_probability must be in (0, 1), got {self.gate_probability}")
+        if not (math.isfinite(self.restart_inflation) and self.restart_inflation >= 1):
+            raise ValueError(f"restart_inflation must be >= 1, got {self.restart_inflation!r}")
         for name in ("altitude_sigma_m", "altitude_noise_m", "altitude_offset_sigma_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):

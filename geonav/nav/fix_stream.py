@@ -39,7 +39,14 @@ from geonav.nav.fix_table import GrowingFixes
 from geonav.nav.fuser import Fuser
 from geonav.nav.keyframe_factors import Keyframe
 from geonav.nav.startup import AlignmentError
-from geonav.records import Alignment, AltitudeBlock, FixTable, FusionResult, ImuBlock
+from geonav.records import (
+    Alignment,
+    AltitudeBlock,
+    FixTable,
+    FusionResult,
+    ImuBlock,
+    SolverRecovery,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -186,7 +193,6 @@ def fuse_fixes(
     Raises:
         ValueError: A bad mode or setting.
         AlignmentError: No fix in the IMU's span, or the heading could not be found.
-        factors.errors.IndeterminateSystemError: GTSAM could not solve even after recovery.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -215,18 +221,16 @@ def fuse_fixes(
     fuser = stream.fuser
     assert fuser.alignment is not None  # noqa: S101 (finish raises otherwise)
     smoothing_s = 0.0
-    recoveries = list(fuser.backend.recoveries)
     if mode == "offline":
         smoothing_s = fuser.smooth(kfs)
-        recoveries += fuser.batch_recoveries
-    return _result(kfs, mode, fuser.alignment, recoveries, stream.dropped, smoothing_s)
+    return _result(kfs, mode, fuser.alignment, fuser.recoveries, stream.dropped, smoothing_s)
 
 
 def _result(
     kfs: list[Keyframe],
     mode: str,
     alignment: Alignment,
-    recoveries: list[str],
+    recoveries: list[SolverRecovery],
     dropped: int,
     smoothing_s: float,
 ) -> FusionResult:

@@ -31,7 +31,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -43,51 +42,31 @@ from factors.imu import (
     ImuNoise,
     ImuStream,
     attitude_from_gravity,
+    floored,
     preintegration_params,
 )
 from factors.kernel_pose import gate
 from geonav.nav.config import FuseConfig
 from geonav.nav.fix_table import GrowingFixes
 from geonav.nav.keyframe_factors import AltitudeBuffer, Keyframe, KeyframeFactors
-from geonav.nav.predicted_fix import (
-    PredictedFix,
-    position_fix,
-    predicted_cov,
-    predicted_fix,
-    preint_cov,
+from geonav.nav.predicted_fix import chained_fix, position_fix, predicted_cov
+from geonav.nav.solver_restart import (
+    SOLVER_ERRORS,
+    backend_recoveries,
+    failure,
+    restart_action,
+    restarted,
 )
-from geonav.nav.startup import AlignmentError, align, start_up
-from geonav.records import Alignment
+from geonav.nav.startup import AlignmentError, align, given_alignment, start_up
+from geonav.records import Alignment, SolverRecovery
 
 logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 
-NOISE_FLOOR = ImuNoise(
-    gyro_noise_density_radps_rthz=1e-5,
-    gyro_random_walk_radps2_rthz=1e-6,
-    accel_noise_density_mps2_rthz=1e-4,
-    accel_random_walk_mps3_rthz=1e-5,
-)
-"""Smallest noise the fuser uses: a perfect (simulated) IMU has zero densities, which
-would make the IMU factors' covariance singular."""
 ALTITUDE_WAIT_S = 0.1
 """How long past a keyframe's altitude window the IMU may run before the keyframe is
 solved without altitude samples still to come (an altitude stream that stopped) [s]."""
-
-
-def floored(noise: ImuNoise) -> ImuNoise:
-    """`noise` with every density raised to at least `NOISE_FLOOR`'s."""
-    names = (
-        "gyro_noise_density_radps_rthz",
-        "gyro_random_walk_radps2_rthz",
-        "accel_noise_density_mps2_rthz",
-        "accel_random_walk_mps3_rthz",
-    )
-    low = {n: getattr(NOISE_FLOOR, n) for n in names if getattr(noise, n) < getattr(NOISE_FLOOR, n)}
-    if low:
-        logger.warning("IMU noise below the floor, raised to it: %s", low)
-    return replace(noise, **low)
 
 
 class Fuser:
@@ -123,15 +102,13 @@ class Fuser:
         self.params = preintegration_params(self.noise, body_T_imu, cfg.gravity_mps2)
         self.keep_graph = keep_graph
         self.graph = gtsam.NonlinearFactorGraph()  # every factor, for offline smoothing
-        self.backend: FixedLagBackend | Isam2Backend = (
-            FixedLagBackend(cfg.fixed_lag)
-            if cfg.online_backend == "fixed_lag"
-            else Isam2Backend(cfg.isam)
-        )
+        self.backend = self._new_backend()
+        self.recoveries: list[SolverRecovery] = []
+        """What was done about GTSAM failures, online and offline, in order."""
+        self._logged = 0  # entries of the back end's recovery log in `recoveries`
         self.t0_ns = 0
         self.rejections = 0
         self.last_accepted_ns = 0
-        self.batch_recoveries: list[str] = []
         self.alignment: Alignment | None = None
         """The start-up solution's alignment; None before it."""
         self.pending: list[Keyframe] = []  # buffered until the start-up solution
@@ -237,34 +214,58 @@ class Fuser:
         kf.bias = est.atConstantBias(B(k))
         kf.cov_pose = self.backend.marginal_covariance(X(k))
         kf.cov_vel = self.backend.marginal_covariance(V(k))
+        kf.cov_bias = self.backend.marginal_covariance(B(k))
 
-    def _expected_fix(
-        self, k: int, prev: Keyframe, kf: Keyframe, fix_cov: FloatArray
-    ) -> PredictedFix | None:
-        """Keyframe k's fix as the graph expects it, with the error state it chains to.
+    def _new_backend(self) -> FixedLagBackend | Isam2Backend:
+        if self.cfg.online_backend == "fixed_lag":
+            return FixedLagBackend(self.cfg.fixed_lag)
+        return Isam2Backend(self.cfg.isam)
 
-        None when the fix would not chain to one (`geonav.nav.predicted_fix`).
-        """
-        chained = self.factors.chained_error(kf.fix, kf.t_ns)
-        if chained is None:
-            return None
-        e_key, rho = chained
-        assert prev.state is not None and prev.bias is not None  # noqa: S101
-        assert kf.pim is not None  # noqa: S101
-        joint = self.backend.joint_marginal_covariance([X(k - 1), V(k - 1), e_key])
-        e = self.backend.estimate([e_key]).atVector(e_key)
-        preint = preint_cov(prev.state.pose(), kf.pim)
-        beta = self.cfg.fix_coloured_fraction
-        return predicted_fix(kf.pim, prev.state, prev.bias, joint, e, rho, beta, fix_cov, preint)
+    def _note_backend(self, k: int, kf: Keyframe) -> None:
+        """Copy the back end's new recovery log entries into `recoveries`."""
+        log = self.backend.recoveries
+        if len(log) > self._logged:
+            new = backend_recoveries(log[self._logged :], k, kf)
+            self.recoveries += new
+            kf.recovery = "; ".join(filter(None, [kf.recovery] + [r.action for r in new]))
+            self._logged = len(log)
 
     def _step(self, k: int, prev: Keyframe, kf: Keyframe, reacquire: bool = True) -> None:
+        """Solve keyframe k; on a GTSAM failure restart the smoother from k - 1 and retry.
+
+        With the fix, then without it (`geonav.nav.solver_restart`); a third failure is raised.
+        """
+        rejections, last_ns = self.rejections, self.last_accepted_ns
+        attempts = (True, True, False) if kf.fix >= 0 else (True, True)
+        for i, use_fix in enumerate(attempts):
+            try:
+                self._solve(k, prev, kf, reacquire, use_fix)
+                self._note_backend(k, kf)
+                return
+            except SOLVER_ERRORS as exc:
+                self._note_backend(k, kf)
+                if i + 1 == len(attempts):
+                    raise
+                action = restart_action(k, attempts[i + 1] or kf.fix < 0)
+                self.recoveries.append(failure(exc, k, kf, action))
+                kf.recovery = "; ".join(filter(None, [kf.recovery, action]))
+            self.rejections, self.last_accepted_ns = rejections, last_ns
+            t_s = (prev.t_ns - self.t0_ns) * 1e-9
+            infl = self.cfg.restart_inflation
+            self.backend = restarted(self._new_backend(), k - 1, prev, self.noise, infl, t_s)
+            self._logged = 0
+            self.factors.restart_chains()
+
+    def _solve(
+        self, k: int, prev: Keyframe, kf: Keyframe, reacquire: bool, use_fix: bool = True
+    ) -> None:
         assert prev.state is not None and prev.bias is not None  # noqa: S101
         assert kf.pim is not None  # noqa: S101
         pred = kf.pim.predict(prev.state, prev.bias)
-        with_fix, robust = kf.fix >= 0, True
+        with_fix, robust = kf.fix >= 0 and use_fix, True
         if with_fix and self.cfg.gate_probability is not None:
             fix = self.factors.fix_factor(kf.fix)
-            expected = self._expected_fix(k, prev, kf, fix.cov)
+            expected = chained_fix(self.backend, self.factors, k, prev, kf, fix.cov)
             if expected is None:
                 expected = position_fix(prev, kf, pred.pose(), fix.cov)
             res = gate(
@@ -295,13 +296,14 @@ class Fuser:
             self.last_accepted_ns = kf.t_ns
         g = self.factors.keyframe(k, kf, pred.attitude(), with_fix, robust)
         alt = self.factors.stream_altitude(k, kf)
-        self.keep(k, kf, g, alt)
-        g.push_back(alt)
+        online = gtsam.NonlinearFactorGraph(g)
+        online.push_back(alt)
         self.backend.add(
-            g, self.factors.values(k, pred, prev.bias), self.factors.stamps(k, kf.t_ns)
+            online, self.factors.values(k, pred, prev.bias), self.factors.stamps(k, kf.t_ns)
         )
         self.backend.update()
         self._record(k, kf)
+        self.keep(k, kf, g, alt)
 
     def begin(self, t0_ns: int) -> None:
         """Start at the first keyframe (the first fix): roll, pitch and statics from gravity."""
@@ -365,6 +367,13 @@ class Fuser:
         cov = predicted_cov(prev, Keyframe(t_ns, -1, pim), 3)
         return pred, cov, pim
 
+    def _solved_start(self) -> list[Keyframe]:
+        """The buffered keyframes, solved by the start-up; the fuser runs from the last."""
+        out, self.pending = self.pending, []
+        self.last = out[-1]
+        self._note_backend(self.n_keyframes - 1, out[-1])
+        return out
+
     def push(
         self,
         t_ns: int,
@@ -409,9 +418,7 @@ class Fuser:
                 self.alignment = self._align(force)
             if self.alignment is not None:
                 self.alignment = start_up(self, self.pending, self.alignment)
-                out, self.pending = self.pending, []
-                self.last = out[-1]
-                return out
+                return self._solved_start()
             kf.step_ms = (time.perf_counter() - t_start) * 1e3
             return []
         assert self.last is not None  # noqa: S101
@@ -441,26 +448,11 @@ class Fuser:
         self.n_keyframes = 1
         self.pending = [kf]
         xy = np.asarray(world_xy, dtype=np.float64)
-        acfg = self.cfg.alignment
-        al = Alignment(
-            t_ns=int(t_ns),
-            aligned_t_ns=int(t_ns),
-            world_R_body=gtsam.Rot3.Ypr(yaw_rad, self._rp.pitch(), self._rp.roll()).matrix(),
-            world_t_body=np.array([xy[0], xy[1], z_m]),
-            velocity_world_mps=np.zeros(3),
-            yaw_sigma=float(yaw_sigma_rad),
-            velocity_sigma_mps=(
-                acfg.static_velocity_sigma_mps if self._static else acfg.moving_velocity_sigma_mps
-            ),
-            method="given",
-            static=self._static,
-            gyro_bias_radps=self._gyro_bias,
-            position_sigma_m=float(sigma_m),
-        )
+        xyz = np.array([xy[0], xy[1], z_m])
+        args = (self._rp, self._static, self._gyro_bias, self.cfg.alignment)
+        al = given_alignment(int(t_ns), xyz, sigma_m, yaw_rad, yaw_sigma_rad, *args)
         self.alignment = start_up(self, self.pending, al)
-        out, self.pending = self.pending, []
-        self.last = out[-1]
-        return out
+        return self._solved_start()
 
     def force_start(self) -> list[Keyframe]:
         """Before start-up: align with the buffered keyframes now (the end of a flight).
@@ -473,9 +465,7 @@ class Fuser:
         self.alignment = self._align(True)
         assert self.alignment is not None  # noqa: S101
         self.alignment = start_up(self, self.pending, self.alignment)
-        out, self.pending = self.pending, []
-        self.last = out[-1]
-        return out
+        return self._solved_start()
 
     def smooth(self, kfs: list[Keyframe]) -> float:
         """Offline: batch LM over every factor from the online states; replaces the states."""
@@ -488,11 +478,23 @@ class Fuser:
                 values.insert(A(k), 0.0)  # linear in it
         batch = BatchBackend(self.cfg.batch)
         batch.add(self.graph, values)
-        batch.update()
-        est = batch.estimate()
-        for k, kf in enumerate(kfs):
-            kf.state = gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k)))
-            kf.bias = est.atConstantBias(B(k))
-            kf.cov_pose = batch.marginal_covariance(X(k))
-        self.batch_recoveries = batch.recoveries
+        end = Keyframe(-1, -1, None)
+        try:
+            batch.update()
+            est = batch.estimate()
+            smoothed = [
+                (
+                    gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k))),
+                    est.atConstantBias(B(k)),
+                    batch.marginal_covariance(X(k)),
+                )
+                for k in range(len(kfs))
+            ]
+        except SOLVER_ERRORS as exc:  # the online states stand
+            self.recoveries += backend_recoveries(batch.recoveries, -1, end)
+            self.recoveries.append(failure(exc, -1, end, "online states kept"))
+            return time.perf_counter() - t_start
+        for kf, (state, bias, cov) in zip(kfs, smoothed, strict=True):
+            kf.state, kf.bias, kf.cov_pose = state, bias, cov
+        self.recoveries += backend_recoveries(batch.recoveries, -1, end)
         return time.perf_counter() - t_start

@@ -59,12 +59,16 @@ class Keyframe:
     """Marginal covariance of the pose (6, 6), GTSAM's tangent space (rotation first)."""
     cov_vel: FloatArray | None = None
     """Marginal covariance of the velocity (3, 3) [m^2/s^2]."""
+    cov_bias: FloatArray | None = None
+    """Marginal covariance of the bias (6, 6): accelerometer [m^2/s^4], gyro [rad^2/s^2]."""
     accepted: bool = False
     """The fix became a factor (passed the gate, or was taken at start-up)."""
     gate_d2: float = math.nan
     """Squared Mahalanobis distance of the fix to the prediction (NaN: not gated)."""
     step_ms: float = math.nan
     """Wall time of the update that solved it [ms]."""
+    recovery: str = ""
+    """What was done about a GTSAM failure while solving it (`SolverRecovery.action`)."""
 
 
 class AltitudeBuffer:
@@ -142,6 +146,11 @@ class KeyframeFactors:
         """Online: forget the error states of keyframes before k (out of the window)."""
         self.e_keys = {j for j in self.e_keys if j >= k}
         self.w_keys = {j for j in self.w_keys if j >= k}
+
+    def restart_chains(self) -> None:
+        """The online smoother restarted: the next fix's error states start afresh."""
+        self._e_prev = None
+        self._w_prev = None
 
     def fix_factor(self, i: int, robust: bool = True) -> KernelPoseFactor:
         """Fix row i as a kernel pose factor (under the robust loss unless `robust` is False)."""

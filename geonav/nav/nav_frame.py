@@ -83,6 +83,9 @@ class NavFrame:
     checks said so (`geonav.nav.integrity`): ``no_consensus``, ``disagrees``,
     ``start_disagrees``; ``gate`` when the chi-square gate against the prediction
     rejected it; empty otherwise."""
+    recovery: str = ""
+    """What was done about a GTSAM failure while solving this frame's keyframe
+    (`geonav.records.SolverRecovery.action`: ``restarted from x44``, ...); empty: none."""
 
     @property
     def has_pose(self) -> bool:
@@ -132,6 +135,7 @@ class NavFrame:
             "timings_ms": dict(self.timings_ms),
             "status": self.status,
             "fix_check": self.fix_check,
+            "recovery": self.recovery,
             "fix": None if self.fix is None else self.fix.to_json(),
         }
 
@@ -173,6 +177,7 @@ class NavFrame:
                     d.get("status", SEARCHING if d.get("world_T_body") is None else TRACKING)
                 ),
                 fix_check=str(d.get("fix_check", "")),
+                recovery=str(d.get("recovery", "")),
             )
         except (KeyError, TypeError, IndexError) as exc:
             raise ValueError(f"malformed nav record: {exc!r}") from None

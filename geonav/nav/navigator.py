@@ -64,7 +64,7 @@ from geonav.nav.keyframe_factors import Keyframe
 from geonav.nav.nav_frame import NavFrame
 from geonav.nav.navigator_checks import NavigatorChecks
 from geonav.nav.navigator_config import NavigatorConfig, StartPose
-from geonav.records import CameraFrame
+from geonav.records import CameraFrame, SolverRecovery
 from geonav.refmap.store import ReferenceMap
 
 logger = logging.getLogger(__name__)
@@ -378,6 +378,7 @@ class Navigator(NavigatorChecks):
             if nf is None:
                 continue
             nf.set_state(kf)
+            nf.recovery = kf.recovery
             if kf.fix >= 0:
                 nf.fix_used = kf.accepted
                 nf.gate_d2 = kf.gate_d2
@@ -483,6 +484,6 @@ class Navigator(NavigatorChecks):
         return self.model.yaw_var_scale
 
     @property
-    def recoveries(self) -> list[str]:
-        """Recoveries from indeterminate systems (online and offline)."""
-        return list(self.fuser.backend.recoveries) + list(self.fuser.batch_recoveries)
+    def recoveries(self) -> list[SolverRecovery]:
+        """What was done about GTSAM failures (online and offline), in order."""
+        return list(self.fuser.recoveries)

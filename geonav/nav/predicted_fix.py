@@ -23,9 +23,11 @@ from typing import Any
 import gtsam
 import numpy as np
 import numpy.typing as npt
+from gtsam.symbol_shorthand import V, X
 
+from factors.backend import FixedLagBackend, Isam2Backend
 from factors.noise_models import wrap_angle, xyyaw_cov_enu, yaw_gradient, yaw_of
-from geonav.nav.keyframe_factors import Keyframe
+from geonav.nav.keyframe_factors import Keyframe, KeyframeFactors
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -153,3 +155,28 @@ def position_fix(
     n = r.shape[0]
     mean = np.array([predicted.x(), predicted.y(), yaw_of(predicted.rotation())])[:n]
     return PredictedFix(mean, predicted_cov(prev, kf, n), r)
+
+
+def chained_fix(
+    backend: FixedLagBackend | Isam2Backend,
+    factors: KeyframeFactors,
+    k: int,
+    prev: Keyframe,
+    kf: Keyframe,
+    fix_cov: FloatArray,
+) -> PredictedFix | None:
+    """Keyframe k's fix as the graph expects it, with the error state it chains to.
+
+    None when the fix would not chain to one (then `position_fix`).
+    """
+    chained = factors.chained_error(kf.fix, kf.t_ns)
+    if chained is None:
+        return None
+    e_key, rho = chained
+    assert prev.state is not None and prev.bias is not None  # noqa: S101
+    assert kf.pim is not None  # noqa: S101
+    joint = backend.joint_marginal_covariance([X(k - 1), V(k - 1), e_key])
+    e = backend.estimate([e_key]).atVector(e_key)
+    preint = preint_cov(prev.state.pose(), kf.pim)
+    beta = factors.cfg.fix_coloured_fraction
+    return predicted_fix(kf.pim, prev.state, prev.bias, joint, e, rho, beta, fix_cov, preint)

@@ -143,6 +143,39 @@ def align(
     )
 
 
+def given_alignment(
+    t_ns: int,
+    world_xyz_m: npt.ArrayLike,
+    sigma_m: float,
+    yaw_rad: float,
+    yaw_sigma_rad: float,
+    rp: gtsam.Rot3,
+    static: bool,
+    gyro_bias_radps: FloatArray,
+    acfg: AlignmentConfig,
+) -> Alignment:
+    """A start the user gives at `t_ns`: its position and heading, at rest.
+
+    Roll and pitch are `rp`, from gravity; the velocity is zero, loose when the start does
+    not look `static`.
+    """
+    return Alignment(
+        t_ns=int(t_ns),
+        aligned_t_ns=int(t_ns),
+        world_R_body=gtsam.Rot3.Ypr(yaw_rad, rp.pitch(), rp.roll()).matrix(),
+        world_t_body=np.asarray(world_xyz_m, dtype=np.float64).copy(),
+        velocity_world_mps=np.zeros(3),
+        yaw_sigma=float(yaw_sigma_rad),
+        velocity_sigma_mps=(
+            acfg.static_velocity_sigma_mps if static else acfg.moving_velocity_sigma_mps
+        ),
+        method="given",
+        static=static,
+        gyro_bias_radps=gyro_bias_radps,
+        position_sigma_m=float(sigma_m),
+    )
+
+
 def _guess(
     fuser: Any,
     kfs: list[Keyframe],

@@ -46,7 +46,7 @@ from geonav.nav.config import MODES
 from geonav.nav.nav_frame import NavFrame
 from geonav.nav.navigator import Navigator
 from geonav.nav.navigator_config import NavigatorConfig, StartPose
-from geonav.records import CameraFrame, GroundTruth, quat_wxyz_from_rotation
+from geonav.records import CameraFrame, GroundTruth, SolverRecovery, quat_wxyz_from_rotation
 from geonav.refmap.store import ReferenceMap
 from replay.flight.events import flight_events
 from replay.flight.reader import Flight
@@ -273,7 +273,7 @@ def _run(
             "t_ns": nav.fuser.alignment.t_ns,
             "aligned_t_ns": nav.fuser.alignment.aligned_t_ns,
         },
-        "recoveries": nav.recoveries,
+        "recoveries": recoveries_json(nav.recoveries, frames),
         "smoothing_s": smoothing_s,
         "flight_report": str(flight.report) if flight.report.total_bad else "",
     }
@@ -283,6 +283,7 @@ def _run(
         if gt is not None and len(gt):
             metrics = nav_run_metrics(frames, gt, nav.cov_scale, faults, mode)
             metrics["smoothing_s"] = smoothing_s
+            metrics["recoveries"] = run_info["recoveries"]
             metrics["condition"] = _condition(flight)
             _write_metrics(tmp, out.name, metrics)
     if rrd is not None and rrd_part is not None:
@@ -298,6 +299,7 @@ def _run(
             if gt is not None and len(gt):
                 metrics = nav_run_metrics(frames, gt, nav.cov_scale, faults, "offline")
                 metrics["smoothing_s"] = seconds
+                metrics["recoveries"] = recoveries_json(nav.recoveries, frames)
                 metrics["condition"] = _condition(flight)
                 _write_metrics(tmp, Path(offline_out).name, metrics)
     used = sum(f.fix_used for f in frames)
@@ -380,6 +382,15 @@ def _log(
 
 
 # -- outputs -------------------------------------------------------------------------------
+
+
+def recoveries_json(recoveries: list[SolverRecovery], frames: list[NavFrame]) -> list[Any]:
+    """`recoveries` for run.json and metrics.json, each with its camera frame's index.
+
+    The index is None for an IMU-only keyframe and for the offline smoothing.
+    """
+    index = {f.t_ns: f.frame_index for f in frames}
+    return [{**r.to_json(), "frame": index.get(r.t_ns)} for r in recoveries]
 
 
 def write_nav_outputs(

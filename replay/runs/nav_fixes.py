@@ -132,7 +132,7 @@ def nav_fixes(
             "static": res.alignment.static,
             "aligned_t_ns": res.alignment.aligned_t_ns,
         },
-        "recoveries": list(res.recoveries),
+        "recoveries": [r.to_json() for r in res.recoveries],
         "fixes_total": len(fixes),
         "fixes_outside_imu": res.dropped_fixes,
         "smoothing_s": res.smoothing_s,
@@ -151,6 +151,7 @@ def nav_fixes(
         (tmp / "config.json").write_text(json.dumps(json_safe(run_info), indent=2) + "\n")
         if gt is not None and len(gt):
             metrics = nav_metrics(res, fixes, gt)
+            metrics["recoveries"] = run_info["recoveries"]
             (tmp / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2) + "\n")
     logger.info(
         "%s: %d keyframes, %d of %d fixes accepted (%s)",
@@ -166,6 +167,9 @@ def nav_fixes(
 def _write_frames(path: Path, res: FusionResult) -> None:
     quat = res.world_quat_wxyz_body
     yaw = res.yaw
+    recovery: dict[int, str] = {}
+    for r in res.recoveries:
+        recovery[r.t_ns] = "; ".join(filter(None, [recovery.get(r.t_ns, ""), r.action]))
     with path.open("w") as f:
         for k in range(len(res)):
             fix = int(res.fix_index[k])
@@ -184,6 +188,7 @@ def _write_frames(path: Path, res: FusionResult) -> None:
                 "fix_accepted": bool(res.fix_accepted[k]),
                 "gate_d2": float(res.gate_d2[k]),
                 "step_ms": float(res.step_ms[k]),
+                "recovery": recovery.get(int(res.t_ns[k]), ""),
             }
             f.write(json.dumps(json_safe(record)) + "\n")
 

@@ -198,6 +198,7 @@ def evaluate_nav_run(
     m = nav_run_metrics(frames, gt, float(info.get("fix_cov_scale", 1.0)), faults, info["mode"])
     m["condition"] = condition_of(flight)
     m["smoothing_s"] = info.get("smoothing_s", 0.0)
+    m["recoveries"] = info.get("recoveries", [])
     with atomic_file(run / METRICS) as tmp:
         tmp.write_text(json.dumps(json_safe(m), indent=2, allow_nan=False) + "\n")
     if plots:
@@ -310,6 +311,14 @@ def _status_words(m: dict[str, Any]) -> str:
         text += (
             f" {n} of the {m.get('fixes_used', '-')} used fixes "
             f"{'was' if n == 1 else 'were'} more than 5 sigma from the truth."
+        )
+    recs = [r for r in m.get("recoveries") or [] if isinstance(r, dict)]
+    restarts = [r for r in recs if str(r.get("action", "")).startswith("restarted")]
+    if recs:
+        text += (
+            f" GTSAM failed {len(recs)} time{'' if len(recs) == 1 else 's'}"
+            f" ({len(restarts)} restart{'' if len(restarts) == 1 else 's'} of the smoother;"
+            " `recoveries` in metrics.json says where and why)."
         )
     if m.get("coverage_3sigma") is not None and "coverage_3sigma_expected" in m:
         cov = m["coverage_3sigma"]

@@ -72,9 +72,19 @@ def test_nav_frame_json_round_trip() -> None:
     T[:3, 3] = [1.0, 2.0, 40.0]
     nf = NavFrame(7, 5, fix=fix, fix_used=True, gate_d2=1.5, search="coarse",
                   predicted_xy=np.array([1.1, 2.1]), world_T_body=T,
-                  cov_enu_m2=np.eye(3) * 0.01, timings_ms={"total": 3.0})  # fmt: skip
+                  cov_enu_m2=np.eye(3) * 0.01, timings_ms={"total": 3.0},
+                  recovery="restarted from x3")  # fmt: skip
     back = NavFrame.from_json(json.loads(json.dumps(json_safe(nf.to_json()))))
     assert back.frame_index == 7 and back.fix_used and back.search == "coarse"
+    assert back.recovery == "restarted from x3"
+    # a recovery in run.json and metrics.json names its camera frame by the keyframe's time
+    from geonav.records import SolverRecovery
+    from replay.runs.nav import recoveries_json
+
+    recs = [SolverRecovery(5, 4, "x4", "boom", "restarted from x3"), SolverRecovery(6, 5, *"abc")]
+    (a, b) = recoveries_json(recs, [NavFrame(0, 1), nf])
+    assert a == {"t_ns": 5, "keyframe": 4, "key": "x4", "cause": "boom",
+                 "action": "restarted from x3", "frame": 7} and b["frame"] is None  # fmt: skip
     assert back.fix is not None and back.fix.search_window == (0, 20)
     assert np.allclose(back.world_T_body, T) and back.timings_ms == {"total": 3.0}
     assert math.isnan(back.yaw_sigma_rad)

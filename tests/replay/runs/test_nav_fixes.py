@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -107,6 +108,46 @@ def test_nav_fixes_writes_the_run_folder(flight: tuple[Path, Path, float], tmp_p
     assert m["rmse_yaw_deg"] < 5.0
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["mode"] == "online" and cfg["heading_init"]["method"] == "imu_motion"
+
+
+@pytest.mark.parametrize("mode", ["online", "offline"])
+def test_a_solver_failure_is_recorded_and_every_keyframe_keeps_a_pose(
+    flight: tuple[Path, Path, float],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    mode: str,
+) -> None:
+    # The online update of keyframe 200 gets a factor on a key with no value, once: GTSAM
+    # raises, the smoother restarts from keyframe 199 and the run goes on; frames.jsonl
+    # and metrics.json say where and why. Offline smoothing takes the whole kept graph.
+    import gtsam
+    from gtsam.symbol_shorthand import Q, X
+
+    from factors.backend import FixedLagBackend
+
+    flight_dir, fixes, fix_rms = flight
+    add, armed = FixedLagBackend.add, [True]
+
+    def broken_add(self: FixedLagBackend, graph: Any, values: Any, stamps: Any) -> None:
+        if armed and X(200) in stamps and values.exists(X(200)):
+            armed.clear()
+            graph = gtsam.NonlinearFactorGraph(graph)
+            noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+            graph.add(gtsam.PriorFactorVector(Q(3), np.zeros(2), noise))
+        add(self, graph, values, stamps)
+
+    monkeypatch.setattr(FixedLagBackend, "add", broken_add)
+    run = nav_fixes(flight_dir, fixes, tmp_path / "run", mode=mode)
+    assert not armed
+    frames = [json.loads(line) for line in (run / "frames.jsonl").read_text().splitlines()]
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["frames"] == m["frames_with_pose"] == len(frames)
+    assert [f["recovery"] for f in frames if f["recovery"]] == ["restarted from x199"]
+    assert frames[200]["recovery"] == "restarted from x199"
+    (rec,) = m["recoveries"]
+    assert rec["keyframe"] == 200 and rec["t_ns"] == frames[200]["t_ns"] and rec["key"] == "q3"
+    assert "does not exist" in rec["cause"]
+    assert m["rmse_horizontal_m"] < 0.5 * fix_rms and 0.5 < m["nees_mean"] < 3.5
 
 
 def test_cli_nav_offline_halves_the_fixes_error(

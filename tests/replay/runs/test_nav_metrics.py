@@ -142,6 +142,10 @@ def test_report_says_how_the_time_was_spent_and_how_consistent_it_was() -> None:
     assert "1 of the 3 used fixes was more than 5 sigma from the truth." in text
     assert "85.7% of the fused positions were inside their 3-sigma ellipse" in text
     assert "(a consistent estimator: 98.9%)" in text
+    assert "GTSAM failed" not in text
+    recs = [{"action": "prior on x4"}, {"action": "restarted from x9"}]
+    failed = nav_report_markdown([("run", {**m, "recoveries": recs})])
+    assert "GTSAM failed 2 times (1 restart of the smoother;" in failed
     # A metrics.json from before the statuses still renders, without the paragraph.
     old = {
         k: v for k, v in m.items() if not k.startswith(("status_", "coverage_", "fixes_used_over"))
