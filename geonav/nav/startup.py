@@ -276,6 +276,7 @@ def start_up(fuser: Any, kfs: list[Keyframe], al: Alignment) -> Alignment:
         kf.bias = solved.atConstantBias(B(k))
         kf.cov_pose = lm.marginal_covariance(X(k))
         kf.cov_vel = lm.marginal_covariance(V(k))
+    kfs[-1].cov_bias = lm.marginal_covariance(B(len(kfs) - 1))  # for a restart from it
     for k, kf in enumerate(kfs):
         t_start = time.perf_counter()
         values = gtsam.Values()
