@@ -225,7 +225,7 @@ class Fuser:
         """Copy the back end's new recovery log entries into `recoveries`."""
         log = self.backend.recoveries
         if len(log) > self._logged:
-            new = backend_recoveries(log[self._logged :], k, kf)
+            new = backend_recoveries(log[self._logged :], k, kf.t_ns)
             self.recoveries += new
             kf.recovery = "; ".join(filter(None, [kf.recovery] + [r.action for r in new]))
             self._logged = len(log)
@@ -246,8 +246,8 @@ class Fuser:
                 self._note_backend(k, kf)
                 if i + 1 == len(attempts):
                     raise
-                action = restart_action(k, attempts[i + 1] or kf.fix < 0)
-                self.recoveries.append(failure(exc, k, kf, action))
+                action = restart_action(k, drops_fix=kf.fix >= 0 and not attempts[i + 1])
+                self.recoveries.append(failure(exc, k, kf.t_ns, action))
                 kf.recovery = "; ".join(filter(None, [kf.recovery, action]))
             self.rejections, self.last_accepted_ns = rejections, last_ns
             t_s = (prev.t_ns - self.t0_ns) * 1e-9
@@ -478,7 +478,6 @@ class Fuser:
                 values.insert(A(k), 0.0)  # linear in it
         batch = BatchBackend(self.cfg.batch)
         batch.add(self.graph, values)
-        end = Keyframe(-1, -1, None)
         try:
             batch.update()
             est = batch.estimate()
@@ -491,10 +490,10 @@ class Fuser:
                 for k in range(len(kfs))
             ]
         except SOLVER_ERRORS as exc:  # the online states stand
-            self.recoveries += backend_recoveries(batch.recoveries, -1, end)
-            self.recoveries.append(failure(exc, -1, end, "online states kept"))
+            self.recoveries += backend_recoveries(batch.recoveries, -1, -1)
+            self.recoveries.append(failure(exc, -1, -1, "online states kept"))
             return time.perf_counter() - t_start
         for kf, (state, bias, cov) in zip(kfs, smoothed, strict=True):
             kf.state, kf.bias, kf.cov_pose = state, bias, cov
-        self.recoveries += backend_recoveries(batch.recoveries, -1, end)
+        self.recoveries += backend_recoveries(batch.recoveries, -1, -1)
         return time.perf_counter() - t_start

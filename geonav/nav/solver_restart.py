@@ -55,7 +55,7 @@ def restarted(
         kf: That keyframe (state, bias and marginals set).
         noise: The IMU's noise (its turn-on bias sigmas are the bias prior's where the
             keyframe has no bias marginal).
-        inflation: Factor on the pose's and velocity's marginal covariance [-].
+        inflation: Factor on the pose's, velocity's and bias's marginal covariances [-].
         t_s: The keyframe's time on the smoother's clock [s].
     """
     assert kf.state is not None and kf.bias is not None  # noqa: S101
@@ -81,24 +81,24 @@ def restarted(
     return backend
 
 
-def failure(exc: BaseException, k: int, kf: Keyframe, action: str) -> SolverRecovery:
-    """The record of `exc` raised while solving keyframe k, and what was done."""
+def failure(exc: BaseException, k: int, t_ns: int, action: str) -> SolverRecovery:
+    """The record of `exc` raised while solving keyframe k at `t_ns`, and what was done."""
     message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
     key = getattr(exc, "key_name", "") or named_key(str(exc))
     logger.warning("keyframe %d: the solver failed (%s); %s", k, message, action)
-    return SolverRecovery(int(kf.t_ns), k, key, message[:300], action)
+    return SolverRecovery(int(t_ns), k, key, message[:300], action)
 
 
-def backend_recoveries(log: list[str], k: int, kf: Keyframe) -> list[SolverRecovery]:
+def backend_recoveries(log: list[str], k: int, t_ns: int) -> list[SolverRecovery]:
     """Records of the back end's own recoveries (`factors.recovery`) at keyframe k."""
     out = []
     for entry in log:
         m = _LOGGED_KEY.search(entry)
         key = m.group(1) if m else ""
-        out.append(SolverRecovery(int(kf.t_ns), k, key, "indeterminate linear system", entry))
+        out.append(SolverRecovery(int(t_ns), k, key, "indeterminate linear system", entry))
     return out
 
 
-def restart_action(k: int, with_fix: bool) -> str:
+def restart_action(k: int, drops_fix: bool) -> str:
     """What a restart from keyframe k - 1 does, in words."""
-    return f"restarted from {key_name(X(k - 1))}" + ("" if with_fix else " without its fix")
+    return f"restarted from {key_name(X(k - 1))}" + (" without its fix" if drops_fix else "")

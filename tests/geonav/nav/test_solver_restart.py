@@ -145,3 +145,28 @@ def test_a_keyframe_that_fails_again_is_solved_without_its_fix(
     ]
     assert base.fix_accepted[AT_KEYFRAME] and not res.fix_accepted[AT_KEYFRAME]
     assert rmse < 1.1 * base_rmse and inside > 0.99
+
+
+def test_offline_smoothing_that_fails_keeps_the_online_states(
+    sim: SimFlight, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The graph kept for the offline batch gets a factor on a key with no value at
+    # keyframe 300 (the online smoother never sees it): the batch fails, the run keeps
+    # the online states and says so.
+    from geonav.nav.fuser import Fuser
+
+    keep = Fuser.keep
+
+    def broken_keep(self: Fuser, k: int, kf: Any, g: Any, alt: Any) -> None:
+        keep(self, k, kf, g, alt)
+        if k == AT_KEYFRAME:
+            unit = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+            self.graph.add(gtsam.PriorFactorVector(Q(3), np.zeros(2), unit))
+
+    online = fuse_fixes(sim.imu, sim.fixes, sim.altitude, sim.noise, mode="online")
+    monkeypatch.setattr(Fuser, "keep", broken_keep)
+    res = fuse_fixes(sim.imu, sim.fixes, sim.altitude, sim.noise, mode="offline")
+    (rec,) = res.recoveries
+    assert rec.action == "online states kept" and rec.keyframe == -1 and rec.key == "q3"
+    assert np.allclose(res.world_T_body, online.world_T_body)
+    assert np.allclose(res.cov_enu_m2, online.cov_enu_m2)
