@@ -128,6 +128,39 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     FLIGHT.option(
         algo,
+        "--hand-held",
+        key="hand_held_s",
+        type=non_negative,
+        metavar="SECONDS",
+        help="start with this many seconds of the vehicle carried and shaken by hand "
+        "(accelerations of ~3 m/s^2, rotations up to 1 rad/s; at least 2 s; default: none)",
+    )
+    FLIGHT.option(
+        algo,
+        "--imu-mount",
+        key="imu_mount",
+        metavar="MOUNT",
+        help="how the IMU sits in the body: flu, x-up, x-down, y-up, y-down, z-down, or "
+        "ROLL,PITCH,YAW in degrees (written as imu0's T_BS; default: %(default)s)",
+    )
+    FLIGHT.option(
+        algo,
+        "--gyro-bias",
+        key="gyro_bias_radps",
+        type=non_negative,
+        metavar="RADPS",
+        help="turn-on gyro bias sigma per axis, rad/s (default: the IMU preset's)",
+    )
+    FLIGHT.option(
+        algo,
+        "--accel-bias",
+        key="accel_bias_mps2",
+        type=non_negative,
+        metavar="MPS2",
+        help="turn-on accelerometer bias sigma per axis, m/s^2 (default: the IMU preset's)",
+    )
+    FLIGHT.option(
+        algo,
         "--no-sensor-effects",
         key="sensor_effects",
         action="store_false",

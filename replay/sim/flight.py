@@ -31,8 +31,9 @@ from geonav.imaging.render import Renderer
 from geonav.imaging.sensor import apply_sensor, no_effects, sensor_preset
 from geonav.refmap.store import ReferenceMap
 from replay.flight.format import AltitudeInfo, CameraInfo, FlightMeta, FlightWriter, ImuInfo
-from replay.sim.imu import IMU_PRESETS, simulate_imu
-from replay.sim.trajectory import GRAVITY_MPS2, Trajectory, TrajectoryConfig
+from replay.sim.handheld import CALM_S, HandHeldStart, imu_rotation
+from replay.sim.imu import IMU_PRESETS, in_imu_frame, simulate_imu
+from replay.sim.trajectory import GRAVITY_MPS2, Motion, Trajectory, TrajectoryConfig
 
 logger = logging.getLogger(__name__)
 
@@ -61,6 +62,21 @@ class SimConfig:
     """Apply sensor noise, blur, vignetting and JPEG to the live views."""
     seed: int = 0
     """Seed of everything random."""
+    hand_held_s: float = 0.0
+    """Seconds of a hand-held start before the flight: the vehicle carried and shaken
+    about its start pose (`replay.sim.handheld.HandHeldStart`); 0: none."""
+    hand_held_accel_mps2: float = 3.0
+    """RMS acceleration of the hand-held start [m/s^2]."""
+    hand_held_rate_radps: float = 1.0
+    """Largest angular rate of the hand-held start [rad/s]."""
+    imu_mount: str = "flu"
+    """How the IMU sits in the body: a name of `replay.sim.handheld.MOUNTS` (``x-up``: its
+    x axis along the body's z) or ``roll,pitch,yaw`` [deg]; written as imu0's T_BS, and
+    the samples and true biases are in the IMU's frame."""
+    gyro_bias_radps: float | None = None
+    """Turn-on gyro bias sigma per axis [rad/s]; None: the preset's."""
+    accel_bias_mps2: float | None = None
+    """Turn-on accelerometer bias sigma per axis [m/s^2]; None: the preset's."""
 
     def __post_init__(self) -> None:
         if self.imu_preset not in IMU_PRESETS:
@@ -72,6 +88,13 @@ class SimConfig:
         for name in ("imu_rate_hz", "camera_rate_hz", "baro_rate_hz"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.hand_held_s != 0 and not self.hand_held_s >= CALM_S:
+            raise ValueError(f"hand_held_s must be 0 or >= {CALM_S}, got {self.hand_held_s!r}")
+        imu_rotation(self.imu_mount)  # raises on a bad mount
+        for name in ("gyro_bias_radps", "accel_bias_mps2"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be >= 0, got {v!r}")
 
 
 def quat_wxyz_from_R(R: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
@@ -120,7 +143,11 @@ def simulate_flight(
             heading_deg=refmap.grid.config.heading_deg,
             seed=cfg.seed,
         )
-        traj = Trajectory.along(path, tcfg)
+        flight = Trajectory.along(path, tcfg)
+        traj: Motion = flight
+        if cfg.hand_held_s > 0:
+            rates = (cfg.hand_held_accel_mps2, cfg.hand_held_rate_radps)
+            traj = HandHeldStart(flight, cfg.hand_held_s, *rates, seed=cfg.seed + 2)
         if live_ortho is not None:
             ortho = Orthophoto.open(live_ortho, world=refmap.ortho.world)
         else:
@@ -136,7 +163,7 @@ def simulate_flight(
 
 
 def _write(
-    traj: Trajectory,
+    traj: Motion,
     refmap: ReferenceMap,
     ortho: Orthophoto,
     cfg: SimConfig,
@@ -147,7 +174,14 @@ def _write(
 ) -> None:
     rng = np.random.default_rng(cfg.seed + 1)
     spec = IMU_PRESETS[cfg.imu_preset]
+    if cfg.gyro_bias_radps is not None:
+        spec = replace(spec, gyro_bias_init_radps=cfg.gyro_bias_radps)
+    if cfg.accel_bias_mps2 is not None:
+        spec = replace(spec, accel_bias_init_mps2=cfg.accel_bias_mps2)
     imu = simulate_imu(traj, rate_hz=cfg.imu_rate_hz, spec=spec, seed=cfg.seed)
+    body_T_imu = np.eye(4)
+    body_T_imu[:3, :3] = imu_rotation(cfg.imu_mount)
+    imu = in_imu_frame(imu, body_T_imu[:3, :3])
     t_s = imu.t_ns.astype(np.float64) / 1e9
 
     baro_t_ns = np.arange(
@@ -187,6 +221,8 @@ def _write(
             "condition": cfg.condition,
             "imu_preset": cfg.imu_preset,
             "seed": cfg.seed,
+            "hand_held_s": cfg.hand_held_s,
+            "imu_mount": cfg.imu_mount,
             "trajectory": {k2: v for k2, v in asdict(cfg.trajectory).items()},
             "duration_s": traj.t1_s,
         },
@@ -197,7 +233,8 @@ def _write(
         gyroscope_random_walk=spec.gyroscope_random_walk,
         accelerometer_noise_density=spec.accelerometer_noise_density,
         accelerometer_random_walk=spec.accelerometer_random_walk,
-        comment=f"simulated, preset {cfg.imu_preset}",
+        body_T_imu=body_T_imu,
+        comment=f"simulated, preset {cfg.imu_preset}, mount {cfg.imu_mount}",
     )
     cam_info = CameraInfo(
         rate_hz=cfg.camera_rate_hz,

@@ -17,7 +17,7 @@ import gtsam
 import numpy as np
 import numpy.typing as npt
 
-from replay.sim.trajectory import GRAVITY_MPS2, Trajectory
+from replay.sim.trajectory import GRAVITY_MPS2, Motion
 
 logger = logging.getLogger(__name__)
 
@@ -100,7 +100,7 @@ class ImuSamples:
 
 
 def simulate_imu(
-    traj: Trajectory,
+    traj: Motion,
     rate_hz: float = 200.0,
     spec: ImuSpec = IMU_PRESETS["none"],
     seed: int = 0,
@@ -139,8 +139,25 @@ def simulate_imu(
     return ImuSamples(t_ns, gyro, accel, bias_g, bias_a)
 
 
+def in_imu_frame(samples: ImuSamples, body_R_imu: npt.ArrayLike) -> ImuSamples:
+    """Body-frame samples (and true biases) as an IMU mounted by `body_R_imu` reads them.
+
+    The IMU sits at the body's origin (no lever arm): rates and specific force rotate,
+    v_imu = imu_R_body v_body.
+    """
+    imu_R_body = np.asarray(body_R_imu, dtype=np.float64).T
+    turn = lambda v: v @ imu_R_body.T  # noqa: E731
+    return ImuSamples(
+        samples.t_ns,
+        turn(samples.gyro_radps),
+        turn(samples.accel_mps2),
+        turn(samples.bias_gyro_radps),
+        turn(samples.bias_accel_mps2),
+    )
+
+
 def preintegrate_windows(
-    traj: Trajectory,
+    traj: Motion,
     imu: ImuSamples,
     window_s: float = 1.0,
     remove_bias: bool = False,

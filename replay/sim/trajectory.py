@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -272,6 +273,31 @@ def _schedule(
     )
     sig_t = np.clip(sigma_of_tau(np.minimum(tau_t, tau_total)), sig_a, sig_b)
     return t, sig_t, sig_b
+
+
+class Motion(Protocol):
+    """What the simulator samples: a `Trajectory`, or one behind a hand-held start."""
+
+    t0_s: float
+    t1_s: float
+
+    def world_t_body(self, t_s: npt.ArrayLike) -> FloatArray:
+        """Body position in the world (N, 3) [m]."""
+
+    def velocity_world(self, t_s: npt.ArrayLike) -> FloatArray:
+        """World-frame velocity (N, 3) [m/s]."""
+
+    def yaw(self, t_s: npt.ArrayLike) -> FloatArray:
+        """Heading, CCW from east, continuous (N,) [rad]."""
+
+    def world_R_body(self, t_s: npt.ArrayLike) -> FloatArray:
+        """Body attitude (N, 3, 3)."""
+
+    def omega_body(self, t_s: npt.ArrayLike) -> FloatArray:
+        """Exact body angular rate (N, 3) [rad/s]."""
+
+    def specific_force_body(self, t_s: npt.ArrayLike) -> FloatArray:
+        """Ideal accelerometer reading in the body frame (N, 3) [m/s^2]."""
 
 
 class Trajectory:

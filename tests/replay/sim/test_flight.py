@@ -208,3 +208,53 @@ def test_cli_sim_flight_and_bad_input(world_map: tuple[Path, Path], tmp_path: Pa
     )
     assert short.returncode == 2 and "duration_s" in short.stderr
     assert len(short.stderr.strip().splitlines()) == 1
+
+
+def test_cli_hand_held_start_mount_and_biases_are_what_the_flight_holds(
+    world_map: tuple[Path, Path], tmp_path: Path
+) -> None:
+    # --hand-held 4 --imu-mount x-up --gyro-bias 0.05 --accel-bias 0.2: the IMU file is the
+    # hand-held motion's exact IMU (replay.sim.handheld) read by an x-up IMU, T_BS says
+    # so, and the truth holds the motion and the biases in the IMU's frame.
+    from dataclasses import replace
+
+    from geonav.geo.path import PathPolyline
+    from replay.sim.handheld import HandHeldStart, imu_rotation
+    from replay.sim.imu import in_imu_frame
+
+    map_dir, _ = world_map
+    args = ["--hand-held", "4", "--imu-mount", "x-up", "--gyro-bias", "0.05"]
+    args += ["--accel-bias", "0.2", "--duration", "12", "--seed", "3", "--no-sensor-effects"]
+    cmd = [sys.executable, "-m", "replay.cli", "sim", "flight", "--map", str(map_dir)]
+    run = subprocess.run(
+        [*cmd, "--out", str(tmp_path / "f"), *args, "-q"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert run.returncode == 0, run.stderr
+    flight = Flight.open(tmp_path / "f")
+    np.testing.assert_allclose(flight.imu_info.body_T_imu[:3, :3], imu_rotation("x-up"))
+    refmap = ReferenceMap.open(map_dir)
+    try:
+        path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
+        tcfg = replace(TrajectoryConfig(duration_s=12.0), altitude_m=refmap.altitude_m, seed=3)
+        tcfg = replace(tcfg, heading_deg=refmap.grid.config.heading_deg)
+        motion = HandHeldStart(Trajectory.along(path, tcfg), 4.0, seed=5)
+    finally:
+        refmap.close()
+    spec = replace(IMU_PRESETS["adis16448"], gyro_bias_init_radps=0.05, accel_bias_init_mps2=0.2)
+    ref = in_imu_frame(simulate_imu(motion, 200.0, spec, seed=3), imu_rotation("x-up"))
+    imu = flight.read_imu()
+    assert np.array_equal(imu.t_ns, ref.t_ns) and np.array_equal(imu.accel_mps2, ref.accel_mps2)
+    gt = flight.read_ground_truth()
+    assert gt is not None and np.array_equal(gt.bias_gyro_radps, ref.bias_gyro_radps)
+    assert np.abs(gt.velocity_world_mps[gt.t_ns < 1_000_000_000]).max() > 0.01  # held: moving
+    assert flight.meta.source["hand_held_s"] == 4.0 and flight.meta.source["imu_mount"] == "x-up"
+    bad = subprocess.run(
+        [*cmd, "--out", str(tmp_path / "g"), "--imu-mount", "sideways"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert bad.returncode == 2 and "IMU mount" in bad.stderr and "Traceback" not in bad.stderr

@@ -1,0 +1,180 @@
+"""Start-up on logs as they come: a hand-held start, an x-up IMU, large turn-on biases.
+
+The case of issue "Real IMUs": per seed, a simulated flight (`replay.sim`) along an L
+path of 330 m, cruising at the trajectory's default speed, behind `--hand-held` seconds
+of the vehicle carried and shaken by hand (`replay.sim.handheld.HandHeldStart`:
+accelerations of about 3 m/s^2 RMS, rotations up to 1 rad/s), its ADIS16448-grade IMU
+mounted x-up (T_BS) with turn-on biases of `--gyro-bias` rad/s and `--accel-bias`
+m/s^2 sigma per axis, and position fixes at 1 Hz with sigma 0.1 m (from the truth, plus
+noise) withheld for three 10 s gaps. Each seed is fused by `geonav.nav.fix_stream
+.fuse_fixes` online and offline with no heading given. Printed as one JSON object per
+run: whether it started (or how it failed), the time from the log's start to the
+start-up solution, online and offline RMSE of the horizontal position after it, the
+worst error at a gap's end, the mean NEES of the 2-D position with the 95% band of that
+mean for the keyframes pooled over the seeds, and the solver recoveries.
+
+A fusion that runs past `--limit-s` counts as not started ("TimeLimit"). Run:
+`.venv/bin/python bench/startup.py [--seeds 20] [--hand-held 20] [--modes online]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from factors.imu import ImuNoise
+from factors.kernel_pose import chi2_quantile
+from geonav.geo.path import PathPolyline
+from geonav.nav.fix_stream import fuse_fixes
+from geonav.records import AltitudeBlock, FixTable, ImuBlock
+from replay.sim.handheld import HandHeldStart, imu_rotation
+from replay.sim.imu import IMU_PRESETS, in_imu_frame, simulate_imu
+from replay.sim.trajectory import Trajectory, TrajectoryConfig
+
+CORNERS_XY = [[0.0, 0.0], [200.0, 0.0], [200.0, 130.0]]
+FIX_SIGMA_M = 0.1
+GAP_S = 10.0
+
+
+def _band(n: int) -> tuple[float, float]:
+    """95% band of the mean of n NEES values of 2 dof (chi-square of 2n dof, over n)."""
+    return chi2_quantile(0.025, 2 * n) / n, chi2_quantile(0.975, 2 * n) / n
+
+
+def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
+    """One flight, fused online and offline."""
+    traj = Trajectory.along(
+        PathPolyline.from_world_xy(CORNERS_XY), TrajectoryConfig(seed=seed, altitude_m=40.0)
+    )
+    motion = HandHeldStart(traj, args.hand_held, seed=seed + 100)
+    spec = replace(
+        IMU_PRESETS["adis16448"],
+        gyro_bias_init_radps=args.gyro_bias,
+        accel_bias_init_mps2=args.accel_bias,
+    )
+    body_R_imu = imu_rotation(args.imu_mount)
+    imu = in_imu_frame(simulate_imu(motion, 200.0, spec, seed=seed), body_R_imu)
+    body_T_imu = np.eye(4)
+    body_T_imu[:3, :3] = body_R_imu
+    rng = np.random.default_rng(seed + 200)
+    t_fix_s = np.arange(1.0, motion.t1_s, 1.0)
+    # three 10 s gaps, spread over the flight after the hand-held start
+    flight_s = motion.t1_s - args.hand_held
+    gap_starts = [args.hand_held + flight_s * f for f in (0.25, 0.5, 0.75)]
+    held = np.zeros(len(t_fix_s), bool)
+    for a in gap_starts:
+        held |= (t_fix_s > a) & (t_fix_s < a + GAP_S)
+    t_fix_s = t_fix_s[~held]
+    t_fix = np.round(t_fix_s * 1e9).astype(np.int64)
+    xy = motion.world_t_body(t_fix_s)[:, :2] + rng.normal(0, FIX_SIGMA_M, (len(t_fix), 2))
+    fixes = FixTable.from_xy(t_fix, xy, FIX_SIGMA_M)
+    t_alt = np.arange(0, int(motion.t1_s * 1e9), 40_000_000, dtype=np.int64)
+    alt = AltitudeBlock(
+        t_alt, motion.world_t_body(t_alt * 1e-9)[:, 2] + rng.normal(0, 0.3, len(t_alt))
+    )
+    noise = ImuNoise.from_euroc(
+        {
+            "gyroscope_noise_density": spec.gyroscope_noise_density,
+            "gyroscope_random_walk": spec.gyroscope_random_walk,
+            "accelerometer_noise_density": spec.accelerometer_noise_density,
+            "accelerometer_random_walk": spec.accelerometer_random_walk,
+        }
+    )
+    block = ImuBlock(imu.t_ns, imu.gyro_radps, imu.accel_mps2)
+    out: dict[str, Any] = {
+        "seed": seed,
+        "true_gyro_bias_radps": float(np.linalg.norm(imu.bias_gyro_radps[0])),
+        "true_accel_bias_mps2": float(np.linalg.norm(imu.bias_accel_mps2[0])),
+    }
+    for mode in args.modes.split(","):
+        t0 = time.perf_counter()
+        signal.alarm(args.limit_s)
+        try:
+            res = fuse_fixes(block, fixes, alt, noise, mode=mode, body_T_imu=body_T_imu)
+        except Exception as exc:  # a figure: how it fails
+            out[mode] = {"started": False, "error": f"{type(exc).__name__}: {exc}"[:300]}
+            continue
+        finally:
+            signal.alarm(0)
+            print(f"seed {seed} {mode}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        t_s = res.t_ns * 1e-9
+        err = res.world_T_body[:, :2, 3] - motion.world_t_body(t_s)[:, :2]
+        cov = res.cov_enu_m2[:, :2, :2]
+        regular = np.isfinite(cov).all(axis=(1, 2)) & (np.linalg.det(np.nan_to_num(cov)) > 0)
+        nees = np.full(len(err), np.inf)
+        inv = np.linalg.inv(cov[regular])
+        nees[regular] = np.einsum("ni,nij,nj->n", err[regular], inv, err[regular])
+        after_gap = [int(np.searchsorted(t_s, a + GAP_S)) for a in gap_starts]
+        gap_end = [float(np.hypot(*err[i])) for i in after_gap if i < len(err)]
+        out[mode] = {
+            "started": True,
+            "startup_s": float(res.alignment.aligned_t_ns * 1e-9),
+            "heading_method": res.alignment.method,
+            "rmse_horizontal_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
+            "max_horizontal_m": float(np.hypot(*err.T).max()),
+            "gap_end_error_m": gap_end,
+            "nees_mean": float(nees.mean()),
+            "nees_sum": float(nees.sum()),
+            "keyframes": len(nees),
+            "singular_covariances": int((~regular).sum()),
+            "recoveries": [r.action for r in res.recoveries],
+            "wall_s": time.perf_counter() - t0,
+        }
+    return out
+
+
+class TimeLimit(Exception):
+    """A fusion ran past `--limit-s`."""
+
+
+def _alarm(signum: int, frame: Any) -> None:
+    raise TimeLimit("ran past the time limit")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, default=20, help="flights (default: 20)")
+    parser.add_argument("--first-seed", type=int, default=0, help="(default: 0)")
+    parser.add_argument("--hand-held", type=float, default=20.0, help="seconds (default: 20)")
+    parser.add_argument("--imu-mount", default="x-up", help="(default: x-up)")
+    parser.add_argument("--gyro-bias", type=float, default=0.05, help="sigma, rad/s (0.05)")
+    parser.add_argument("--accel-bias", type=float, default=0.25, help="sigma, m/s^2 (0.25)")
+    parser.add_argument(
+        "--modes", default="online,offline", help="fusion modes (default: online,offline)"
+    )
+    parser.add_argument(
+        "--limit-s", type=int, default=300, help="time limit of one fusion, s (default: 300)"
+    )
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.ERROR)
+    signal.signal(signal.SIGALRM, _alarm)
+    runs = [one_seed(s, args) for s in range(args.first_seed, args.first_seed + args.seeds)]
+    summary: dict[str, Any] = {"args": vars(args), "runs": runs}
+    for mode in args.modes.split(","):
+        ok = [r[mode] for r in runs if r[mode]["started"]]
+        n = sum(r["keyframes"] for r in ok)
+        summary[mode] = {
+            "started": f"{len(ok)} of {len(runs)}",
+            "median_startup_s": float(np.median([r["startup_s"] for r in ok])) if ok else None,
+            "median_rmse_m": float(np.median([r["rmse_horizontal_m"] for r in ok])) if ok else None,
+            "worst_gap_end_m": max(
+                (max(r["gap_end_error_m"], default=0.0) for r in ok), default=None
+            ),
+            "nees_mean_pooled": sum(r["nees_sum"] for r in ok) / n if n else None,
+            "nees_band_95_independent": _band(n) if n else None,
+        }
+    json.dump(summary, sys.stdout, indent=2)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
