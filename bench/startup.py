@@ -11,7 +11,9 @@ noise) withheld for three 10 s gaps. Each seed is fused by `geonav.nav.fix_strea
 run: whether it started (or how it failed), the time from the log's start to the
 start-up solution, online and offline RMSE of the horizontal position after it, the
 worst error at a gap's end, the mean NEES of the 2-D position with the 95% band of that
-mean for the keyframes pooled over the seeds, and the solver recoveries.
+mean (for independent keyframes, and for the effective number of independent ones that
+the NEES series' autocorrelation gives, `geonav.evaluate.effective_sample_size`) pooled
+over the seeds, and the solver recoveries.
 
 A fusion that runs past `--limit-s` counts as not started ("TimeLimit"). Run:
 `.venv/bin/python bench/startup.py [--seeds 20] [--hand-held 20] [--modes online]`.
@@ -31,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from factors.imu import ImuNoise
-from factors.kernel_pose import chi2_quantile
+from geonav.evaluate import chi2_band_95, effective_sample_size
 from geonav.geo.path import PathPolyline
 from geonav.nav.fix_stream import fuse_fixes
 from geonav.records import AltitudeBlock, FixTable, ImuBlock
@@ -42,11 +44,6 @@ from replay.sim.trajectory import Trajectory, TrajectoryConfig
 CORNERS_XY = [[0.0, 0.0], [200.0, 0.0], [200.0, 130.0]]
 FIX_SIGMA_M = 0.1
 GAP_S = 10.0
-
-
-def _band(n: int) -> tuple[float, float]:
-    """95% band of the mean of n NEES values of 2 dof (chi-square of 2n dof, over n)."""
-    return chi2_quantile(0.025, 2 * n) / n, chi2_quantile(0.975, 2 * n) / n
 
 
 def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
@@ -109,7 +106,7 @@ def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
         err = res.world_T_body[:, :2, 3] - motion.world_t_body(t_s)[:, :2]
         cov = res.cov_enu_m2[:, :2, :2]
         regular = np.isfinite(cov).all(axis=(1, 2)) & (np.linalg.det(np.nan_to_num(cov)) > 0)
-        nees = np.full(len(err), np.inf)
+        nees = np.full(len(err), np.nan)  # singular: none
         inv = np.linalg.inv(cov[regular])
         nees[regular] = np.einsum("ni,nij,nj->n", err[regular], inv, err[regular])
         after_gap = [int(np.searchsorted(t_s, a + GAP_S)) for a in gap_starts]
@@ -121,9 +118,10 @@ def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
             "rmse_horizontal_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
             "max_horizontal_m": float(np.hypot(*err.T).max()),
             "gap_end_error_m": gap_end,
-            "nees_mean": float(nees.mean()),
-            "nees_sum": float(nees.sum()),
-            "keyframes": len(nees),
+            "nees_mean": float(np.nanmean(nees)),
+            "nees_sum": float(np.nansum(nees)),
+            "keyframes": int(np.isfinite(nees).sum()),
+            "nees_n_effective": effective_sample_size(nees),
             "singular_covariances": int((~regular).sum()),
             "recoveries": [r.action for r in res.recoveries],
             "wall_s": time.perf_counter() - t0,
@@ -161,6 +159,7 @@ def main() -> int:
     for mode in args.modes.split(","):
         ok = [r[mode] for r in runs if r[mode]["started"]]
         n = sum(r["keyframes"] for r in ok)
+        n_eff = sum(r["nees_n_effective"] for r in ok)
         summary[mode] = {
             "started": f"{len(ok)} of {len(runs)}",
             "median_startup_s": float(np.median([r["startup_s"] for r in ok])) if ok else None,
@@ -169,7 +168,8 @@ def main() -> int:
                 (max(r["gap_end_error_m"], default=0.0) for r in ok), default=None
             ),
             "nees_mean_pooled": sum(r["nees_sum"] for r in ok) / n if n else None,
-            "nees_band_95_independent": _band(n) if n else None,
+            "nees_band_95": chi2_band_95(2, n) if n else None,
+            "nees_band_95_effective": chi2_band_95(2, n_eff) if n else None,
         }
     json.dump(summary, sys.stdout, indent=2)
     print()
