@@ -7,8 +7,8 @@ accelerations of about 3 m/s^2 RMS, rotations up to 1 rad/s), its ADIS16448-grad
 mounted x-up (T_BS) with turn-on biases of `--gyro-bias` rad/s and `--accel-bias`
 m/s^2 sigma per axis, and position fixes at 1 Hz with sigma 0.1 m (from the truth, plus
 noise) withheld for three 10 s gaps. Each seed is fused by `geonav.nav.fix_stream
-.fuse_fixes` online and offline with no heading given. Printed as one JSON object per
-run: whether it started (or how it failed), the time from the log's start to the
+.fuse_fixes` online and offline with no heading given. Printed as one JSON object: per
+run whether it started (or how it failed), the time from the log's start to the
 start-up solution, online and offline RMSE of the horizontal position after it, the
 worst error at a gap's end, the mean NEES of the 2-D position with the 95% band of that
 mean (for independent keyframes, and for the effective number of independent ones that

@@ -145,14 +145,10 @@ def in_imu_frame(samples: ImuSamples, body_R_imu: npt.ArrayLike) -> ImuSamples:
     The IMU sits at the body's origin (no lever arm): rates and specific force rotate,
     v_imu = imu_R_body v_body.
     """
-    imu_R_body = np.asarray(body_R_imu, dtype=np.float64).T
-    turn = lambda v: v @ imu_R_body.T  # noqa: E731
+    r = np.asarray(body_R_imu, dtype=np.float64)  # rows: v_body @ body_R_imu = v_imu
+    s = samples
     return ImuSamples(
-        samples.t_ns,
-        turn(samples.gyro_radps),
-        turn(samples.accel_mps2),
-        turn(samples.bias_gyro_radps),
-        turn(samples.bias_accel_mps2),
+        s.t_ns, s.gyro_radps @ r, s.accel_mps2 @ r, s.bias_gyro_radps @ r, s.bias_accel_mps2 @ r
     )
 
 
