@@ -10,8 +10,9 @@ Printed as one JSON object:
   keyframe 1,000 and at 10,000, in CPU and wall time, for full-history iSAM2 and for the
   fixed-lag smoother (10 s lag, the online default), and their 10,000 / 1,000 ratios;
   also the fixed-lag smoother marginalizing at every update, with GTSAM's relinearization
-  threshold (0.1) and with CHOLESKY;
-- batch Levenberg-Marquardt over 2,000 keyframes, and the marginals of all its poses;
+  threshold (0.1), with CHOLESKY and with one threshold for rotations too (0.5 rad);
+- batch Levenberg-Marquardt over 2,000 keyframes, and the marginals of all its poses,
+  damped per variable (the default) and uniformly;
 - linearization cost of the kernel factor (the built-in pair, each of its two factors) and
   of the exact CustomFactor, against a bare PoseTranslationPrior3D; and iSAM2 over 2,000
   keyframes with the CustomFactor instead of the built-in pair.
@@ -33,13 +34,8 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from factors.altitude import altitude_factor
-from factors.backend import (
-    BatchBackend,
-    FixedLagBackend,
-    FixedLagConfig,
-    Isam2Backend,
-    IsamConfig,
-)
+from factors.backend import BatchBackend, FixedLagBackend, Isam2Backend
+from factors.backend_config import BatchConfig, FixedLagConfig, IsamConfig
 from factors.imu import ImuNoise, bias_prior_factor, preintegration_params
 from factors.kernel_pose import KernelPoseFactor
 
@@ -172,6 +168,8 @@ def main() -> int:
     out["fixed_lag_relinearize_0.1_gtsam_default"] = timed_run(relin, 2000, (1000, 2000))
     chol = FixedLagBackend(FixedLagConfig(isam=IsamConfig(factorization="CHOLESKY")))
     out["fixed_lag_cholesky"] = timed_run(chol, 2000, (1000, 2000))
+    one = FixedLagBackend(FixedLagConfig(isam=IsamConfig(rotation_relinearize_threshold=None)))
+    out["fixed_lag_one_threshold_for_rotations_too"] = timed_run(one, 2000, (1000, 2000))
     t0 = time.perf_counter()
     out["isam2_full_history"] = timed_run(Isam2Backend(), n_long, marks)
     out["isam2_full_history"]["wall_s"] = round(time.perf_counter() - t0, 1)
@@ -179,8 +177,16 @@ def main() -> int:
     out["isam2_full_history_exact_custom_factor"] = timed_run(
         Isam2Backend(), 2000, (1000, 2000), exact=True
     )
-    # Batch over 2,000 keyframes from the noisy per-keyframe values.
-    batch = BatchBackend()
+    out["batch_2000_keyframes"] = batch_run(BatchConfig())
+    out["batch_2000_keyframes_uniform_damping"] = batch_run(BatchConfig(diagonal_damping=False))
+    json.dump(out, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return 0
+
+
+def batch_run(config: BatchConfig) -> dict[str, Any]:
+    """Batch LM over 2,000 keyframes from the noisy per-keyframe values, and the marginals."""
+    batch = BatchBackend(config)
     rng = np.random.default_rng(1)
     for g, v, s in chain(2000):
         noisy = gtsam.Values()
@@ -198,14 +204,11 @@ def main() -> int:
     t0 = time.perf_counter()
     for k in range(2000):
         batch.marginal_covariance(X(k))
-    out["batch_2000_keyframes"] = {
+    return {
         "lm_s": round(lm_s, 2),
         "lm_iterations": batch.iterations,
         "marginals_all_poses_s": round(time.perf_counter() - t0, 2),
     }
-    json.dump(out, sys.stdout, indent=2)
-    sys.stdout.write("\n")
-    return 0
 
 
 if __name__ == "__main__":

@@ -35,6 +35,7 @@ import numpy as np
 from factors.imu import ImuNoise
 from geonav.evaluate import chi2_band_95, effective_sample_size
 from geonav.geo.path import PathPolyline
+from geonav.nav.config import ONLINE_BACKENDS, FuseConfig
 from geonav.nav.fix_stream import fuse_fixes
 from geonav.records import AltitudeBlock, FixTable, ImuBlock
 from replay.sim.handheld import HandHeldStart, imu_rotation
@@ -46,8 +47,8 @@ FIX_SIGMA_M = 0.1
 GAP_S = 10.0
 
 
-def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
-    """One flight, fused online and offline."""
+def flight(seed: int, args: argparse.Namespace) -> dict[str, Any]:
+    """One seed's simulated flight: the motion, the sensor streams and the gaps."""
     traj = Trajectory.along(
         PathPolyline.from_world_xy(CORNERS_XY), TrajectoryConfig(seed=seed, altitude_m=40.0)
     )
@@ -72,11 +73,7 @@ def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     t_fix_s = t_fix_s[~held]
     t_fix = np.round(t_fix_s * 1e9).astype(np.int64)
     xy = motion.world_t_body(t_fix_s)[:, :2] + rng.normal(0, FIX_SIGMA_M, (len(t_fix), 2))
-    fixes = FixTable.from_xy(t_fix, xy, FIX_SIGMA_M)
     t_alt = np.arange(0, int(motion.t1_s * 1e9), 40_000_000, dtype=np.int64)
-    alt = AltitudeBlock(
-        t_alt, motion.world_t_body(t_alt * 1e-9)[:, 2] + rng.normal(0, 0.3, len(t_alt))
-    )
     noise = ImuNoise.from_euroc(
         {
             "gyroscope_noise_density": spec.gyroscope_noise_density,
@@ -85,17 +82,44 @@ def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
             "accelerometer_random_walk": spec.accelerometer_random_walk,
         }
     )
-    block = ImuBlock(imu.t_ns, imu.gyro_radps, imu.accel_mps2)
+    return {
+        "motion": motion,
+        "imu": ImuBlock(imu.t_ns, imu.gyro_radps, imu.accel_mps2),
+        "fixes": FixTable.from_xy(t_fix, xy, FIX_SIGMA_M),
+        "altitude": AltitudeBlock(
+            t_alt, motion.world_t_body(t_alt * 1e-9)[:, 2] + rng.normal(0, 0.3, len(t_alt))
+        ),
+        "noise": noise,
+        "body_T_imu": body_T_imu,
+        "gap_starts_s": gap_starts,
+        "bias_gyro_radps": imu.bias_gyro_radps,
+        "bias_accel_mps2": imu.bias_accel_mps2,
+    }
+
+
+def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
+    """One flight, fused online and offline."""
+    f = flight(seed, args)
+    motion, gap_starts = f["motion"], f["gap_starts_s"]
     out: dict[str, Any] = {
         "seed": seed,
-        "true_gyro_bias_radps": float(np.linalg.norm(imu.bias_gyro_radps[0])),
-        "true_accel_bias_mps2": float(np.linalg.norm(imu.bias_accel_mps2[0])),
+        "true_gyro_bias_radps": float(np.linalg.norm(f["bias_gyro_radps"][0])),
+        "true_accel_bias_mps2": float(np.linalg.norm(f["bias_accel_mps2"][0])),
     }
+    config = FuseConfig(online_backend=args.backend, startup_hold_s=args.startup_hold_s)
     for mode in args.modes.split(","):
         t0 = time.perf_counter()
         signal.alarm(args.limit_s)
         try:
-            res = fuse_fixes(block, fixes, alt, noise, mode=mode, body_T_imu=body_T_imu)
+            res = fuse_fixes(
+                f["imu"],
+                f["fixes"],
+                f["altitude"],
+                f["noise"],
+                mode=mode,
+                config=config,
+                body_T_imu=f["body_T_imu"],
+            )
         except Exception as exc:  # a figure: how it fails
             out[mode] = {"started": False, "error": f"{type(exc).__name__}: {exc}"[:300]}
             continue
@@ -115,6 +139,8 @@ def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
             "started": True,
             "startup_s": float(res.alignment.aligned_t_ns * 1e-9),
             "heading_method": res.alignment.method,
+            "startup_consistent": res.alignment.consistent,
+            "startup_tries": res.alignment.tries,
             "rmse_horizontal_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
             "max_horizontal_m": float(np.hypot(*err.T).max()),
             "gap_end_error_m": gap_end,
@@ -151,6 +177,15 @@ def main() -> int:
     parser.add_argument(
         "--limit-s", type=int, default=300, help="time limit of one fusion, s (default: 300)"
     )
+    parser.add_argument(
+        "--backend", default="fixed_lag", choices=ONLINE_BACKENDS, help="online back end"
+    )
+    parser.add_argument(
+        "--startup-hold-s",
+        type=float,
+        default=FuseConfig().startup_hold_s,
+        help=f"FuseConfig.startup_hold_s (default: {FuseConfig().startup_hold_s:g})",
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
     signal.signal(signal.SIGALRM, _alarm)
@@ -167,6 +202,10 @@ def main() -> int:
             "worst_gap_end_m": max(
                 (max(r["gap_end_error_m"], default=0.0) for r in ok), default=None
             ),
+            "median_gap_end_m": (
+                float(np.median([g for r in ok for g in r["gap_end_error_m"]])) if ok else None
+            ),
+            "consistent_startups": sum(1 for r in ok if r["startup_consistent"]),
             "nees_mean_pooled": sum(r["nees_sum"] for r in ok) / n if n else None,
             "nees_band_95": chi2_band_95(2, n) if n else None,
             "nees_band_95_effective": chi2_band_95(2, n_eff) if n else None,

@@ -18,21 +18,14 @@ from __future__ import annotations
 import logging
 
 from factors.altitude import altitude_factor
-from factors.backend import (
-    Backend,
-    BatchBackend,
-    BatchConfig,
-    FixedLagBackend,
-    FixedLagConfig,
-    Isam2Backend,
-    IsamConfig,
-    RecoveryConfig,
-)
+from factors.backend import Backend, BatchBackend, FixedLagBackend, Isam2Backend
+from factors.backend_config import BatchConfig, FixedLagConfig, IsamConfig
 from factors.errors import DegenerateCovarianceError, FactorsError, IndeterminateSystemError
 from factors.fix_error import error_chain, error_prior, fix_with_error
 from factors.imu import ImuNoise, ImuStream, preintegration_params
 from factors.kernel_pose import GateResult, KernelPoseFactor, gate, heading_with_altitude
 from factors.odometry import odometry_factor, planar_odometry_factor
+from factors.recovery import RecoveryConfig
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 

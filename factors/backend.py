@@ -34,105 +34,24 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from typing import Any, Protocol, cast
 
 import gtsam
 import numpy as np
 import numpy.typing as npt
 
-from factors.recovery import (
-    Recovery,
-    RecoveryConfig,
-    is_indeterminate,
-    key_name,
-    value_type,
+from factors.backend_config import (  # noqa: F401  (the settings live beside, read here)
+    FACTORIZATIONS,
+    RELINEARIZED_SYMBOLS,
+    BatchConfig,
+    FixedLagConfig,
+    IsamConfig,
 )
+from factors.recovery import Recovery, is_indeterminate, key_name, value_type
 
 logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
-
-FACTORIZATIONS = ("QR", "CHOLESKY")
-"""Factorizations the incremental back ends accept."""
-
-
-# -- configuration ---------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True)
-class IsamConfig:
-    """iSAM2 settings, for `Isam2Backend` and inside `FixedLagBackend`.
-
-    Defaults measured (tests/factors/test_backend.py, bench/backend.py, the simulated and
-    KITTI flights of tests/geonav/test_fuse.py): QR never threw where CHOLESKY did
-    (integration sigma 1e-4 with a 1 m start prior; GTSAM's own KITTI example) and costs
-    about the same per update at this size. A relinearization threshold of 0.5 instead of
-    GTSAM's 0.1 halves the median update of the fixed-lag smoother and cuts its p95 by
-    2-3x (noisy fixes keep moving positions and velocities by more than 0.1), for
-    position errors within 4% on the simulated flight and equal on KITTI; large rotation
-    corrections happen at start-up, which geonav.nav.fuser solves in batch first.
-    """
-
-    factorization: str = "QR"
-    """"QR" (robust) or "CHOLESKY" (GTSAM's default)."""
-    relinearize_threshold: float = 0.5
-    """Relinearize a variable whose delta exceeds this [tangent units: rad, m, m/s]."""
-    relinearize_skip: int = 1
-    """Check for relinearization every this many updates."""
-    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
-    """How to recover from an indeterminate system."""
-
-    def __post_init__(self) -> None:
-        if self.factorization not in FACTORIZATIONS:
-            raise ValueError(
-                f"factorization must be one of {FACTORIZATIONS}, got {self.factorization!r}"
-            )
-        if not (math.isfinite(self.relinearize_threshold) and self.relinearize_threshold > 0):
-            raise ValueError(f"relinearize_threshold must be > 0, got {self.relinearize_threshold}")
-        if self.relinearize_skip < 1:
-            raise ValueError(f"relinearize_skip must be >= 1, got {self.relinearize_skip}")
-
-
-@dataclass(frozen=True, slots=True)
-class FixedLagConfig:
-    """Fixed-lag smoother settings."""
-
-    lag_s: float = 10.0
-    """Variables older than this (behind the newest timestamp) are marginalized [s]."""
-    marginalize_every_s: float = 1.0
-    """Timestamps are rounded down to this step, so old variables leave in batches [s];
-    0 marginalizes at every update."""
-    isam: IsamConfig = field(default_factory=IsamConfig)
-    """The smoother's iSAM2 settings."""
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.lag_s) and self.lag_s > 0):
-            raise ValueError(f"lag_s must be > 0, got {self.lag_s!r}")
-        if not (math.isfinite(self.marginalize_every_s) and self.marginalize_every_s >= 0):
-            raise ValueError(f"marginalize_every_s must be >= 0, got {self.marginalize_every_s}")
-
-
-@dataclass(frozen=True, slots=True)
-class BatchConfig:
-    """Levenberg-Marquardt settings for `BatchBackend`."""
-
-    max_iterations: int = 100
-    """Iteration cap."""
-    relative_error_tol: float = 1e-7
-    """Stop when the error falls by less than this fraction."""
-    absolute_error_tol: float = 1e-7
-    """Stop when the error falls by less than this."""
-    factorization: str = "QR"
-    """Linear solver: "QR" (multifrontal QR) or "CHOLESKY" (multifrontal Cholesky)."""
-    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
-    """How to recover from an indeterminate system."""
-
-    def __post_init__(self) -> None:
-        if self.factorization not in FACTORIZATIONS:
-            raise ValueError(
-                f"factorization must be one of {FACTORIZATIONS}, got {self.factorization!r}"
-            )
 
 
 # -- the interface ---------------------------------------------------------------------------
@@ -176,10 +95,46 @@ class Backend(Protocol):
 def _isam_params(config: IsamConfig, factorization: str) -> gtsam.ISAM2Params:
     p = gtsam.ISAM2Params()
     p.setFactorization(factorization)
-    p.setRelinearizeThreshold(config.relinearize_threshold)
+    th = config.relinearize_threshold
+    if config.rotation_relinearize_threshold is None:
+        p.setRelinearizeThreshold(th)
+    else:  # per variable type (every symbol the graphs use must be there)
+        m = gtsam.ISAM2ThresholdMap()
+        m.insert(("x", np.array([config.rotation_relinearize_threshold] * 3 + [th] * 3)))
+        for symbol, dim in RELINEARIZED_SYMBOLS.items():
+            m.insert((symbol, np.full(dim, th)))
+        p.setRelinearizeThreshold(m)
     p.relinearizeSkip = config.relinearize_skip
     p.findUnusedFactorSlots = True
     return p
+
+
+def _check_symbols(config: IsamConfig, values: gtsam.Values) -> None:
+    """Per-type relinearization thresholds cover only the known symbols: check new keys."""
+    if config.rotation_relinearize_threshold is None:
+        return
+    for key in values.keys():
+        c = chr(gtsam.Symbol(key).chr())
+        kind = value_type(values, key)
+        if c == "x":
+            known = kind == "Pose3"
+        elif c == "b":
+            known = kind == "ConstantBias"
+        elif c == "a":
+            known = kind == "Double"
+        else:
+            known = (
+                c in RELINEARIZED_SYMBOLS
+                and kind == "Vector"
+                and len(values.atVector(key)) == RELINEARIZED_SYMBOLS[c]
+            )
+        if not known:
+            vectors = ", ".join(f"{k} ({n})" for k, n in RELINEARIZED_SYMBOLS.items() if k in "vew")
+            raise ValueError(
+                f"variable {key_name(key)} ({kind}): per-type relinearization thresholds know "
+                f"x (Pose3), b (ConstantBias), a (Double) and the vectors {vectors}; set "
+                "IsamConfig.rotation_relinearize_threshold=None for others"
+            )
 
 
 def _non_null(graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
@@ -254,6 +209,7 @@ class Isam2Backend(_Recovering):
         timestamps: Mapping[int, float] | None = None,
     ) -> None:
         """Queue factors and new values (timestamps are not needed by iSAM2)."""
+        _check_symbols(self.config, values)
         self._factors.push_back(factors)
         self._values.insert(values)
 
@@ -310,6 +266,17 @@ class FixedLagBackend(_Recovering):
         self._stamps: dict[int, float] = {}
         self._types: dict[int, str | None] = {}
         self._updates = 0
+        self._hold_until_s = -math.inf
+
+    def hold(self, until_s: float) -> None:
+        """Marginalize nothing until the newest timestamp reaches `until_s` [s]; then the lag.
+
+        For a start whose estimate will still move by more than the linearization holds
+        (biases and attitude just found): variables marginalized too early keep their
+        linearization point for good. While held, the variables about to leave the window
+        are stamped again with the newest time.
+        """
+        self._hold_until_s = float(until_s)
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         params = _isam_params(self.config.isam, self._recovery.factorization)
@@ -338,6 +305,7 @@ class FixedLagBackend(_Recovering):
         missing = [key_name(k) for k in values.keys() if k not in timestamps]
         if missing:
             raise ValueError(f"fixed-lag smoother needs a timestamp for {', '.join(missing)}")
+        _check_symbols(self.config.isam, values)
         self._factors.push_back(factors)
         self._values.insert(values)
         self._stamps.update({int(k): self._quantize(float(t)) for k, t in timestamps.items()})
@@ -348,6 +316,19 @@ class FixedLagBackend(_Recovering):
         factors, values, stamps = self._factors, self._values, self._stamps
         self._factors, self._values, self._stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         self._updates += 1
+        if stamps and self._hold_until_s > -math.inf:
+            newest = max(stamps.values())
+            if newest < self._hold_until_s:
+                margin = 2.0 * max(self.config.marginalize_every_s, 1.0)
+                leaving = newest - self.config.lag_s + margin
+                for k, t in self._smoother.timestamps().items():
+                    if t < leaving and int(k) not in stamps:
+                        stamps[int(k)] = newest
+                for k, t in list(stamps.items()):
+                    if t < leaving:
+                        stamps[k] = newest
+            else:
+                self._hold_until_s = -math.inf
         if self._updates % 1000 == 0:  # forget the types of marginalized keys
             live = set(self._smoother.timestamps().keys()) | set(stamps)
             self._types = {k: v for k, v in self._types.items() if k in live}
@@ -434,6 +415,7 @@ class BatchBackend(_Recovering):
         p.setMaxIterations(self.config.max_iterations)
         p.setRelativeErrorTol(self.config.relative_error_tol)
         p.setAbsoluteErrorTol(self.config.absolute_error_tol)
+        p.setDiagonalDamping(self.config.diagonal_damping)
         p.setLinearSolverType(
             "MULTIFRONTAL_QR" if self._recovery.factorization == "QR" else "MULTIFRONTAL_CHOLESKY"
         )

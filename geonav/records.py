@@ -328,13 +328,17 @@ class Alignment:
     velocity_sigma_mps: float
     """Sigma of the initial velocity prior [m/s]."""
     method: str
-    """"fix_yaw", "imu_motion" or "track"."""
+    """"fix_yaw", "imu_motion", "track" or "given"."""
     static: bool
     """Whether the start looked static."""
     gyro_bias_radps: FloatArray
     """Initial gyro bias estimate (3,) [rad/s] (the static mean, else zero)."""
     position_sigma_m: float = math.nan
     """Sigma of the initial x, y prior [m]; NaN: the start-up settings' own."""
+    consistent: bool = True
+    """Whether the start-up solution's cost passed its chi-square test."""
+    tries: int = 1
+    """Start-up solves until it was taken."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -54,6 +54,16 @@ class AlignmentConfig:
     """Prior sigma on the initial x, y (the fixes pin them) [m]."""
     z_sigma_m: float = 10.0
     """Prior sigma on the initial z without an altitude source or a fix z [m]."""
+    gyro_bias_sigma_radps: float = 0.1
+    """Prior sigma on the initial gyro bias of a start that is not static, per axis, at least
+    (the IMU's turn-on sigma where larger; a static start measures it) [rad/s]."""
+    retry_min_s: float = 1.0
+    """The start-up is solved again after at least this much more data [s] ..."""
+    retry_fraction: float = 0.25
+    """... and, before the heading is known, once the buffer has grown by this fraction [-]."""
+    max_startup_s: float = 120.0
+    """A start-up not consistent after buffering this long is taken as it is, reported
+    inconsistent [s]."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,10 +94,19 @@ class FuseConfig:
     """When fixes keep coming but none passed the gate for this long, the estimate has
     drifted off: the next fix (if `Fuser.push` allows it to re-acquire) is accepted
     without the robust loss [s]."""
+    startup_hold_s: float = 30.0
+    """The fixed-lag smoother marginalizes nothing until this long after the start-up [s]:
+    the biases and attitude the start-up found still move, and a variable marginalized
+    keeps its linearization point."""
     restart_inflation: float = 2.0
     """When GTSAM fails in the online smoother, it restarts from the last solved keyframe
     under priors with its marginal covariance times this (variance) [-]
     (`geonav.nav.solver_restart`)."""
+    unobserved_z_sigma_m: float = 100.0
+    """Without an altitude stream, a keyframe whose fix gives no z gets a loose altitude
+    factor at the start's z with this sigma [m]: the IMU's vertical channel alone runs
+    away, and the horizontal estimate with it once the solver's numbers go (2-D fixes over
+    a simulated hour: z at 12 km, its sigma 135 km, the position hundreds of metres off)."""
     altitude_sigma_m: float = 0.5
     """Sigma of one white altitude factor (noise and drift of the source) [m]: online, and
     offline without an offset state."""
@@ -132,9 +151,16 @@ class FuseConfig:
             raise ValueError(f"fix_loss must be one of {ROBUST_LOSSES} or None")
         if self.gate_probability is not None and not 0 < self.gate_probability < 1:
             raise ValueError(f"gate_probability must be in (0, 1), got {self.gate_probability}")
+        if not (math.isfinite(self.startup_hold_s) and self.startup_hold_s >= 0):
+            raise ValueError(f"startup_hold_s must be >= 0, got {self.startup_hold_s!r}")
         if not (math.isfinite(self.restart_inflation) and self.restart_inflation >= 1):
             raise ValueError(f"restart_inflation must be >= 1, got {self.restart_inflation!r}")
-        for name in ("altitude_sigma_m", "altitude_noise_m", "altitude_offset_sigma_m"):
+        for name in (
+            "altitude_sigma_m",
+            "altitude_noise_m",
+            "altitude_offset_sigma_m",
+            "unobserved_z_sigma_m",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v!r}")

@@ -57,7 +57,8 @@ from geonav.nav.solver_restart import (
     restart_action,
     restarted,
 )
-from geonav.nav.startup import AlignmentError, align, given_alignment, start_up
+from geonav.nav.startup import AlignmentError, feed, given_alignment, try_start
+from geonav.nav.startup_search import StartupSearch
 from geonav.records import Alignment, SolverRecovery
 
 logger = logging.getLogger(__name__)
@@ -102,7 +103,9 @@ class Fuser:
         self.params = preintegration_params(self.noise, body_T_imu, cfg.gravity_mps2)
         self.keep_graph = keep_graph
         self.graph = gtsam.NonlinearFactorGraph()  # every factor, for offline smoothing
-        self.backend = self._new_backend()
+        self.backend = self.new_backend()
+        self.startup = StartupSearch(self)
+        """The start-up solves of the buffer (`geonav.nav.startup_search`)."""
         self.recoveries: list[SolverRecovery] = []
         """What was done about GTSAM failures, online and offline, in order."""
         self._logged = 0  # entries of the back end's recovery log in `recoveries`
@@ -169,21 +172,6 @@ class Fuser:
             self.fixes.drop_before(self._rows_done)
             self.factors.forget_before(self.n_keyframes - 1)
 
-    def _align(self, force: bool) -> Alignment | None:
-        kf0 = self.pending[0]
-        return align(
-            self.pending,
-            self._cum,
-            self._static,
-            self._rp,
-            self._gyro_bias,
-            force,
-            self.cfg.alignment,
-            self.fixes,
-            self.t0_ns,
-            self._initial_z(kf0.t_ns, kf0.fix),
-        )
-
     # -- keyframes ------------------------------------------------------------------------------
 
     def keep(
@@ -198,10 +186,12 @@ class Fuser:
         else:
             self.graph.push_back(alt)
 
-    def _new_pim(self, bias: gtsam.imuBias.ConstantBias) -> gtsam.PreintegratedCombinedMeasurements:
+    def new_pim(self, bias: gtsam.imuBias.ConstantBias) -> gtsam.PreintegratedCombinedMeasurements:
+        """An empty preintegration from `bias`."""
         return gtsam.PreintegratedCombinedMeasurements(self.params, bias)
 
-    def _initial_z(self, t_ns: int, fix: int) -> float:
+    def initial_z(self, t_ns: int, fix: int) -> float:
+        """The initial world z: the altitude stream's, else fix row `fix`'s, else 0 [m]."""
         alt = self.factors.altitude_at(t_ns)
         if alt is not None:
             return alt
@@ -216,7 +206,8 @@ class Fuser:
         kf.cov_vel = self.backend.marginal_covariance(V(k))
         kf.cov_bias = self.backend.marginal_covariance(B(k))
 
-    def _new_backend(self) -> FixedLagBackend | Isam2Backend:
+    def new_backend(self) -> FixedLagBackend | Isam2Backend:
+        """A new, empty online back end of the configured kind."""
         if self.cfg.online_backend == "fixed_lag":
             return FixedLagBackend(self.cfg.fixed_lag)
         return Isam2Backend(self.cfg.isam)
@@ -252,7 +243,7 @@ class Fuser:
             self.rejections, self.last_accepted_ns = rejections, last_ns
             t_s = (prev.t_ns - self.t0_ns) * 1e-9
             infl = self.cfg.restart_inflation
-            self.backend = restarted(self._new_backend(), k - 1, prev, self.noise, infl, t_s)
+            self.backend = restarted(self.new_backend(), k - 1, prev, self.noise, infl, t_s)
             self._logged = 0
             self.factors.restart_chains()
 
@@ -313,25 +304,28 @@ class Fuser:
         w_end = min(self.t0_ns + round(acfg.gravity_window_s * 1e9), stream.t1_ns)
         if w_end <= self.t0_ns:
             raise AlignmentError("the IMU ends at the first fix; nothing to integrate")
-        acc, gyr, acc_std = stream.stats(self.t0_ns, w_end)
-        f_body = self.body_R_imu @ acc
-        self._rp = attitude_from_gravity(f_body)
-        self._static = (
+        _, gyr, acc_std = stream.stats(self.t0_ns, w_end)
+        # The mean specific force in the body frame at the first fix (the gyro turns each
+        # sample into it: a hand-held start rotates within the window).
+        pim = self.new_pim(gtsam.imuBias.ConstantBias())
+        stream.integrate(pim, self.t0_ns, w_end)
+        self.rp = attitude_from_gravity(np.asarray(pim.deltaVij()) / pim.deltaTij())
+        self.static = (
             acc_std < acfg.static_accel_std_mps2
             and float(np.linalg.norm(gyr)) < acfg.static_gyro_radps
         )
-        self._gyro_bias = gyr.copy() if self._static else np.zeros(3)
+        self.gyro_bias = gyr.copy() if self.static else np.zeros(3)
         logger.info(
             "start at %d ns: roll %.2f deg, pitch %.2f deg from gravity, %s",
             self.t0_ns,
-            math.degrees(self._rp.roll()),
-            math.degrees(self._rp.pitch()),
-            "static" if self._static else "moving",
+            math.degrees(self.rp.roll()),
+            math.degrees(self.rp.pitch()),
+            "static" if self.static else "moving",
         )
-        self._bias0 = gtsam.imuBias.ConstantBias(np.zeros(3), self._gyro_bias)
-        self._cum_pim = self._new_pim(self._bias0)
-        self._nav0 = gtsam.NavState(gtsam.Pose3(self._rp, np.zeros(3)), np.zeros(3))
-        self._cum = [self._nav0]
+        self._bias0 = gtsam.imuBias.ConstantBias(np.zeros(3), self.gyro_bias)
+        self.cumpim = self.new_pim(self._bias0)
+        self._nav0 = gtsam.NavState(gtsam.Pose3(self.rp, np.zeros(3)), np.zeros(3))
+        self.cum = [self._nav0]
 
     @property
     def started(self) -> bool:
@@ -344,7 +338,7 @@ class Fuser:
         if prev is None:
             return None
         bias = prev.bias if prev.bias is not None else self._bias0
-        pim = self._new_pim(bias)
+        pim = self.new_pim(bias)
         self.stream.integrate(pim, prev.t_ns, t_ns)
         return pim
 
@@ -403,6 +397,7 @@ class Fuser:
             if row < 0:
                 raise ValueError("the first keyframe must have a fix")
             self.begin(t_ns)
+            self.factors.z_ref_m = self.initial_z(int(t_ns), int(row))
         elif pim is None:
             pim = self.preintegrate(t_ns)
         kf = Keyframe(int(t_ns), int(row), pim if self.n_keyframes else None)
@@ -412,12 +407,11 @@ class Fuser:
         if not self.started:
             self.pending.append(kf)
             if k > 0:
-                self.stream.integrate(self._cum_pim, self.pending[-2].t_ns, kf.t_ns)
-                self._cum.append(self._cum_pim.predict(self._nav0, self._bias0))
+                self.stream.integrate(self.cumpim, self.pending[-2].t_ns, kf.t_ns)
+                self.cum.append(self.cumpim.predict(self._nav0, self._bias0))
             if row >= 0 or force:
-                self.alignment = self._align(force)
+                self.alignment = try_start(self, force)
             if self.alignment is not None:
-                self.alignment = start_up(self, self.pending, self.alignment)
                 return self._solved_start()
             kf.step_ms = (time.perf_counter() - t_start) * 1e3
             return []
@@ -444,14 +438,15 @@ class Fuser:
         if self.n_keyframes:
             raise RuntimeError("start_at: the fuser has keyframes already")
         self.begin(t_ns)
+        self.factors.z_ref_m = float(z_m)
         kf = Keyframe(int(t_ns), -1, None)
         self.n_keyframes = 1
         self.pending = [kf]
         xy = np.asarray(world_xy, dtype=np.float64)
         xyz = np.array([xy[0], xy[1], z_m])
-        args = (self._rp, self._static, self._gyro_bias, self.cfg.alignment)
+        args = (self.rp, self.static, self.gyro_bias, self.cfg.alignment)
         al = given_alignment(int(t_ns), xyz, sigma_m, yaw_rad, yaw_sigma_rad, *args)
-        self.alignment = start_up(self, self.pending, al)
+        self.alignment = feed(self, self.pending, al, self.startup.solve(self.pending, al, True))
         return self._solved_start()
 
     def force_start(self) -> list[Keyframe]:
@@ -462,9 +457,8 @@ class Fuser:
         """
         if self.started or not self.pending:
             return []
-        self.alignment = self._align(True)
+        self.alignment = try_start(self, True)
         assert self.alignment is not None  # noqa: S101
-        self.alignment = start_up(self, self.pending, self.alignment)
         return self._solved_start()
 
     def smooth(self, kfs: list[Keyframe]) -> float:

@@ -131,6 +131,8 @@ class KeyframeFactors:
         self.offset = offset
         self.t0_ns = 0
         """Time of the first keyframe, the smoother's time origin [ns]."""
+        self.z_ref_m: float | None = None
+        """The start's world z [m], where an unobserved z is loosely held."""
         # fix error states (`factors.fix_error`): the newest (keyframe, t_ns), all keys
         self._e_prev: tuple[int, int] | None = None
         self.e_keys: set[int] = set()
@@ -214,11 +216,19 @@ class KeyframeFactors:
         return g
 
     def stream_altitude(self, k: int, kf: Keyframe) -> gtsam.NonlinearFactorGraph:
-        """Keyframe k's altitude factor from the stream, white (online), or none."""
+        """Keyframe k's altitude factor from the stream, white (online), or none.
+
+        Without a stream and without a z from its fix: the loose one at `z_ref_m`
+        (`FuseConfig.unobserved_z_sigma_m`), so that the vertical channel stays bounded.
+        """
         g = gtsam.NonlinearFactorGraph()
         alt = self.altitude_at(kf.t_ns)
         if alt is not None:
             g.add(altitude_factor(X(k), alt, self.cfg.altitude_sigma_m))
+        elif self.altitude is None and self.z_ref_m is not None:
+            fix_z = float(self.fixes.z_m[kf.fix]) if kf.fix >= 0 else math.nan
+            if not math.isfinite(fix_z):
+                g.add(altitude_factor(X(k), self.z_ref_m, self.cfg.unobserved_z_sigma_m))
         return g
 
     def _heading_with_altitude(self, key: int, i: int, robust: bool) -> gtsam.CustomFactor | None:

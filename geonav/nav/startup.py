@@ -1,9 +1,11 @@
 """Start-up: the initial attitude, velocity and heading from the first fixes and the IMU.
 
-1. Roll and pitch from gravity: the mean accelerometer reading over the first
-   `AlignmentConfig.gravity_window_s` after the first fix, assuming near-static or
-   unaccelerated flight. The same window says whether the vehicle is static (then the
-   initial velocity is zero and the mean gyro reading is the initial gyro bias).
+1. Roll and pitch from gravity: the mean specific force over the first
+   `AlignmentConfig.gravity_window_s` after the first fix (each sample turned by the gyro
+   into the body frame at the fix), assuming near-static or unaccelerated flight. The same
+   window says whether the vehicle is static (then the initial velocity is zero and the
+   mean gyro reading is the initial gyro bias; otherwise the gyro bias prior is wide,
+   `AlignmentConfig.gyro_bias_sigma_radps`).
 2. Yaw (`align`): a fix's own yaw if the first fix has one. Otherwise fixes are buffered
    until they spread over `AlignmentConfig.min_spread_m`; then yaw is solved by least
    squares that align the IMU-predicted displacements (integrated with roll and pitch
@@ -13,9 +15,12 @@
    unaccelerated motion) or not good enough by `AlignmentConfig.max_wait_s`, yaw is the
    direction of travel of the fixes, the assumption cars and path-following multirotors
    satisfy (as GTSAM's KITTI example waits for GPS before trusting heading).
-3. The buffered keyframes are then solved together (`geonav.nav.fuser.Fuser`'s start-up
-   batch, restarted from headings 30 deg apart while its cost is not chi-square
-   consistent) and fed to the online back end.
+3. The buffered keyframes are solved together (`geonav.nav.startup_search`): again and
+   again as the buffer grows, each from the last solution, so that the gyro bias and the
+   attitude are tracked from the first seconds on; from the aligned heading, the
+   solution's own and headings 30 deg apart while the cost is not chi-square consistent.
+   A solution is taken only when it is consistent (else buffering goes on), and given to
+   the online back end in one update (`feed`, `try_start`).
 """
 
 from __future__ import annotations
@@ -32,12 +37,12 @@ import numpy.typing as npt
 from gtsam.symbol_shorthand import B, E, V, W, X
 
 from factors.alignment import imu_informative, solve_heading, track_heading
-from factors.backend import BatchBackend
-from factors.imu import bias_prior_factor
-from factors.kernel_pose import chi2_quantile
+from factors.recovery import key_name
 from geonav.errors import GeonavError
 from geonav.nav.config import AlignmentConfig
 from geonav.nav.keyframe_factors import Keyframe
+from geonav.nav.solver_restart import SOLVER_ERRORS, failure, restarted
+from geonav.nav.startup_search import FREE_YAW_SIGMA, Solution, yaw_of
 from geonav.records import Alignment
 
 logger = logging.getLogger(__name__)
@@ -176,127 +181,156 @@ def given_alignment(
     )
 
 
-def _guess(
-    fuser: Any,
-    kfs: list[Keyframe],
-    rot: gtsam.Rot3,
-    al: Alignment,
-    bias0: gtsam.imuBias.ConstantBias,
-) -> tuple[gtsam.Values, list[gtsam.NavState]]:
-    """Initial values of the buffered keyframes: the IMU prediction from (rot, al)."""
-    state = gtsam.NavState(gtsam.Pose3(rot, al.world_t_body), al.velocity_world_mps)
-    guess, states = gtsam.Values(), []
-    for k, kf in enumerate(kfs):
-        if kf.pim is not None:
-            state = kf.pim.predict(state, bias0)
-        guess.insert(fuser.factors.values(k, state, bias0))
-        states.append(state)
-    return guess, states
+def provisional(
+    kf0_t_ns: int,
+    world_xy_m: FloatArray,
+    z_m: float,
+    yaw_rad: float,
+    rp: gtsam.Rot3,
+    static: bool,
+    gyro_bias_radps: FloatArray,
+    acfg: AlignmentConfig,
+) -> Alignment:
+    """The start before the heading is known: at the first fix, roll and pitch from gravity.
+
+    `yaw_rad` is a placeholder (the start-up search's solves put a gauge prior on it).
+    """
+    return Alignment(
+        t_ns=int(kf0_t_ns),
+        aligned_t_ns=int(kf0_t_ns),
+        world_R_body=gtsam.Rot3.Ypr(yaw_rad, rp.pitch(), rp.roll()).matrix(),
+        world_t_body=np.array([world_xy_m[0], world_xy_m[1], z_m]),
+        velocity_world_mps=np.zeros(3),
+        yaw_sigma=math.pi,
+        velocity_sigma_mps=(
+            acfg.static_velocity_sigma_mps if static else acfg.moving_velocity_sigma_mps
+        ),
+        method="provisional",
+        static=static,
+        gyro_bias_radps=gyro_bias_radps,
+    )
 
 
-def start_up(fuser: Any, kfs: list[Keyframe], al: Alignment) -> Alignment:
-    """Solve the fuser's buffered keyframes with LM, then feed them to its online back end.
+def feed(fuser: Any, kfs: list[Keyframe], al: Alignment, sol: Solution) -> Alignment:
+    """Take start-up solution `sol` of the buffered keyframes; feed them to the online back end.
 
     `fuser` is the `geonav.nav.fuser.Fuser` (typed loosely: the fuser calls this, and a
-    module imports the other one way only). LM starts from the aligned heading; unless the
-    heading came with the first fix and
-    while the solution's cost is not consistent (above the 99.99% chi-square bound of
-    its residual dimensions), it starts again from headings 30 deg apart (the prior
-    stays at the aligned one) and the lowest cost wins: a heading from two fixes, or from
-    motion with a turn between them, can be far off, and LM finds the nearest minimum.
+    module imports the other one way only). The keyframes are reported as solved together
+    (all of their fixes known), then given to the online back end in one update, at the
+    solution. Should GTSAM fail there, the online back end starts from the last keyframe
+    alone, under priors at its start-up state and inflated marginals
+    (`geonav.nav.solver_restart`).
 
     Returns:
-        The alignment with the start-up solution's initial attitude and velocity.
+        The alignment with the solution's initial attitude and velocity, and whether it
+        was consistent.
     """
-    acfg = fuser.cfg.alignment
-    rot = gtsam.Rot3(al.world_R_body)
-    priors = gtsam.NonlinearFactorGraph()
-    rp = acfg.roll_pitch_sigma if al.static else acfg.moving_roll_pitch_sigma
-    pos_sigma = al.position_sigma_m if math.isfinite(al.position_sigma_m) else acfg.position_sigma_m
-    sigmas = [rp, rp, al.yaw_sigma] + [pos_sigma] * 2 + [acfg.z_sigma_m]
-    priors.add(
-        gtsam.PriorFactorPose3(
-            X(0),
-            gtsam.Pose3(rot, al.world_t_body),
-            gtsam.noiseModel.Diagonal.Sigmas(np.array(sigmas)),
-        )
-    )
-    priors.add(
-        gtsam.PriorFactorVector(
-            V(0),
-            al.velocity_world_mps,
-            gtsam.noiseModel.Isotropic.Sigma(3, al.velocity_sigma_mps),
-        )
-    )
-    bias0 = gtsam.imuBias.ConstantBias(np.zeros(3), al.gyro_bias_radps)
-    priors.add(bias_prior_factor(B(0), fuser.noise, bias0))
-    _, states = _guess(fuser, kfs, rot, al, bias0)
-    graph = gtsam.NonlinearFactorGraph(priors)
-    factors: list[tuple[gtsam.NonlinearFactorGraph, gtsam.NonlinearFactorGraph]] = []
-    for k, kf in enumerate(kfs):
-        fk = fuser.factors.keyframe(k, kf, states[k].attitude(), with_fix=True)
-        alt = fuser.factors.stream_altitude(k, kf)
-        kf.accepted = kf.fix >= 0
-        if kf.accepted:
-            fuser.last_accepted_ns = kf.t_ns
-        factors.append((fk, alt))
-        graph.push_back(fk)
-        graph.push_back(alt)
-    # The cost a consistent solution stays under: chi-square of the residual dimensions.
-    dof = sum(graph.at(i).dim() for i in range(graph.size())) - 15 * len(kfs)
-    consistent = 0.5 * chi2_quantile(0.9999, max(1, dof))
-    best: tuple[float, float, BatchBackend] | None = None
-    fixed = al.method in ("fix_yaw", "given")
-    offsets = [0.0] if fixed else [math.radians(d) for d in range(0, 360, 30)]
-    for offset in offsets:
-        guess, _ = _guess(fuser, kfs, gtsam.Rot3.Rz(offset).compose(rot), al, bias0)
-        lm = BatchBackend(fuser.cfg.batch)
-        lm.add(graph, guess)
-        lm.update()
-        cost = graph.error(lm.estimate())
-        if best is None or cost < best[0] - 1e-9:
-            best = (cost, offset, lm)
-        if best[0] <= consistent:
-            break
-    assert best is not None  # noqa: S101
-    cost, offset, lm = best
-    solved = lm.estimate()
-    logger.info(
-        "start-up: %d keyframes solved from a heading offset of %.0f deg (cost %.1f, "
-        "consistent below %.1f)",
-        len(kfs),
-        math.degrees(offset),
-        cost,
-        consistent,
-    )
-    # The buffered keyframes are reported as solved together at start-up (all of their
-    # fixes known), then fed to the online back end in order.
+    solved, lm = sol.values, sol.lm
+    search = fuser.startup
     for k, kf in enumerate(kfs):
         kf.state = gtsam.NavState(solved.atPose3(X(k)), solved.atVector(V(k)))
         kf.bias = solved.atConstantBias(B(k))
         kf.cov_pose = lm.marginal_covariance(X(k))
         kf.cov_vel = lm.marginal_covariance(V(k))
-    kfs[-1].cov_bias = lm.marginal_covariance(B(len(kfs) - 1))  # for a restart from it
+        kf.cov_bias = lm.marginal_covariance(B(k))
+        kf.accepted = kf.fix >= 0
+        if kf.accepted:
+            fuser.last_accepted_ns = kf.t_ns
+    t_start = time.perf_counter()
+    graph, values, stamps = gtsam.NonlinearFactorGraph(search.priors(al)), gtsam.Values(), {}
     for k, kf in enumerate(kfs):
-        t_start = time.perf_counter()
-        values = gtsam.Values()
+        graph.push_back(search.factors[k][0])
+        graph.push_back(search.factors[k][1])
+        fk = gtsam.NonlinearFactorGraph(search.factors[k][0])
+        if k == 0:
+            fk.push_back(search.priors(al))
+        fuser.keep(k, kf, fk, search.factors[k][1])
         values.insert(X(k), solved.atPose3(X(k)))
         values.insert(V(k), solved.atVector(V(k)))
         values.insert(B(k), solved.atConstantBias(B(k)))
-        if k in fuser.factors.e_keys:
-            values.insert(E(k), solved.atVector(E(k)))
-        if k in fuser.factors.w_keys:
-            values.insert(W(k), solved.atVector(W(k)))
-        fk = gtsam.NonlinearFactorGraph(factors[k][0])
-        if k == 0:
-            fk.push_back(priors)
-        fuser.keep(k, kf, fk, factors[k][1])
-        fk.push_back(factors[k][1])
-        fuser.backend.add(fk, values, fuser.factors.stamps(k, kf.t_ns))
+        for key in (E(k), W(k)):
+            if solved.exists(key):
+                values.insert(key, solved.atVector(key))
+        stamps.update(fuser.factors.stamps(k, kf.t_ns))
+    # All at once: the online back end starts at the solution (fed one keyframe at a time,
+    # its Gauss-Newton steps on the partial buffers wander off in their flat directions).
+    hold = getattr(fuser.backend, "hold", None)
+    if hold is not None:
+        hold((kfs[-1].t_ns - fuser.t0_ns) * 1e-9 + fuser.cfg.startup_hold_s)
+    try:
+        fuser.backend.add(graph, values, stamps)
         fuser.backend.update()
-        kf.step_ms = (time.perf_counter() - t_start) * 1e3
+    except SOLVER_ERRORS as exc:  # start from the last keyframe alone
+        n = len(kfs) - 1
+        action = f"restarted from {key_name(X(n))} of the start-up"
+        fuser.recoveries.append(failure(exc, n, kfs[n].t_ns, action))
+        kfs[n].recovery = action
+        t_s = (kfs[n].t_ns - fuser.t0_ns) * 1e-9
+        infl = fuser.cfg.restart_inflation
+        fuser.backend = restarted(fuser.new_backend(), n, kfs[n], fuser.noise, infl, t_s)
+        fuser.factors.restart_chains()
+    step_ms = (time.perf_counter() - t_start) * 1e3 / len(kfs)
+    for kf in kfs:
+        kf.step_ms = step_ms
+    if not sol.consistent:
+        logger.warning(
+            "start-up: taken inconsistent after %d tries (cost %.1f, consistent below %.1f)",
+            search.tries,
+            sol.cost,
+            sol.bound,
+        )
     return replace(
         al,
         world_R_body=solved.atPose3(X(0)).rotation().matrix(),
         velocity_world_mps=np.asarray(solved.atVector(V(0)), dtype=np.float64),
+        consistent=sol.consistent,
+        tries=search.tries,
     )
+
+
+def try_start(fuser: Any, force: bool) -> Alignment | None:
+    """One start-up try on the fuser's buffer, if due: the alignment if its solution is taken.
+
+    The fuser's buffer is solved under the gauge prior until `align` gives a heading, then
+    under the aligned prior; the solution is taken when consistent, when `force` (the end of
+    the log) or after `AlignmentConfig.max_startup_s` of buffering.
+    """
+    kfs, search, acfg = fuser.pending, fuser.startup, fuser.cfg.alignment
+    if not search.due(kfs, force, aligned=True):
+        return None
+    kf0 = kfs[0]
+    z = fuser.initial_z(kf0.t_ns, kf0.fix)
+    gravity = (fuser.rp, fuser.static, fuser.gyro_bias)
+    rp, static, gyro_bias = gravity
+    al = align(kfs, fuser.cum, static, rp, gyro_bias, force, acfg, fuser.fixes, fuser.t0_ns, z)
+    if al is None:
+        f = fuser.fixes
+        rows = [kf.fix for kf in kfs if kf.fix >= 0]
+        spread = float(np.max(np.hypot(f.x_m[rows] - f.x_m[rows[0]], f.y_m[rows] - f.y_m[rows[0]])))
+        # in motion, every second: the heading may be known any time now
+        if not search.due(kfs, force, aligned=spread >= acfg.min_spread_m):
+            return None
+        xy = np.array([f.x_m[kf0.fix], f.y_m[kf0.fix]], dtype=np.float64)
+        yaw = yaw_of(search.last.values) if search.last is not None else 0.0
+        prov = provisional(kf0.t_ns, xy, z, yaw, *gravity, acfg)
+        sol = search.solve(kfs, prov, aligned=False)
+        yaw_sigma = search.yaw_sigma(sol)
+        logger.debug("start-up: heading +- %.1f deg before alignment", math.degrees(yaw_sigma))
+        if not (sol.consistent and yaw_sigma <= acfg.max_yaw_sigma):
+            return None
+        # The motion told the heading before the fixes alone could (the IMU-motion fit
+        # assumes the gyro bias it has; the solves estimate it).
+        logger.info(
+            "initial heading %.1f deg +- %.1f (imu_motion, the start-up solve) from %d fixes",
+            math.degrees(yaw_of(sol.values)),
+            math.degrees(yaw_sigma),
+            sum(1 for kf in kfs if kf.fix >= 0),
+        )
+        al = replace(prov, aligned_t_ns=kfs[-1].t_ns, method="imu_motion", yaw_sigma=FREE_YAW_SIGMA)
+        return feed(fuser, kfs, al, sol)
+    sol = search.solve(kfs, al, aligned=True)
+    span_s = (kfs[-1].t_ns - kf0.t_ns) * 1e-9
+    if sol.consistent or force or span_s >= acfg.max_startup_s:
+        return feed(fuser, kfs, al, sol)
+    logger.info("start-up: not consistent after %.1f s of data; buffering for more", span_s)
+    return None

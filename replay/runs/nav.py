@@ -272,6 +272,8 @@ def _run(
             "method": nav.fuser.alignment.method,
             "t_ns": nav.fuser.alignment.t_ns,
             "aligned_t_ns": nav.fuser.alignment.aligned_t_ns,
+            "consistent": nav.fuser.alignment.consistent,
+            "tries": nav.fuser.alignment.tries,
         },
         "recoveries": recoveries_json(nav.recoveries, frames),
         "smoothing_s": smoothing_s,

@@ -131,6 +131,8 @@ def nav_fixes(
             "method": res.alignment.method,
             "static": res.alignment.static,
             "aligned_t_ns": res.alignment.aligned_t_ns,
+            "consistent": res.alignment.consistent,
+            "tries": res.alignment.tries,
         },
         "recoveries": [r.to_json() for r in res.recoveries],
         "fixes_total": len(fixes),

@@ -19,7 +19,7 @@ from typing import Any
 import gtsam
 import numpy as np
 import pytest
-from gtsam.symbol_shorthand import Q, X
+from gtsam.symbol_shorthand import Q, W, X
 
 from factors.backend import FixedLagBackend, FixedLagConfig, IsamConfig
 from factors.recovery import RecoveryConfig
@@ -41,10 +41,10 @@ def _broken(kind: str, graph: Any, values: Any, stamps: dict[int, float]) -> tup
     t = stamps[X(AT_KEYFRAME)]
     unit = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
     if kind == "indeterminate":  # two new variables tied only to each other
-        graph.add(gtsam.BetweenFactorVector(Q(1), Q(2), np.zeros(2), unit))
-        values.insert(Q(1), np.zeros(2))
-        values.insert(Q(2), np.zeros(2))
-        stamps.update({Q(1): t, Q(2): t})
+        graph.add(gtsam.BetweenFactorVector(W(90_001), W(90_002), np.zeros(2), unit))
+        values.insert(W(90_001), np.zeros(2))
+        values.insert(W(90_002), np.zeros(2))
+        stamps.update({W(90_001): t, W(90_002): t})
     elif kind == "missing_key":  # a factor on a key nothing gave a value
         graph.add(gtsam.PriorFactorVector(Q(3), np.zeros(2), unit))
     elif kind == "bayes_tree":  # the keyframe's values without its factors
@@ -84,11 +84,11 @@ def undisturbed(sim: SimFlight) -> tuple[FusionResult, float, float]:
 @pytest.mark.parametrize(
     ("kind", "key", "backend_cures"),
     [
-        ("indeterminate", "q1", False),
+        ("indeterminate", "w90001", False),
         ("missing_key", "q3", False),
         ("bayes_tree", "", False),
         ("timestamp", "q4", False),
-        ("indeterminate", "q1", True),
+        ("indeterminate", "w90001", True),
     ],
 )
 def test_a_solver_failure_mid_flight_restarts_the_smoother(
@@ -100,7 +100,7 @@ def test_a_solver_failure_mid_flight_restarts_the_smoother(
     backend_cures: bool,
 ) -> None:
     # With the back end's own recovery off, the indeterminate system reaches the fuser as
-    # IndeterminateSystemError; with it on (the default) a loose prior on q1 cures it.
+    # IndeterminateSystemError; with it on (the default) a loose prior on w90001 cures it.
     cfg = FuseConfig()
     if not backend_cures:
         recovery = RecoveryConfig(max_attempts=0)
@@ -117,7 +117,7 @@ def test_a_solver_failure_mid_flight_restarts_the_smoother(
     rec = res.recoveries[0]
     assert rec.t_ns == t_at and rec.key == key and rec.cause
     if backend_cures:
-        assert rec.action == "prior on q1"
+        assert rec.action == "prior on w90001"
     else:
         assert rec.action == f"restarted from x{AT_KEYFRAME - 1}"
     logger.info(

@@ -108,6 +108,7 @@ def test_nav_fixes_writes_the_run_folder(flight: tuple[Path, Path, float], tmp_p
     assert m["rmse_yaw_deg"] < 5.0
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["mode"] == "online" and cfg["heading_init"]["method"] == "imu_motion"
+    assert cfg["heading_init"]["consistent"] and cfg["heading_init"]["tries"] >= 1
 
 
 @pytest.mark.parametrize("mode", ["online", "offline"])
