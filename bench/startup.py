@@ -32,7 +32,6 @@ from typing import Any
 
 import numpy as np
 
-from factors.imu import ImuNoise
 from geonav.evaluate import chi2_band_95, effective_sample_size
 from geonav.geo.path import PathPolyline
 from geonav.nav.config import ONLINE_BACKENDS, FuseConfig
@@ -74,14 +73,7 @@ def flight(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     t_fix = np.round(t_fix_s * 1e9).astype(np.int64)
     xy = motion.world_t_body(t_fix_s)[:, :2] + rng.normal(0, FIX_SIGMA_M, (len(t_fix), 2))
     t_alt = np.arange(0, int(motion.t1_s * 1e9), 40_000_000, dtype=np.int64)
-    noise = ImuNoise.from_euroc(
-        {
-            "gyroscope_noise_density": spec.gyroscope_noise_density,
-            "gyroscope_random_walk": spec.gyroscope_random_walk,
-            "accelerometer_noise_density": spec.accelerometer_noise_density,
-            "accelerometer_random_walk": spec.accelerometer_random_walk,
-        }
-    )
+    noise = spec.noise()
     return {
         "motion": motion,
         "imu": ImuBlock(imu.t_ns, imu.gyro_radps, imu.accel_mps2),

@@ -17,6 +17,7 @@ import gtsam
 import numpy as np
 import numpy.typing as npt
 
+from factors.imu import ImuNoise
 from replay.sim.trajectory import GRAVITY_MPS2, Motion
 
 logger = logging.getLogger(__name__)
@@ -46,6 +47,19 @@ class ImuSpec:
             value = getattr(self, item.name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{item.name} must be finite and >= 0, got {value!r}")
+
+    def noise(self) -> ImuNoise:
+        """The noise model a user would give the fuser: this IMU's ``sensor.yaml``.
+
+        Densities and random walks only: the turn-on biases stay unknown to it.
+        """
+        keys = (
+            "gyroscope_noise_density",
+            "gyroscope_random_walk",
+            "accelerometer_noise_density",
+            "accelerometer_random_walk",
+        )
+        return ImuNoise.from_euroc({k: getattr(self, k) for k in keys})
 
 
 _G0 = 9.80665  # standard gravity, for datasheet values in g

@@ -64,14 +64,7 @@ def sim() -> SimFlight:
     measured = truth + rng.normal(0, 1.0, truth.shape)
     t_alt = np.arange(0, int(traj.t1_s * 1e9), 40_000_000, dtype=np.int64)
     alt = traj.world_t_body(t_alt * 1e-9)[:, 2] + rng.normal(0, 0.3, len(t_alt))
-    noise = ImuNoise.from_euroc(
-        {
-            "gyroscope_noise_density": spec.gyroscope_noise_density,
-            "gyroscope_random_walk": spec.gyroscope_random_walk,
-            "accelerometer_noise_density": spec.accelerometer_noise_density,
-            "accelerometer_random_walk": spec.accelerometer_random_walk,
-        }
-    )
+    noise = spec.noise()
     return SimFlight(
         traj,
         ImuBlock(samples.t_ns, samples.gyro_radps, samples.accel_mps2),

@@ -58,14 +58,7 @@ def flight(fix_noise_m: float = 0.1) -> Flight:
     xy = motion.world_t_body(t_s)[:, :2] + rng.normal(0, fix_noise_m, (len(t_s), 2))
     t_alt = np.arange(0, int(motion.t1_s * 1e9), 40_000_000, dtype=np.int64)
     alt = motion.world_t_body(t_alt * 1e-9)[:, 2] + rng.normal(0, 0.3, len(t_alt))
-    noise = ImuNoise.from_euroc(
-        {
-            "gyroscope_noise_density": spec.gyroscope_noise_density,
-            "gyroscope_random_walk": spec.gyroscope_random_walk,
-            "accelerometer_noise_density": spec.accelerometer_noise_density,
-            "accelerometer_random_walk": spec.accelerometer_random_walk,
-        }
-    )
+    noise = spec.noise()
     return Flight(
         motion,
         ImuBlock(samples.t_ns, samples.gyro_radps, samples.accel_mps2),
