@@ -300,8 +300,7 @@ def try_start(fuser: Any, force: bool) -> Alignment | None:
         return None
     kf0 = kfs[0]
     z = fuser.initial_z(kf0.t_ns, kf0.fix)
-    gravity = (fuser.rp, fuser.static, fuser.gyro_bias)
-    rp, static, gyro_bias = gravity
+    rp, static, gyro_bias = fuser.rp, fuser.static, fuser.gyro_bias
     al = align(kfs, fuser.cum, static, rp, gyro_bias, force, acfg, fuser.fixes, fuser.t0_ns, z)
     if al is None:
         f = fuser.fixes
@@ -312,7 +311,7 @@ def try_start(fuser: Any, force: bool) -> Alignment | None:
             return None
         xy = np.array([f.x_m[kf0.fix], f.y_m[kf0.fix]], dtype=np.float64)
         yaw = yaw_of(search.last.values) if search.last is not None else 0.0
-        prov = provisional(kf0.t_ns, xy, z, yaw, *gravity, acfg)
+        prov = provisional(kf0.t_ns, xy, z, yaw, rp, static, gyro_bias, acfg)
         sol = search.solve(kfs, prov, aligned=False)
         yaw_sigma = search.yaw_sigma(sol)
         logger.debug("start-up: heading +- %.1f deg before alignment", math.degrees(yaw_sigma))
@@ -324,7 +323,7 @@ def try_start(fuser: Any, force: bool) -> Alignment | None:
             "initial heading %.1f deg +- %.1f (imu_motion, the start-up solve) from %d fixes",
             math.degrees(yaw_of(sol.values)),
             math.degrees(yaw_sigma),
-            sum(1 for kf in kfs if kf.fix >= 0),
+            len(rows),
         )
         al = replace(prov, aligned_t_ns=kfs[-1].t_ns, method="imu_motion", yaw_sigma=FREE_YAW_SIGMA)
         return feed(fuser, kfs, al, sol)

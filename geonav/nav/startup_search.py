@@ -59,8 +59,6 @@ class Solution:
     """The cost a consistent solution stays under."""
     n: int
     """Keyframes solved."""
-    aligned: bool
-    """Solved under the aligned heading's prior (not the gauge prior)."""
 
     @property
     def consistent(self) -> bool:
@@ -244,7 +242,7 @@ class StartupSearch:
             est = lm.estimate()
             cost = graph.error(est)
             if best is None or cost < best.cost - 1e-9:
-                best = Solution(est, lm, cost, bound, len(kfs), aligned)
+                best = Solution(est, lm, cost, bound, len(kfs))
             if best.consistent:
                 break
             if aligned and not queue and len(tried) == len(starts):
