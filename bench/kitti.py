@@ -22,11 +22,16 @@ Each of 2 and 3 runs twice: with the metadata's bias sigmas read as a random wal
 (``bias_rw_x1``) and 15 times that (``bias_rw_x15``, what the example effectively uses:
 replay.flight.kitti.KITTI_BIAS_RW_SCALE).
 
+With `--gps-sigma-stretch A,B,SIGMA` only 3 runs (online, x15), the GPS between A and
+B seconds after the second fix given SIGMA m instead of the example's: what the gaps'
+consistency would be if the GPS said where it is worse (docs/results.md section 13).
+
 Run: `.venv/bin/python bench/kitti.py` (a few minutes on 2 cores).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import math
@@ -175,8 +180,9 @@ def ours(
     bias_rw_scale: float,
     every: int = 1,
     gaps: list[tuple[float, float]] | None = None,
+    std_m: float | np.ndarray = KITTI_GPS_SIGMA_M,
 ) -> Any:
-    fixes, held = kitti_fixes(kitti, every=every, gaps=gaps or [])
+    fixes, held = kitti_fixes(kitti, every=every, gaps=gaps or [], std_m=std_m)
     noise = kitti_noise(kitti, bias_rw_scale)
     t0 = time.perf_counter()
     res = fuse_fixes(kitti.imu, fixes, None, noise, mode=mode, config=kitti.config)
@@ -242,7 +248,32 @@ def gap_report(kitti: Kitti, res: Any, gaps: list[tuple[float, float]]) -> dict[
     }
 
 
+def withheld(kitti: Kitti, length: float, t_end: float) -> list[tuple[float, float]]:
+    """Gaps of `length` s, one starting every 60 s from 60 s on [s, abs]."""
+    starts = np.arange(60.0, t_end - length - 5.0, 60.0)
+    return [(kitti.gps_t_s[1] + a, kitti.gps_t_s[1] + a + length) for a in starts]
+
+
+def stretch_sigma(kitti: Kitti, spec: str) -> np.ndarray:
+    """Per-GPS-row sigma: SIGMA between A and B s after the second fix, else the example's."""
+    a, b, sigma = (float(v) for v in spec.split(","))
+    t = kitti.gps_t_s - kitti.gps_t_s[1]
+    return np.where((t > a) & (t < b), sigma, KITTI_GPS_SIGMA_M)
+
+
 def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--gps-sigma-stretch", metavar="A,B,SIGMA", help="GPS sigma SIGMA m from A to B s"
+    )
+    args = parser.parse_args()
+    if args.gps_sigma_stretch is not None:
+        try:
+            a, b, sigma = (float(v) for v in args.gps_sigma_stretch.split(","))
+        except ValueError:
+            parser.error(f"--gps-sigma-stretch wants A,B,SIGMA, got {args.gps_sigma_stretch!r}")
+        if not (a < b and sigma > 0):
+            parser.error("--gps-sigma-stretch wants A < B and SIGMA > 0")
     logging.basicConfig(level=logging.ERROR)
     kitti = load_kitti()
     t_end = float(kitti.gps_t_s[-1] - kitti.gps_t_s[1])
@@ -252,6 +283,18 @@ def main() -> int:
         "duration_s": round(t_end, 1),
         "gps_sigma_m": KITTI_GPS_SIGMA_M,
     }
+    if args.gps_sigma_stretch:
+        std = stretch_sigma(kitti, args.gps_sigma_stretch)
+        out["gps_sigma_stretch"] = args.gps_sigma_stretch
+        res, held, wall = ours(kitti, "online", KITTI_BIAS_RW_SCALE, std_m=std)
+        out["online_gps_every_1s"] = summary(kitti, res, wall, held)
+        for length in (10.0, 30.0):
+            gaps = withheld(kitti, length, t_end)
+            res, held, wall = ours(kitti, "online", KITTI_BIAS_RW_SCALE, gaps=gaps, std_m=std)
+            out[f"withheld_{int(length)}s_online"] = gap_report(kitti, res, gaps)
+        json.dump(out, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
     out["gtsam_example"] = {
         f"gps_every_{skip}s_{fact.lower()}": gtsam_example(kitti, skip, fact)
         for skip in (10, 1)
@@ -266,8 +309,7 @@ def main() -> int:
         res, held, wall = ours(kitti, "online", scale, every=10)
         ours_out["online_gps_every_10s"] = summary(kitti, res, wall, held)
         for length in (10.0, 30.0):
-            starts = np.arange(60.0, t_end - length - 5.0, 60.0)
-            gaps = [(kitti.gps_t_s[1] + a, kitti.gps_t_s[1] + a + length) for a in starts]
+            gaps = withheld(kitti, length, t_end)
             for mode in ("online", "offline"):
                 res, held, wall = ours(kitti, mode, scale, gaps=gaps)
                 report = gap_report(kitti, res, gaps)

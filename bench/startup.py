@@ -15,6 +15,10 @@ mean (for independent keyframes, and for the effective number of independent one
 the NEES series' autocorrelation gives, `geonav.evaluate.effective_sample_size`) pooled
 over the seeds, and the solver recoveries.
 
+With `--causal-limit` each gap's end is also solved in batch on the log cut there (every
+measurement up to that time, none after): the floor of any causal estimate's error at
+that time, printed beside the online one.
+
 A fusion that runs past `--limit-s` counts as not started ("TimeLimit"). Run:
 `.venv/bin/python bench/startup.py [--seeds 20] [--hand-held 20] [--modes online]`.
 """
@@ -127,6 +131,10 @@ def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
         nees[regular] = np.einsum("ni,nij,nj->n", err[regular], inv, err[regular])
         after_gap = [int(np.searchsorted(t_s, a + GAP_S)) for a in gap_starts]
         gap_end = [float(np.hypot(*err[i])) for i in after_gap if i < len(err)]
+        if mode == "online" and args.causal_limit:
+            out["gap_end_error_causal_batch_m"] = [
+                causal_batch_error(f, t_s[i], config) for i in after_gap if i < len(err)
+            ]
         out[mode] = {
             "started": True,
             "startup_s": float(res.alignment.aligned_t_ns * 1e-9),
@@ -147,12 +155,59 @@ def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def causal_batch_error(f: dict[str, Any], t_end_s: float, config: FuseConfig) -> float:
+    """Horizontal error at `t_end_s` of the batch solution of the log cut there.
+
+    Every measurement up to that time, none after: the best a causal estimator can do
+    under the same models, the floor of an online estimate's error at that time.
+    """
+    t_end_ns = round(t_end_s * 1e9) + 1
+    imu, fixes, alt = f["imu"], f["fixes"], f["altitude"]
+    keep, keep_fix, keep_alt = imu.t_ns <= t_end_ns, fixes.t_ns <= t_end_ns, alt.t_ns <= t_end_ns
+    res = fuse_fixes(
+        ImuBlock(imu.t_ns[keep], imu.gyro_radps[keep], imu.accel_mps2[keep]),
+        FixTable.from_xy(
+            fixes.t_ns[keep_fix],
+            np.column_stack([fixes.x_m[keep_fix], fixes.y_m[keep_fix]]),
+            FIX_SIGMA_M,
+        ),
+        AltitudeBlock(alt.t_ns[keep_alt], alt.altitude_m[keep_alt]),
+        f["noise"],
+        mode="offline",
+        config=config,
+        body_T_imu=f["body_T_imu"],
+    )
+    k = int(np.argmin(np.abs(res.t_ns * 1e-9 - t_end_s)))
+    truth = f["motion"].world_t_body(np.array([res.t_ns[k] * 1e-9]))[0, :2]
+    return float(np.hypot(*(res.world_T_body[k, :2, 3] - truth)))
+
+
 class TimeLimit(Exception):
     """A fusion ran past `--limit-s`."""
 
 
 def _alarm(signum: int, frame: Any) -> None:
     raise TimeLimit("ran past the time limit")
+
+
+def causal_summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The causal batch's gap-end errors over the seeds, beside the online ones."""
+    pairs = [
+        (o, c)
+        for r in runs
+        if r["online"]["started"]
+        for o, c in zip(
+            r["online"]["gap_end_error_m"], r["gap_end_error_causal_batch_m"], strict=True
+        )
+    ]
+    if not pairs:
+        return {}
+    online, causal = np.array(pairs).T
+    return {
+        "median_gap_end_causal_batch_m": float(np.median(causal)),
+        "worst_gap_end_causal_batch_m": float(causal.max()),
+        "median_gap_end_online_over_causal_batch": float(np.median(online / causal)),
+    }
 
 
 def main() -> int:
@@ -178,6 +233,11 @@ def main() -> int:
         default=FuseConfig().startup_hold_s,
         help=f"FuseConfig.startup_hold_s (default: {FuseConfig().startup_hold_s:g})",
     )
+    parser.add_argument(
+        "--causal-limit",
+        action="store_true",
+        help="also solve, for every gap, the log cut at its end in batch: the error floor",
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
     signal.signal(signal.SIGALRM, _alarm)
@@ -198,6 +258,7 @@ def main() -> int:
                 float(np.median([g for r in ok for g in r["gap_end_error_m"]])) if ok else None
             ),
             "consistent_startups": sum(1 for r in ok if r["startup_consistent"]),
+            **(causal_summary(runs) if mode == "online" and args.causal_limit else {}),
             "nees_mean_pooled": sum(r["nees_sum"] for r in ok) / n if n else None,
             "nees_band_95": chi2_band_95(2, n) if n else None,
             "nees_band_95_effective": chi2_band_95(2, n_eff) if n else None,

@@ -102,9 +102,14 @@ def kitti_noise(kitti: Kitti, bias_rw_scale: float = KITTI_BIAS_RW_SCALE) -> Imu
 
 
 def kitti_fixes(
-    kitti: Kitti, every: int = 1, gaps: list[tuple[float, float]] | None = None
+    kitti: Kitti,
+    every: int = 1,
+    gaps: list[tuple[float, float]] | None = None,
+    std_m: float | np.ndarray = KITTI_GPS_SIGMA_M,
 ) -> tuple[FixTable, np.ndarray]:
     """GPS from the second fix on as fixes (every `every`th), withheld inside `gaps` [s, abs].
+
+    `std_m`: the fixes' sigma on x, y and z [m], one for all or one per GPS row.
 
     Returns:
         The fixes and a mask over all GPS rows: True where the row is not a fix.
@@ -117,12 +122,13 @@ def kitti_fixes(
     for a, b in gaps or []:
         use &= ~((kitti.gps_t_s > a) & (kitti.gps_t_s < b))
     idx = np.flatnonzero(use)
+    std = np.broadcast_to(np.asarray(std_m, dtype=np.float64), (n,))[idx]
     fixes = FixTable.from_xy(
         np.round(kitti.gps_t_s[idx] * 1e9).astype(np.int64),
         kitti.gps_xyz[idx, :2],
-        KITTI_GPS_SIGMA_M,
+        std[:, None],
         z_m=kitti.gps_xyz[idx, 2],
-        std_z_m=KITTI_GPS_SIGMA_M,
+        std_z_m=std,
     )
     return fixes, ~use
 
