@@ -33,6 +33,12 @@ def _cmd_sim_flight(args: argparse.Namespace) -> None:
 
     # Live views from another orthophoto are that date's own light, unless told otherwise.
     cfg = FLIGHT.resolve(args, {"condition": None} if args.live_ortho is not None else None)
+    camera = None
+    if args.camera is not None:
+        from replay.flight.format import live_camera
+        from replay.flight.reader import read_camera_yaml
+
+        camera = live_camera(*read_camera_yaml(args.camera))
     try:
         out = simulate_flight(
             args.map,
@@ -41,6 +47,7 @@ def _cmd_sim_flight(args: argparse.Namespace) -> None:
             live_ortho=args.live_ortho,
             overwrite=args.overwrite,
             progress=progress(args),
+            camera=camera,
         )
     except ValueError as exc:  # stations outside the map's path
         raise InputError(f"geonav sim flight: {exc}") from None
@@ -165,6 +172,14 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         key="sensor_effects",
         action="store_false",
         help="no camera noise, blur, vignetting or JPEG",
+    )
+    simf.add_argument(
+        "--camera",
+        type=Path,
+        metavar="CALIB.yaml",
+        help="render through this camera: cam0/sensor.yaml's keys (resolution, intrinsics, "
+        "distortion_model radial-tangential or equidistant, distortion_coefficients, T_BS) "
+        "and camera_mount (gimbal_nadir or fixed; default: the map's camera, gimballed)",
     )
     output = simf.add_argument_group("output")
     output.add_argument("--out", type=Path, required=True, help="flight folder to write")

@@ -38,6 +38,7 @@ import yaml
 
 from geonav.errors import InputError
 from geonav.files import atomic_dir
+from geonav.imaging.live_camera import LiveCamera
 
 logger = logging.getLogger(__name__)
 
@@ -152,6 +153,31 @@ class FlightMeta:
     """gimbal_nadir: roll and pitch stabilised, yaw follows the body; or fixed (T_BS)."""
     source: dict[str, Any] = field(default_factory=dict)
     """Where the flight came from (simulator settings, importer and original file)."""
+
+
+CAMERA_MOUNTS = {"gimbal_nadir": "gimbal", "fixed": "fixed"}
+"""geonav.yaml's `camera_mount` values and the `LiveCamera.mount` each is."""
+
+
+def live_camera(info: CameraInfo, camera_mount: str = "gimbal_nadir") -> LiveCamera:
+    """The flight's camera (cam0/sensor.yaml, geonav.yaml's `camera_mount`) as a model.
+
+    Raises:
+        ValueError: A mount, model or coefficient count that cannot be.
+    """
+    mount = CAMERA_MOUNTS.get(camera_mount)
+    if mount is None:
+        raise ValueError(
+            f"camera_mount must be one of {sorted(CAMERA_MOUNTS)}, got {camera_mount!r}"
+        )
+    coefficients = info.distortion_coefficients
+    if info.distortion_model in ("radial-tangential", "equidistant") and not any(coefficients):
+        model, coefficients = "none", ()
+    else:
+        model = info.distortion_model
+    return LiveCamera(
+        info.width_px, info.height_px, info.intrinsics, model, coefficients, info.body_T_cam, mount
+    )
 
 
 # -- YAML in EuRoC's style ----------------------------------------------------------------------

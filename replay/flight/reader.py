@@ -41,6 +41,7 @@ from replay.flight.format import (
     FlightLogError,
     FlightMeta,
     ImuInfo,
+    live_camera,
 )
 from replay.flight.streams import (
     CsvScan,
@@ -54,6 +55,47 @@ from replay.flight.streams import (
 logger = logging.getLogger(__name__)
 
 I64Array = npt.NDArray[np.int64]
+
+
+def read_camera_yaml(p: Path) -> tuple[CameraInfo, str]:
+    """A camera calibration in cam0/sensor.yaml's keys, and its `camera_mount` key.
+
+    EuRoC/Kalibr keys: resolution, intrinsics [fu, fv, cu, cv], distortion_model,
+    distortion_coefficients, T_BS; `camera_mount` (gimbal_nadir or fixed, default
+    gimbal_nadir) is geonav's, for a calibration file given on its own.
+
+    Raises:
+        FlightLogError: A missing key, or a model, coefficient count or mount that cannot
+            be, naming the file.
+    """
+    d = _load_yaml(p)
+    try:
+        w, h = (int(v) for v in d["resolution"])
+        fu, fv, cu, cv = (float(v) for v in d["intrinsics"])
+    except (KeyError, TypeError, ValueError):
+        raise FlightLogError(
+            f"{p}: expected resolution [w, h] and intrinsics [fu, fv, cu, cv]"
+        ) from None
+    try:
+        coefficients = tuple(float(v) for v in d.get("distortion_coefficients", []))
+    except (TypeError, ValueError):
+        raise FlightLogError(f"{p}: distortion_coefficients must be a list of numbers") from None
+    info = CameraInfo(
+        rate_hz=_num(p, d, "rate_hz", 10.0),
+        width_px=w,
+        height_px=h,
+        intrinsics=(fu, fv, cu, cv),
+        body_T_cam=_t_bs(p, d),
+        distortion_model=str(d.get("distortion_model", "radial-tangential")),
+        distortion_coefficients=coefficients,
+        comment=str(d.get("comment", "")),
+    )
+    mount = str(d.get("camera_mount", "gimbal_nadir"))
+    try:
+        live_camera(info, mount)
+    except ValueError as exc:
+        raise FlightLogError(f"{p}: {exc}") from None
+    return info, mount
 
 
 def _load_yaml(path: Path) -> dict[str, Any]:
@@ -179,25 +221,8 @@ class Flight:
         return fl
 
     def _open_camera(self, cam_dir: Path, imu_t0: int, rep: ValidationReport | None) -> None:
-        p = cam_dir / "sensor.yaml"
-        d = _load_yaml(p)
-        try:
-            w, h = (int(v) for v in d["resolution"])
-            fu, fv, cu, cv = (float(v) for v in d["intrinsics"])
-        except (KeyError, TypeError, ValueError):
-            raise FlightLogError(
-                f"{p}: expected resolution [w, h] and intrinsics [fu, fv, cu, cv]"
-            ) from None
-        self.camera_info = CameraInfo(
-            rate_hz=_num(p, d, "rate_hz", 10.0),
-            width_px=w,
-            height_px=h,
-            intrinsics=(fu, fv, cu, cv),
-            body_T_cam=_t_bs(p, d),
-            distortion_model=str(d.get("distortion_model", "radial-tangential")),
-            distortion_coefficients=tuple(float(v) for v in d.get("distortion_coefficients", [])),
-            comment=str(d.get("comment", "")),
-        )
+        self.camera_info, _ = read_camera_yaml(cam_dir / "sensor.yaml")
+        w, h = self.camera_info.width_px, self.camera_info.height_px
         scan = scan_csv(cam_dir / "data.csv", 1, CAM, rep, None, text_column=True)
         bad: dict[int, str] = {}
         for i, (t, name, no) in enumerate(

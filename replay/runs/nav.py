@@ -40,6 +40,8 @@ from geonav.evaluate import (
     truth_at,
 )
 from geonav.files import atomic_dir
+from geonav.imaging.camera import BODY_R_CAM
+from geonav.imaging.live_camera import ReferenceWarp
 from geonav.localize.fixes import FixStatus
 from geonav.localize.localizer import Localizer
 from geonav.nav.config import MODES
@@ -49,6 +51,7 @@ from geonav.nav.navigator_config import NavigatorConfig, StartPose
 from geonav.records import CameraFrame, GroundTruth, SolverRecovery, quat_wxyz_from_rotation
 from geonav.refmap.store import ReferenceMap
 from replay.flight.events import flight_events
+from replay.flight.format import live_camera
 from replay.flight.reader import Flight
 from replay.flight.tum import write_tum
 from replay.runs.faults import BiasedFixLocalizer, Faults, WrongFixLocalizer, blackout
@@ -121,15 +124,7 @@ def nav_flight(
     try:
         if not refmap.has_codes:
             raise InputError(f"{map_dir}: has no codes yet (run geonav map train)")
-        cam = flight.camera_info
-        if cam is not None and (cam.width_px, cam.height_px) != (
-            refmap.camera.width_px,
-            refmap.camera.height_px,
-        ):
-            raise InputError(
-                f"{flight_dir}: camera images are {cam.width_px}x{cam.height_px} px, the map "
-                f"{map_dir} expects {refmap.camera.width_px}x{refmap.camera.height_px}"
-            )
+        warp = _frame_warp(flight, flight_dir, refmap, map_dir)
         if start_offset_m is not None:
             start = _offset_start(flight, flight_dir, start_offset_m)
         if offline_out is not None:
@@ -140,12 +135,51 @@ def nav_flight(
         return _run(
             refmap, flight, Path(map_dir), Path(flight_dir), out, mode, rrd, config, start,
             faults, threads, max_frames, overwrite, progress,
-            None if offline_out is None else Path(offline_out),
+            None if offline_out is None else Path(offline_out), warp,
         )  # fmt: skip
     except FactorsError as exc:  # the graph could not be solved, even after recovery
         raise GeonavError(str(exc)) from None
     finally:
         refmap.close()
+
+
+def _frame_warp(
+    flight: Flight, flight_dir: Path | str, refmap: ReferenceMap, map_dir: Path | str
+) -> ReferenceWarp | None:
+    """The warp of the flight's camera into the map's, or None where they are the same.
+
+    Raises:
+        InputError: A mount that cannot be, or a camera that cannot cover the map's view.
+    """
+    info = flight.camera_info
+    if info is None:
+        return None
+    meta = Path(flight_dir) / "mav0" / "geonav.yaml"
+    try:
+        live = live_camera(info, flight.meta.camera_mount)
+    except ValueError as exc:
+        raise InputError(f"{meta}: {exc}") from None
+    if live.mount == "fixed":
+        raise InputError(
+            f"{meta}: camera_mount fixed is not navigated yet (a fixed camera's fix moves with "
+            "the attitude, which the fix factor does not model); gimbal_nadir is"
+        )
+    ref = refmap.camera
+    same = (
+        live.distortion_model == "none"
+        and (live.width_px, live.height_px) == (ref.width_px, ref.height_px)
+        and np.allclose(live.K, ref.K, atol=1e-6)
+        and np.allclose(live.body_T_cam[:3, :3], BODY_R_CAM, atol=1e-9)
+        and live.mount == "gimbal"
+    )
+    if same:
+        return None
+    warp = ReferenceWarp(live, ref)
+    try:
+        warp.maps(refmap.altitude_m)  # level, at the map's altitude
+    except ValueError as exc:
+        raise InputError(f"{flight_dir}: {exc} (the map {map_dir})") from None
+    return warp
 
 
 def _run(
@@ -164,6 +198,7 @@ def _run(
     overwrite: bool,
     progress: bool,
     offline_out: Path | None = None,
+    warp: ReferenceWarp | None = None,
 ) -> Path:
     cfg = config or NavigatorConfig()
     cfg = replace(cfg, fuse=fuse_config_for(cfg.fuse, flight))
@@ -193,6 +228,7 @@ def _run(
         start=start,
         keep_graph=mode == "offline" or offline_out is not None,
         localizer=localizer,
+        frame_warp=warp,
     )
     recorder = None
     rrd_part: Path | None = None

@@ -27,6 +27,8 @@ from geonav.geo.ortho import Orthophoto
 from geonav.geo.path import PathPolyline
 from geonav.imaging.camera import BODY_R_CAM
 from geonav.imaging.lighting import CONDITIONS, condition_lighting
+from geonav.imaging.live_camera import LiveCamera
+from geonav.imaging.live_render import LiveRenderer
 from geonav.imaging.render import Renderer
 from geonav.imaging.sensor import apply_sensor, no_effects, sensor_preset
 from geonav.refmap.store import ReferenceMap
@@ -118,6 +120,7 @@ def simulate_flight(
     live_ortho: Path | str | None = None,
     overwrite: bool = False,
     progress: bool = False,
+    camera: LiveCamera | None = None,
 ) -> Path:
     """Simulate a flight along a map's path and write it as a flight folder.
 
@@ -128,6 +131,8 @@ def simulate_flight(
         live_ortho: Render the live views from this orthophoto (another date of the same
             place) instead of the map's own.
         overwrite: Replace an existing flight folder.
+        camera: Render the live views through this camera (lens, size, mount;
+            `geonav.imaging.live_render`); None: the map's reference camera, gimballed.
         progress: Show a progress bar over the camera frames.
 
     Returns:
@@ -153,7 +158,7 @@ def simulate_flight(
         else:
             ortho = refmap.ortho
         try:
-            _write(traj, refmap, ortho, cfg, Path(out), overwrite, progress, live_ortho)
+            _write(traj, refmap, ortho, cfg, Path(out), overwrite, progress, live_ortho, camera)
         finally:
             if ortho is not refmap.ortho:
                 ortho.close()
@@ -171,6 +176,7 @@ def _write(
     overwrite: bool,
     progress: bool,
     live_ortho: Path | str | None,
+    camera: LiveCamera | None = None,
 ) -> None:
     rng = np.random.default_rng(cfg.seed + 1)
     spec = IMU_PRESETS[cfg.imu_preset]
@@ -201,6 +207,9 @@ def _write(
     body_T_cam[:3, :3] = BODY_R_CAM
     lighting = condition_lighting(cfg.condition) if cfg.condition else None
     renderer = Renderer(ortho, cam, refmap.altitude_m, lighting=lighting)
+    live_renderer = (
+        None if camera is None else LiveRenderer(ortho, camera, refmap.altitude_m, lighting)
+    )
     effects = (
         sensor_preset(cfg.condition)
         if (cfg.condition and cfg.sensor_effects)
@@ -213,7 +222,7 @@ def _write(
         origin_crs_xy=world.origin_crs_xy,
         gravity_mps2=GRAVITY_MPS2,
         altitude_source="baro0",
-        camera_mount="gimbal_nadir",
+        camera_mount="fixed" if camera is not None and camera.mount == "fixed" else "gimbal_nadir",
         source={
             "simulator": "geonav sim flight",
             "map": str(Path(refmap.root).resolve()),
@@ -236,14 +245,22 @@ def _write(
         body_T_imu=body_T_imu,
         comment=f"simulated, preset {cfg.imu_preset}, mount {cfg.imu_mount}",
     )
+    live = camera or LiveCamera(
+        cam.width_px,
+        cam.height_px,
+        (float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])),
+        body_T_cam=body_T_cam,
+    )
+    model = "radial-tangential" if live.distortion_model == "none" else live.distortion_model
     cam_info = CameraInfo(
         rate_hz=cfg.camera_rate_hz,
-        width_px=cam.width_px,
-        height_px=cam.height_px,
-        intrinsics=(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])),
-        body_T_cam=body_T_cam,
-        distortion_coefficients=(0.0, 0.0, 0.0, 0.0),
-        comment=f"simulated gimballed nadir camera, {cfg.condition or 'as the orthophoto'}",
+        width_px=live.width_px,
+        height_px=live.height_px,
+        intrinsics=live.intrinsics,
+        body_T_cam=live.body_T_cam,
+        distortion_model=model,
+        distortion_coefficients=live.distortion_coefficients or (0.0, 0.0, 0.0, 0.0),
+        comment=f"simulated {live.mount} camera, {cfg.condition or 'as the orthophoto'}",
     )
     alt_info = AltitudeInfo(
         rate_hz=cfg.baro_rate_hz,
@@ -281,6 +298,12 @@ def _write(
             disable=not progress,
             leave=False,
         ):
+            if live_renderer is not None:
+                r = traj.world_R_body(ct[i : i + 1])[0]
+                pitch, roll = -math.asin(max(-1.0, min(1.0, r[2, 0]))), math.atan2(r[2, 1], r[2, 2])
+                view = live_renderer.render((pos[i, 0], pos[i, 1], yaw[i]), pos[i, 2], pitch, roll)
+                w.add_frame(int(cam_t_ns[i]), apply_sensor(view, effects, rng))
+                continue
             view, valid = renderer.render_masked(
                 (pos[i, 0], pos[i, 1], yaw[i]), altitude_m=float(pos[i, 2])
             )

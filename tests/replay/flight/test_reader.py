@@ -18,8 +18,9 @@ from replay.flight.format import (
     FlightMeta,
     FlightWriter,
     ImuInfo,
+    live_camera,
 )
-from replay.flight.reader import Flight
+from replay.flight.reader import Flight, read_camera_yaml
 from replay.flight.tum import read_tum, write_tum
 
 T0 = 1_403_636_579_758_555_392  # a EuRoC-like epoch in ns
@@ -400,3 +401,39 @@ def test_a_euroc_folder_with_camera_opens_as_it_is(tmp_path: Path) -> None:
     assert fl.camera_info is not None and fl.camera_info.intrinsics[0] == 458.654
     assert fl.camera_info.body_T_cam[0, 3] == -0.0216401454975
     assert [int(f.image_gray_u8[0, 0]) for f in fl.frames()] == [0, 1, 2, 3, 4]  # type: ignore[index]
+
+
+@pytest.mark.parametrize(
+    ("body", "message"),
+    [
+        ("distortion_model: pinhole-radtan\ndistortion_coefficients: [0.1, 0, 0, 0]\n", "one of"),
+        ("distortion_model: equidistant\ndistortion_coefficients: [0.1, 0.2]\n", "takes 4"),
+        ("distortion_coefficients: [a, b]\n", "list of numbers"),
+        ("camera_mount: handheld\n", "camera_mount must be one of"),
+    ],
+)
+def test_a_bad_camera_calibration_is_one_line_naming_the_file(
+    tmp_path: Path, body: str, message: str
+) -> None:
+    p = tmp_path / "camera.yaml"
+    p.write_text("resolution: [640, 480]\nintrinsics: [300.0, 300.0, 319.5, 239.5]\n" + body)
+    with pytest.raises(FlightLogError, match=message) as err:
+        read_camera_yaml(p)
+    assert str(p) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_camera_calibration_reads_back_as_the_lens_it_describes(tmp_path: Path) -> None:
+    p = tmp_path / "camera.yaml"
+    p.write_text(
+        "resolution: [1280, 720]\nintrinsics: [600.0, 601.0, 640.5, 360.5]\n"
+        "distortion_model: equidistant\ndistortion_coefficients: [0.01, -0.002, 0.0, 0.0]\n"
+        "camera_mount: fixed\n"
+    )
+    info, mount = read_camera_yaml(p)
+    cam = live_camera(info, mount)
+    assert (cam.width_px, cam.height_px, cam.mount) == (1280, 720, "fixed")
+    assert cam.distortion_model == "equidistant"
+    assert cam.distortion_coefficients == (0.01, -0.002, 0.0, 0.0)
+    # All-zero coefficients are no distortion at all.
+    p.write_text("resolution: [320, 160]\nintrinsics: [160.0, 160.0, 159.5, 79.5]\n")
+    assert live_camera(*read_camera_yaml(p)).distortion_model == "none"

@@ -16,6 +16,7 @@ from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -23,6 +24,7 @@ from geonav.evaluate import truth_at
 from geonav.geo.ortho import Orthophoto
 from geonav.geo.path import PathPolyline
 from geonav.geo.waypoints import read_waypoints
+from geonav.imaging.live_camera import ReferenceWarp
 from geonav.localize.localizer import Localizer
 from geonav.map_train import train_map
 from geonav.nav.nav_frame import NavFrame
@@ -33,6 +35,7 @@ from geonav.refmap.grid import GridConfig
 from geonav.refmap.store import ReferenceMap, build_map
 from geonav.world.build import write_world
 from replay.flight.events import flight_events
+from replay.flight.format import live_camera
 from replay.flight.reader import Flight
 from replay.flight.tum import read_tum
 from replay.runs.cross_date_fit import wrong_map_scores
@@ -476,3 +479,97 @@ def test_start_up_fixes_that_err_together_are_not_averaged_down(
     used = sum(f.fix_used for f in frames[: first + 1])
     assert used >= 5
     assert var > 0.8 * var0, (var, var0, used)
+
+
+def _calibration(path: Path, mount: str) -> Path:
+    """A 640 x 360 radial-tangential camera (130 deg across) with a lever arm."""
+    path.write_text(
+        "resolution: [640, 360]\n"
+        "intrinsics: [150.0, 151.0, 321.2, 178.9]\n"
+        "distortion_model: radial-tangential\n"
+        "distortion_coefficients: [-0.1, 0.008, 0.0005, -0.0003]\n"
+        "T_BS:\n  cols: 4\n  rows: 4\n  data: [0.0, -1.0, 0.0, 0.1, -1.0, 0.0, 0.0, 0.0,\n"
+        "         0.0, 0.0, -1.0, -0.05, 0.0, 0.0, 0.0, 1.0]\n"
+        f"camera_mount: {mount}\n"
+    )
+    return path
+
+
+SHORT = SimConfig(
+    trajectory=TrajectoryConfig(cruise_speed_mps=2.0, start_station_m=6.0, end_station_m=50.0),
+    imu_preset="adis16448",
+    condition="noon",
+    seed=4,
+)
+SHORT_ARGS = ["--speed", "2", "--seed", "4", "--start-m", "6", "--end-m", "50", "-q"]
+
+
+def test_a_distorted_higher_resolution_gimballed_camera_navigates_as_the_maps_own(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    # The same flight rendered through the camera of `_calibration`, gimballed, against
+    # the map's own 320 x 160 camera: each frame is warped into the map's camera and
+    # navigates as well, with a pose every frame.
+    m, _ = world
+    calib = _calibration(tmp_path / "camera.yaml", "gimbal_nadir")
+    ref_flight = simulate_flight(m, tmp_path / "ref", SHORT)
+    r = _geonav("sim", "flight", "--map", m, "--out", tmp_path / "live", "--camera", calib,
+                *SHORT_ARGS)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    live = Flight.open(tmp_path / "live")
+    assert live.camera_info is not None and live.camera_info.width_px == 640
+    runs = {}
+    for name, flight in (("ref", ref_flight), ("live", tmp_path / "live")):
+        run = nav_flight(m, flight, tmp_path / f"run_{name}")
+        runs[name] = json.loads((run / "metrics.json").read_text())
+    ref, got = runs["ref"], runs["live"]
+    logger.info(
+        "gimballed 640 x 360 camera: %.3f m (fixes %.3f m, %.0f%%) against the map's own %.3f m",
+        got["rmse_horizontal_m"],
+        got["localizer_rmse_horizontal_m"],
+        100 * got["localizer_success_rate"],
+        ref["rmse_horizontal_m"],
+    )
+    assert got["frames_with_pose"] == got["frames"]
+    assert got["rmse_horizontal_m"] < 1.2 * ref["rmse_horizontal_m"] + 0.05  # measured 0.26, 0.28
+    assert got["localizer_success_rate"] > 0.9 * ref["localizer_success_rate"]
+
+
+def test_a_fixed_mount_flight_warps_back_with_its_true_attitude_and_is_refused_by_nav(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    # Rendered through the camera fixed to the body, each frame warped with the true
+    # roll and pitch matches the map camera's own render of the same flight; warped level
+    # it does not where the body tilts. `geonav nav` refuses the mount (its fixes move
+    # with the attitude, which the fix factor does not model yet).
+    m, _ = world
+    calib = _calibration(tmp_path / "camera.yaml", "fixed")
+    ref = Flight.open(simulate_flight(m, tmp_path / "ref", SHORT))
+    r = _geonav("sim", "flight", "--map", m, "--out", tmp_path / "live", "--camera", calib,
+                "--no-sensor-effects", *SHORT_ARGS)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    live = Flight.open(tmp_path / "live")
+    assert live.meta.camera_mount == "fixed" and live.camera_info is not None
+    gt = live.read_ground_truth()
+    assert gt is not None
+    refmap = ReferenceMap.open(m)
+    warp = ReferenceWarp(live_camera(live.camera_info, "fixed"), refmap.camera)
+    altitude_m = refmap.altitude_m
+    refmap.close()
+    ref_frames = {f.t_ns: f.image_gray_u8 for f in ref.frames()}
+    true_corr, level_corr, tilt = [], [], []
+    for f in list(live.frames())[::10]:
+        q = gt.world_quat_wxyz_body[np.searchsorted(gt.t_ns, f.t_ns)]
+        rot = gtsam.Rot3.Quaternion(*q)
+        b = ref_frames[f.t_ns].astype(np.float64).ravel()
+        for corr, (p, rr) in ((true_corr, (rot.pitch(), rot.roll())), (level_corr, (0, 0))):
+            a = warp(f.image_gray_u8, altitude_m, p, rr).astype(np.float64).ravel()
+            corr.append(np.corrcoef(a, b)[0, 1])
+        tilt.append(math.hypot(rot.pitch(), rot.roll()))
+    tilted = np.array(tilt) > math.radians(2.0)
+    assert tilted.sum() >= 2
+    assert min(true_corr) > 0.85  # measured: 0.93-0.96 (the ref render has sensor effects)
+    assert max(np.array(level_corr)[tilted]) < min(np.array(true_corr)[tilted]) - 0.1
+    r = _geonav("nav", "--map", m, "--flight", tmp_path / "live", "--out", tmp_path / "run", "-q")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "camera_mount fixed" in r.stderr and "geonav.yaml" in r.stderr
