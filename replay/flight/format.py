@@ -38,6 +38,7 @@ import yaml
 
 from geonav.errors import InputError
 from geonav.files import atomic_dir
+from geonav.imaging.camera import BODY_R_CAM
 from geonav.imaging.live_camera import LiveCamera
 
 logger = logging.getLogger(__name__)
@@ -162,6 +163,10 @@ CAMERA_MOUNTS = {"gimbal_nadir": "gimbal", "fixed": "fixed"}
 def live_camera(info: CameraInfo, camera_mount: str = "gimbal_nadir") -> LiveCamera:
     """The flight's camera (cam0/sensor.yaml, geonav.yaml's `camera_mount`) as a model.
 
+    A `T_BS` without rotation (what a sensor.yaml without `T_BS` reads as; a camera along
+    body z would look at the sky) is taken as the nadir camera, image up along body
+    forward, that geonav's flights have always meant.
+
     Raises:
         ValueError: A mount, model or coefficient count that cannot be.
     """
@@ -175,8 +180,11 @@ def live_camera(info: CameraInfo, camera_mount: str = "gimbal_nadir") -> LiveCam
         model, coefficients = "none", ()
     else:
         model = info.distortion_model
+    body_T_cam = np.array(info.body_T_cam, dtype=np.float64)
+    if np.allclose(body_T_cam[:3, :3], np.eye(3)):
+        body_T_cam[:3, :3] = BODY_R_CAM
     return LiveCamera(
-        info.width_px, info.height_px, info.intrinsics, model, coefficients, info.body_T_cam, mount
+        info.width_px, info.height_px, info.intrinsics, model, coefficients, body_T_cam, mount
     )
 
 

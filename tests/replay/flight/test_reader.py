@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from geonav.imaging.camera import BODY_R_CAM
 from replay.flight.format import (
     AltitudeInfo,
     CameraInfo,
@@ -434,6 +435,9 @@ def test_a_camera_calibration_reads_back_as_the_lens_it_describes(tmp_path: Path
     assert (cam.width_px, cam.height_px, cam.mount) == (1280, 720, "fixed")
     assert cam.distortion_model == "equidistant"
     assert cam.distortion_coefficients == (0.01, -0.002, 0.0, 0.0)
-    # All-zero coefficients are no distortion at all.
+    # All-zero coefficients are no distortion at all; no T_BS (identity) is the nadir
+    # camera, image up along body forward, not one looking at the sky.
     p.write_text("resolution: [320, 160]\nintrinsics: [160.0, 160.0, 159.5, 79.5]\n")
-    assert live_camera(*read_camera_yaml(p)).distortion_model == "none"
+    nadir = live_camera(*read_camera_yaml(p))
+    assert nadir.distortion_model == "none"
+    np.testing.assert_array_equal(nadir.body_T_cam[:3, :3], BODY_R_CAM)
