@@ -25,6 +25,7 @@ def _cmd_import(args: argparse.Namespace) -> None:
             pressure_topic=args.pressure_topic,
             overwrite=args.overwrite,
             progress=progress(args),
+            camera=args.camera,
         )
     print(out)
 
@@ -59,6 +60,13 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
                     metavar="TOPIC",
                     help=f"the {topic} topic (default: found by message type)",
                 )
+            inputs.add_argument(
+                "--camera",
+                type=Path,
+                metavar="CALIB.yaml",
+                help="the camera's calibration (cam0/sensor.yaml's keys, camera_mount); needed "
+                "when the bag has no CameraInfo that fits its images, used instead of one",
+            )
         output = p.add_argument_group("output")
         output.add_argument("--out", type=Path, required=True, help="flight folder to write")
         output.add_argument("--overwrite", action="store_true", help="replace an existing FLIGHT")

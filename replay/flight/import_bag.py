@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,7 @@ from replay.flight.import_common import (
     pressure_altitude_m,
     write_flight,
 )
+from replay.flight.reader import read_camera_yaml
 
 logger = logging.getLogger(__name__)
 
@@ -98,8 +100,35 @@ def _grey(msg: Any, msgtype: str) -> U8 | None:
     return np.asarray(cv2.cvtColor(np.ascontiguousarray(rows.reshape(h, w, ch)), code), np.uint8)
 
 
-def _camera_info(msg: Any | None, width: int, height: int, file: Path) -> CameraInfo:
-    """CameraInfo from a sensor_msgs/CameraInfo message, or with placeholder intrinsics."""
+def _camera(
+    msg: Any | None, size: tuple[int, int], file: Path, topic: str, calib: Path | None
+) -> tuple[CameraInfo, str]:
+    """The camera and its mount: from `calib` if given, else from the CameraInfo message.
+
+    Raises:
+        FlightLogError: No calibration and no CameraInfo that fits the images, or a
+            calibration of another size.
+    """
+    width, height = size
+    if calib is not None:
+        info, mount = read_camera_yaml(calib)
+        if (info.width_px, info.height_px) != size:
+            raise FlightLogError(
+                f"{calib}: resolution {info.width_px}x{info.height_px}, the images of {topic} "
+                f"in {file} are {width}x{height}"
+            )
+        return replace(info, comment=info.comment or f"calibration from {calib.name}"), mount
+    info_from_msg = _camera_info(msg, width, height, file)
+    if info_from_msg is None:
+        raise FlightLogError(
+            f"{file}: {topic}: no sensor_msgs/CameraInfo that fits its {width}x{height} images; "
+            "give the camera's calibration with --camera CALIB.yaml (cam0/sensor.yaml's keys)"
+        )
+    return info_from_msg, "gimbal_nadir"
+
+
+def _camera_info(msg: Any | None, width: int, height: int, file: Path) -> CameraInfo | None:
+    """CameraInfo from a sensor_msgs/CameraInfo message that fits the images, or None."""
     if msg is not None:
         k = np.asarray(msg.k if hasattr(msg, "k") else msg.K, float)
         dist = np.asarray(msg.d if hasattr(msg, "d") else msg.D, float)
@@ -122,17 +151,8 @@ def _camera_info(msg: Any | None, width: int, height: int, file: Path) -> Camera
                 distortion_coefficients=coeffs,
                 comment="intrinsics from sensor_msgs/CameraInfo",
             )
-        logger.warning(
-            "%s: CameraInfo does not fit the %dx%d images; intrinsics unknown", file, width, height
-        )
-    # intrinsics unknown: a placeholder pinhole (90 degree field of view, centred)
-    return CameraInfo(
-        0.0,
-        width,
-        height,
-        (width / 2, width / 2, width / 2, height / 2),
-        comment="intrinsics unknown (placeholder fu = fv = width / 2)",
-    )
+        logger.warning("%s: CameraInfo does not fit the %dx%d images", file, width, height)
+    return None
 
 
 class _Bag:
@@ -191,6 +211,7 @@ def import_bag(
     pressure_topic: str | None = None,
     overwrite: bool = False,
     progress: bool = False,
+    camera: Path | str | None = None,
 ) -> Path:
     """Import a ROS 1 bag (.bag) or a ROS 2 bag (folder, .db3 or .mcap) into a flight folder.
 
@@ -209,21 +230,26 @@ def import_bag(
         pressure_topic: The FluidPressure topic.
         overwrite: Replace `out` if it exists.
         progress: Show progress bars.
+        camera: The camera's calibration (cam0/sensor.yaml's keys and `camera_mount`;
+            `replay.flight.reader.read_camera_yaml`); needed when the bag has no
+            CameraInfo that fits its images, and used instead of one when given.
 
     Returns:
         `out`.
 
     Raises:
         FlightLogError: A missing or unreadable bag, no or several IMU topics (or several of
-            another stream) and none chosen, an unsupported image encoding, no IMU messages.
+            another stream) and none chosen, an unsupported image encoding, no IMU messages,
+            images without a calibration.
     """
     path, out = check_source(source, "bag"), Path(out)
     if imu_topic == "":
         raise ValueError("imu_topic must name a topic or be None, got ''")
     bag = _Bag(path)
     try:
+        calib = None if camera is None else Path(camera)
         return _import_bag(
-            bag, out, imu_topic, image_topic, gnss_topic, pressure_topic, overwrite, progress
+            bag, out, imu_topic, image_topic, gnss_topic, pressure_topic, overwrite, progress, calib
         )
     finally:
         bag.close()
@@ -238,6 +264,7 @@ def _import_bag(
     pressure_topic: str | None,
     overwrite: bool,
     progress: bool,
+    calib: Path | None = None,
 ) -> Path:
     path, topics = bag.path, bag.topics()
     imu = _pick(topics, [_IMU], imu_topic, "IMU", "imu_topic", path)
@@ -340,9 +367,9 @@ def _import_bag(
         g = np.asarray(gnss_v, np.float64)
         s.gnss_t_ns, s.lat_lon_alt, s.std_h_v_m = np.asarray(gnss_t, np.int64), g[:, :3], g[:, 3:]
 
-    camera = None
+    camera, mount = None, "gimbal_nadir"
     if img is not None and frame_t and size is not None:
-        camera = _camera_info(info_msg, size[0], size[1], path)
+        camera, mount = _camera(info_msg, size, path, img, calib)
     elif img is not None and frame_t:
         logger.warning("%s: %s: no decodable frame; no camera stream", path, img)
     # Frame times to write: first of each exact duplicate, sorted.
@@ -362,4 +389,4 @@ def _import_bag(
                 yield expected[i], pending.pop(expected[i])
                 i += 1
 
-    return write_flight(out, s, overwrite, progress, camera, order, frames)
+    return write_flight(out, s, overwrite, progress, camera, order, frames, mount)

@@ -167,6 +167,7 @@ def write_flight(
     camera: CameraInfo | None = None,
     frame_t_ns: list[int] | None = None,
     frames: Frames | None = None,
+    camera_mount: str = "gimbal_nadir",
 ) -> Path:
     """Clean the streams and write the flight; `frames` yields (t_ns, image or None: bad)."""
     d = s.dropped
@@ -206,7 +207,12 @@ def write_flight(
     if camera is not None and frame_t_ns:
         camera = replace(camera, rate_hz=_median_rate_hz(np.asarray(frame_t_ns, np.int64)))
     s.source["dropped"] = d  # the same dict: frames dropped while writing still count
-    meta = FlightMeta(altitude_source="baro0" if altitude else "none", source=s.source, **meta_kw)
+    meta = FlightMeta(
+        altitude_source="baro0" if altitude else "none",
+        camera_mount=camera_mount,
+        source=s.source,
+        **meta_kw,
+    )
 
     n_total = len(t) + (len(alt_t) if alt_t is not None else 0) + len(frame_t_ns or [])
     with (

@@ -349,13 +349,27 @@ def test_ros2_bag_round_trip(tmp_path: Path, bag_data: _BagData, mcap: bool) -> 
 
 
 def test_ros1_bag_with_compressed_images(tmp_path: Path, bag_data: _BagData) -> None:
+    # No CameraInfo in this bag: no invented intrinsics, the calibration must be given.
     bag = _write_bag(tmp_path / "flight.bag", bag_data, ros1=True, compressed=True)
-    fl = Flight.open(import_bag(bag, tmp_path / "flight"))
+    with pytest.raises(FlightLogError, match=r"no sensor_msgs/CameraInfo .* --camera") as err:
+        import_bag(bag, tmp_path / "none")
+    assert "\n" not in str(err.value) and not (tmp_path / "none").exists()
+    calib = tmp_path / "camera.yaml"
+    calib.write_text(
+        "resolution: [32, 24]\nintrinsics: [20.0, 20.5, 15.5, 11.5]\n"
+        "distortion_model: equidistant\ndistortion_coefficients: [0.01, 0.0, 0.0, 0.0]\n"
+        "camera_mount: fixed\n"
+    )
+    fl = Flight.open(import_bag(bag, tmp_path / "flight", camera=calib))
     _check_imported(fl, bag_data)
     assert fl.camera_info is not None
-    assert fl.camera_info.intrinsics == (16.0, 16.0, 16.0, 12.0)  # placeholder: unknown
-    assert "intrinsics unknown" in fl.camera_info.comment
+    assert fl.camera_info.intrinsics == (20.0, 20.5, 15.5, 11.5)
+    assert fl.camera_info.distortion_model == "equidistant"
+    assert fl.meta.camera_mount == "fixed"
     assert fl.meta.source["importer"] == "rosbag1"
+    calib.write_text("resolution: [64, 48]\nintrinsics: [40.0, 40.0, 31.5, 23.5]\n")
+    with pytest.raises(FlightLogError, match=r"resolution 64x48, the images of .* are 32x24"):
+        import_bag(bag, tmp_path / "other", camera=calib)
 
 
 def test_ros1_bag_raw_images_and_camera_info(tmp_path: Path, bag_data: _BagData) -> None:
