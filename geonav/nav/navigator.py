@@ -42,7 +42,6 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
@@ -59,6 +58,7 @@ from geonav.localize.fixes import FixStatus, LocalizerFix
 from geonav.localize.localizer import Localizer
 from geonav.nav.events import AltitudeSample, Event, ImuSample
 from geonav.nav.fix_model import FixModel, Scaled
+from geonav.nav.frame_warp import NOT_COVERED, FrameWarp, warped_frame
 from geonav.nav.fuser import Fuser
 from geonav.nav.integrity import Innovations
 from geonav.nav.keyframe_factors import Keyframe
@@ -100,11 +100,8 @@ class Navigator(NavigatorChecks):
         threads: onnxruntime threads of the map's encoder.
         localizer: Use this localizer instead of the map's own (anything with the
             `geonav.localize.localizer.Localizer.localize` signature and its `config`).
-        frame_warp: Takes a live image, the body's altitude, pitch and roll [m, rad] and
-            returns it as the map's camera would have seen it
-            (`geonav.imaging.live_camera.ReferenceWarp`); None: images are already the
-            map's camera's. Before the start-up the body is taken as level at the map's
-            altitude; after it, the prediction's.
+        frame_warp: Turns a live image into the map's camera under the prediction
+            (`geonav.nav.frame_warp`); None: images are already the map's camera's.
     """
 
     def __init__(
@@ -118,7 +115,7 @@ class Navigator(NavigatorChecks):
         keep_graph: bool = False,
         threads: int = 1,
         localizer: Any | None = None,
-        frame_warp: Callable[[npt.NDArray[np.uint8], float, float, float], Any] | None = None,
+        frame_warp: FrameWarp | None = None,
     ) -> None:
         cfg = config or NavigatorConfig()
         self.frame_warp = frame_warp
@@ -262,23 +259,6 @@ class Navigator(NavigatorChecks):
 
     # -- events ---------------------------------------------------------------------------------
 
-    def _warped(
-        self, nf: NavFrame, image_u8: npt.NDArray[np.uint8], pred: Any | None
-    ) -> npt.NDArray[np.uint8] | None:
-        """The live image in the map's camera, or None (the frame's `image` says why)."""
-        assert self.frame_warp is not None  # noqa: S101
-        z, pitch, roll = self._map_altitude_m, 0.0, 0.0
-        if pred is not None:
-            pose = pred[0].pose()
-            z = float(pose.z()) if pose.z() > 0.25 * self._map_altitude_m else z
-            pitch, roll = float(pose.rotation().pitch()), float(pose.rotation().roll())
-        try:
-            warped: npt.NDArray[np.uint8] = self.frame_warp(image_u8, z, pitch, roll)
-        except ValueError:  # tilted beyond what the live camera covers
-            nf.image = "live view does not cover the reference view"
-            return None
-        return warped
-
     def feed(self, event: Event) -> list[NavFrame]:
         """Take one sensor event; returns the frames whose pose became known, in time order.
 
@@ -360,7 +340,8 @@ class Navigator(NavigatorChecks):
         nf.search_half_m = search_half
         ta = time.perf_counter()
         if image_u8 is not None and self.frame_warp is not None:
-            image_u8 = self._warped(nf, image_u8, pred)
+            image_u8 = warped_frame(self.frame_warp, image_u8, pred, self._map_altitude_m)
+            nf.image = NOT_COVERED if image_u8 is None else nf.image
         if image_u8 is not None:
             alt = None
             if pred is not None and self.config.scale_to_map_altitude:
