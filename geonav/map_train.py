@@ -24,9 +24,11 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
+from geonav.codes.config import PRESETS, AutoencoderConfig
 from geonav.codes.encoder import INPUT_NORMS, Encoder, OnnxEncoder, PcaEncoder, fit_whitening
 from geonav.errors import InputError
 from geonav.geo.path import PathPolyline
+from geonav.imaging.camera import NadirCamera
 from geonav.localize.calibration import CALIBRATION_VIEWS
 from geonav.localize.calibration_store import FixCalibration
 from geonav.localize.calibration_views import live_renderer
@@ -40,6 +42,9 @@ BoolArray = npt.NDArray[np.bool_]
 VAL_BLOCK_STATIONS = 8
 """Validation holds out runs of 8 stations (4 m at 0.5 m spacing), so that held-out views
 are not training views shifted by half a metre."""
+PCA_PIXELS = 40 * 80
+"""The PCA baseline works on views shrunk to about this many pixels (40 x 80 for the
+default 320 x 160 camera), keeping the camera's aspect ratio."""
 
 
 def split_train_val(
@@ -99,6 +104,57 @@ def encode_all(
     return np.concatenate(out)
 
 
+def pca_small_hw(camera: NadirCamera) -> tuple[int, int]:
+    """The (height, width) the PCA baseline shrinks a map's views to [px].
+
+    About `PCA_PIXELS` pixels with the camera's aspect ratio, never more than the view
+    has: (40, 80) for the default 320 x 160 camera (and for 256 x 128).
+    """
+    h, w = camera.height_px, camera.width_px
+    k = min(1.0, math.sqrt(PCA_PIXELS / (h * w)))
+    return max(1, round(h * k)), max(1, round(w * k))
+
+
+def autoencoder_config(
+    root: Path,
+    camera: NadirCamera,
+    preset: str,
+    epochs: int | None = None,
+    input_norm: str | None = None,
+    code_dim: int | None = None,
+) -> AutoencoderConfig:
+    """The preset's `AutoencoderConfig` with the overrides, for the map's camera size.
+
+    Raises:
+        InputError: An unknown preset, or a camera the preset's network cannot take (its
+            width and height must be multiples of the network's step, 2 ** len(channels));
+            the message names the map folder and the sizes allowed.
+    """
+    if preset not in PRESETS:
+        raise InputError(f"--preset: expected one of {sorted(PRESETS)}, got {preset!r}")
+    cfg = PRESETS[preset]
+    step = 2 ** len(cfg.channels)
+    w, h = camera.width_px, camera.height_px
+    if w % step or h % step:
+        near = f"{max(step, w // step * step)}x{max(step, h // step * step)}"
+        raise InputError(
+            f"{root}: the {preset!r} autoencoder takes views whose width and height are "
+            f"multiples of {step} px, and the map's camera is {w}x{h}; rebuild the map with "
+            f"geonav map build --camera WxH (e.g. {near}), or use --encoder pca"
+        )
+    overrides: dict[str, Any] = {"input_hw": (h, w)}
+    if epochs is not None:
+        overrides["epochs"] = epochs
+    if input_norm is not None:
+        overrides["input_norm"] = input_norm
+    if code_dim is not None:
+        overrides["code_dim"] = code_dim
+    try:
+        return replace(cfg, **overrides)
+    except ValueError as exc:
+        raise InputError(f"{root}: cannot train the {preset!r} autoencoder: {exc}") from None
+
+
 def train_map(
     map_dir: Path | str,
     encoder_kind: str = "ae",
@@ -122,7 +178,8 @@ def train_map(
     Args:
         map_dir: A map folder (`geonav map build`).
         encoder_kind: ``ae`` (the paper's autoencoder) or ``pca`` (the baseline).
-        preset: Autoencoder preset (`geonav.codes.config.PRESETS`).
+        preset: Autoencoder preset (`geonav.codes.config.PRESETS`), built for the map
+            camera's view size (`autoencoder_config`).
         epochs: Override the preset's epochs.
         code_dtype: ``float16`` or ``int8``.
         workdir: Checkpoints go here (default: ``<MAP>.train`` beside the map).
@@ -146,6 +203,9 @@ def train_map(
 
     Returns:
         The map folder.
+
+    Raises:
+        InputError: Bad arguments, or a map camera the autoencoder cannot take.
     """
     root = Path(map_dir)
     if select not in ("retrieval", "loss"):
@@ -261,6 +321,9 @@ def _train_map(
     code_dim: int | None = None,
 ) -> Path:
     root = refmap.root
+    cfg = None
+    if encoder_kind == "ae":  # refuse a camera the network cannot take before rendering
+        cfg = autoencoder_config(root, refmap.camera, preset, epochs, input_norm, code_dim)
     t0 = time.perf_counter()
     views = refmap.views(np.arange(len(refmap)), progress=progress)
     render_s = time.perf_counter() - t0
@@ -273,19 +336,20 @@ def _train_map(
             pca = PcaEncoder.fit(
                 views[train][:: max(1, int(train.sum()) // 8000)],
                 code_dim=code_dim or 256,
+                small_hw=pca_small_hw(refmap.camera),
                 norm=input_norm or "unit",
             )
             enc_file = pca.save(Path(tmp) / "encoder_pca.npz")
             encoder: Encoder = pca
             info["preset"] = "pca"
             info["input_norm"] = pca.norm
-        elif encoder_kind == "ae":
+        elif cfg is not None:
             enc_file, train_info = _train_ae(
                 refmap,
                 views,
                 max_train_views,
                 preset,
-                epochs,
+                cfg,
                 workdir,
                 resume,
                 device,
@@ -293,8 +357,6 @@ def _train_map(
                 max_steps,
                 Path(tmp),
                 select,
-                input_norm,
-                code_dim,
             )
             info.update(train_info)
             if int(os.environ.get("RANK", "0")) != 0:
@@ -315,7 +377,7 @@ def _train_ae(
     views: npt.NDArray[np.uint8],
     max_train_views: int | None,
     preset: str,
-    epochs: int | None,
+    cfg: AutoencoderConfig,
     workdir: Path | str | None,
     resume: bool,
     device: str | None,
@@ -323,27 +385,16 @@ def _train_ae(
     max_steps: int | None,
     tmp: Path,
     select: str,
-    input_norm: str | None = None,
-    code_dim: int | None = None,
 ) -> tuple[Path, dict[str, Any]]:
+    """Train `cfg`'s autoencoder (`autoencoder_config`: the map's camera size) on the views."""
     try:
         from geonav.codes.autoencoder import Autoencoder
-        from geonav.codes.config import PRESETS
         from geonav.codes.export import encode_torch, export_onnx
         from geonav.codes.train import train_autoencoder
     except ImportError as exc:  # torch is the train extra
         raise InputError(
             f"training the autoencoder needs torch: pip install 'geonav[train]' ({exc})"
         ) from None
-    if preset not in PRESETS:
-        raise InputError(f"--preset: expected one of {sorted(PRESETS)}, got {preset!r}")
-    cfg = PRESETS[preset]
-    if epochs is not None:
-        cfg = replace(cfg, epochs=epochs)
-    if input_norm is not None:
-        cfg = replace(cfg, input_norm=input_norm)
-    if code_dim is not None:
-        cfg = replace(cfg, code_dim=code_dim)
     root, station = refmap.root, refmap.grid.station_m
     train, val = split_train_val(station, cfg.val_fraction, cfg.seed, VAL_BLOCK_STATIONS)
     train_idx, val_idx = np.flatnonzero(train), np.flatnonzero(val)

@@ -91,6 +91,24 @@ class AltitudeBlock:
 
 
 @dataclass(frozen=True, slots=True)
+class GnssBlock:
+    """A GNSS reference track (gnss0): never a navigation input.
+
+    Shape:
+        t_ns: (N,). lat_lon_alt, world_xyz: (N, 3). std_h_v_m: (N, 2).
+    """
+
+    t_ns: I64Array
+    """Times [ns]."""
+    lat_lon_alt: FloatArray
+    """WGS84 latitude, longitude [deg] and altitude [m]."""
+    world_xyz: FloatArray
+    """Position in the flight's world frame [m]."""
+    std_h_v_m: FloatArray
+    """Horizontal and vertical standard deviations [m]."""
+
+
+@dataclass(frozen=True, slots=True)
 class GroundTruth:
     """True states (EuRoC's state_groundtruth_estimate0).
 

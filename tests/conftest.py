@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -30,3 +32,25 @@ def textured(height: int, width: int, seed: int = 0) -> np.ndarray:
     acc = (acc - acc.mean()) / acc.std()
     grey = np.clip(128 + 35 * acc, 0, 255).astype(np.uint8)
     return np.repeat(grey[..., None], 3, axis=2)
+
+
+def geonav(*args: object, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    """The `geonav` command as a user runs it, in a fresh interpreter."""
+    return subprocess.run(
+        [sys.executable, "-m", "replay.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        check=False,
+    )
+
+
+def one_line_exit_2(res: subprocess.CompletedProcess[str], *words: str) -> str:
+    """Assert a user error: exit 2, one `geonav: error:` line naming `words`, no traceback."""
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert lines[0].startswith("geonav: error: "), lines[0]
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+    return lines[0]

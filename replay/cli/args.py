@@ -146,6 +146,42 @@ def size(text: str) -> tuple[float, float]:
     return w, h
 
 
+def parse_wxh_px(text: str) -> tuple[int, int]:
+    """WIDTHxHEIGHT in pixels (``320x160``): two whole numbers >= 1.
+
+    Raises:
+        ValueError: Anything else; the message quotes `text`.
+    """
+    parts = text.strip().lower().split("x")
+    try:
+        w, h = (int(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"expected WIDTHxHEIGHT in pixels (e.g. 320x160), got {text!r}") from None
+    if w < 1 or h < 1:
+        raise ValueError(f"expected a WIDTHxHEIGHT of at least 1x1 pixels, got {text!r}")
+    return w, h
+
+
+def image_size(text: str) -> str:
+    """WIDTHxHEIGHT in pixels, returned as ``WxH`` (``320x160``)."""
+    try:
+        w, h = parse_wxh_px(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return f"{w}x{h}"
+
+
+def field_of_view(text: str) -> float:
+    """An angle of view in degrees, strictly between 0 and 180."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected degrees, got {text!r}") from None
+    if not (math.isfinite(value) and 0.0 < value < 180.0):
+        raise argparse.ArgumentTypeError(f"expected degrees in (0, 180), got {text!r}")
+    return value
+
+
 def heading(text: str) -> float | None:
     """``tangent`` (None) or a constant heading in degrees."""
     if text == "tangent":

@@ -27,15 +27,32 @@ LOCALIZE = Section("localize", _settings)
 
 
 def _cmd_localize(args: argparse.Namespace) -> None:
+    from replay.flight.photos import read_photo_table
     from replay.runs.localize import localize_flight
+    from replay.runs.photos import localize_photos
 
     s = LOCALIZE.resolve(args)
+    if args.prior == "gnss" and read_photo_table(args.flight) is not None:
+        out = localize_photos(
+            args.map,
+            args.flight,
+            args.out,
+            prior_sigma_m=3.0 if args.prior_sigma is None else args.prior_sigma,
+            config=s.localizer,
+            threads=s.threads,
+            overwrite=args.overwrite,
+            progress=progress(args),
+        )
+        LOCALIZE.write(Path(out) / CONFIG_TOML, s)
+        print(out)
+        return
     out = localize_flight(
         args.map,
         args.flight,
         args.out,
         method=s.method,
         prior_tum=args.prior,
+        prior_sigma_m=args.prior_sigma,
         config=s.localizer,
         threads=s.threads,
         every=s.every,
@@ -55,15 +72,28 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         parents=[common],
         help="the localizer alone on a flight's camera frames",
         description="Localize every camera frame against the map on its own (paper "
-        "section V): the window is centred on the true station, or on a prior track. "
-        "Writes RUN/frames.jsonl, fixes.csv, trajectory.tum, run.json, config.toml and, "
+        "section V): the window is centred on the true station, or on a prior track or the "
+        "GNSS. Writes RUN/frames.jsonl, fixes.csv, trajectory.tum, run.json, config.toml and, "
         "with ground truth, metrics.json.",
     )
     inputs = loc.add_argument_group("inputs")
     inputs.add_argument("--map", type=Path, required=True, help="reference map with codes")
     inputs.add_argument("--flight", type=Path, required=True, help="flight folder (holds mav0/)")
     inputs.add_argument(
-        "--prior", type=Path, default=None, help="centre windows on this TUM track, not the truth"
+        "--prior",
+        default=None,
+        metavar="TRACK.tum|gnss",
+        help="centre windows on this TUM track, or on the flight's GNSS (gnss0), not the "
+        "truth; for a photo set (geonav import photos), gnss localizes each photo around its "
+        "GPS position and gimbal yaw and writes RUN/photos.csv and photos.geojson",
+    )
+    inputs.add_argument(
+        "--prior-sigma",
+        type=float,
+        default=None,
+        metavar="M",
+        help="the prior's horizontal standard deviation, m: the search spans +-3 sigma along "
+        "the path (default: the window alone; 3 for a photo set)",
     )
     LOCALIZE.option(
         inputs, "--tolerant", key="tolerant", action="store_true", help="skip unreadable frames"

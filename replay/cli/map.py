@@ -16,7 +16,9 @@ from typing import TYPE_CHECKING, Any
 from replay.cli.args import (
     Parser,
     count,
+    field_of_view,
     heading,
+    image_size,
     non_negative,
     positive,
     positive_int,
@@ -65,6 +67,7 @@ def _cmd_map_build(args: argparse.Namespace) -> None:
         args.out,
         altitude_m=s.altitude_m,
         grid_config=s.grid,
+        camera=s.nadir_camera,
         ortho_crs=s.ortho_crs,
         cache_views=s.cache_views,
         overwrite=args.overwrite,
@@ -151,8 +154,9 @@ def _add_build(msub: Any, common: argparse.ArgumentParser) -> None:
         help="lay the reference grid along a path and write MAP/",
         description="Lay reference poses every SPACING metres along the path and every SPACING "
         "metres across it out to +-LATERAL (paper III-A: 0.5 m and 5 m give 42 poses per "
-        "metre), check every view lies on the orthophoto, and write MAP/manifest.json with "
-        "the grid, and MAP/config.toml with the settings. Views are rendered on demand (or "
+        "metre), check every view (WxH pixels over HFOV, from ALTITUDE) lies on the "
+        "orthophoto, and write MAP/manifest.json with the grid and the camera, and "
+        "MAP/config.toml with the settings. Views are rendered on demand (or "
         "cached with --cache).",
     )
     inputs = build.add_argument_group("inputs")
@@ -180,6 +184,24 @@ def _add_build(msub: Any, common: argparse.ArgumentParser) -> None:
         key="altitude_m",
         type=positive("altitude in metres"),
         help="camera height above ground, metres (default: %(default)s)",
+    )
+    BUILD.option(
+        algo,
+        "--camera",
+        key="camera",
+        type=image_size,
+        metavar="WxH",
+        help="the reference views' size in px; the map's encoder takes this size, and the "
+        "autoencoder needs multiples of 32 (default: %(default)s)",
+    )
+    BUILD.option(
+        algo,
+        "--hfov",
+        key="hfov_deg",
+        type=field_of_view,
+        metavar="DEG",
+        help="their horizontal field of view, degrees; a narrower one gives a smaller "
+        "footprint, for a small orthophoto (default: %(default)s)",
     )
     BUILD.option(
         algo,

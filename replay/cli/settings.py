@@ -18,9 +18,11 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from geonav.codes.encoder import INPUT_NORMS
+from geonav.imaging.camera import NadirCamera
 from geonav.localize.calibration import ALTITUDE_SPREAD_M, CALIBRATION_VIEWS
 from geonav.localize.config import LocalizerConfig
 from geonav.refmap.grid import GridConfig
+from replay.cli.args import parse_wxh_px
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,12 +38,32 @@ class MapBuildSettings:
     """CRS of an orthophoto whose file has none (EPSG code, WKT, PROJ); left out: the file's."""
     cache_views: bool = False
     """Also render every view to views.npy."""
+    camera: str = "320x160"
+    """Size of the reference views, WIDTHxHEIGHT [px] (the map's encoder takes this size;
+    the autoencoder needs multiples of its step, 32 for every preset)."""
+    hfov_deg: float = 90.0
+    """Horizontal field of view of the reference views [deg]."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.altitude_m) and self.altitude_m > 0):
             raise ValueError(
                 f"altitude_m must be a positive number of metres, got {self.altitude_m}"
             )
+        try:
+            parse_wxh_px(self.camera)
+        except ValueError:
+            raise ValueError(
+                "camera must be WIDTHxHEIGHT in pixels, each >= 1 (e.g. 320x160), "
+                f"got {self.camera!r}"
+            ) from None
+        if not (math.isfinite(self.hfov_deg) and 0.0 < self.hfov_deg < 180.0):
+            raise ValueError(f"hfov_deg must be in (0, 180) degrees, got {self.hfov_deg}")
+
+    @property
+    def nadir_camera(self) -> NadirCamera:
+        """The reference camera these settings describe."""
+        w, h = parse_wxh_px(self.camera)
+        return NadirCamera(w, h, self.hfov_deg)
 
 
 @dataclass(frozen=True, slots=True)

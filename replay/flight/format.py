@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -270,7 +271,7 @@ class FlightWriter:
     def __init__(
         self,
         root: Path | str,
-        imu: ImuInfo,
+        imu: ImuInfo | None,
         meta: FlightMeta | None = None,
         camera: CameraInfo | None = None,
         altitude: AltitudeInfo | None = None,
@@ -294,7 +295,8 @@ class FlightWriter:
     def __enter__(self) -> FlightWriter:
         self._tmp = self._stack.enter_context(atomic_dir(self.root, overwrite=self._overwrite))
         mav = self._tmp / MAV
-        self._open(IMU, IMU_HEADER, imu_yaml(self.imu))
+        if self.imu is not None:
+            self._open(IMU, IMU_HEADER, imu_yaml(self.imu))
         if self.camera is not None:
             (mav / CAM / "data").mkdir(parents=True)
             self._open(CAM, CAM_HEADER, camera_yaml(self.camera))
@@ -433,6 +435,23 @@ class FlightWriter:
         if not cv2.imwrite(str(path), image_gray_u8, self._png):
             raise OSError(f"{path}: could not write the image")
         self._files[CAM].write(f"{int(t_ns)},{name}\n")
+
+    def add_frame_file(self, t_ns: int, source: Path) -> None:
+        """Add one camera frame as a copy of an image file (``cam0/data/<t_ns><suffix>``)."""
+        if self.camera is None or self._tmp is None:
+            raise ValueError("add_frame_file needs a CameraInfo and an open writer")
+        self._check_times(CAM, np.array([t_ns]))
+        name = f"{int(t_ns)}{Path(source).suffix.lower()}"
+        shutil.copyfile(source, self._tmp / MAV / CAM / "data" / name)
+        self._files[CAM].write(f"{int(t_ns)},{name}\n")
+
+    def add_text(self, relative_path: str, text: str) -> None:
+        """Write a text file at ``mav0/<relative_path>`` (a table geonav adds to a stream)."""
+        if self._tmp is None:
+            raise ValueError("add_text needs an open writer")
+        path = self._tmp / MAV / relative_path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
 
 
 def _write_rows(f: IO[str], t_ns: npt.NDArray[np.int64], values: npt.NDArray[np.float64]) -> None:

@@ -10,7 +10,8 @@ skipped instead, and `Flight.report` says how many.
 
 Samples are then read lazily: `iter_imu` in chunks, `frames` one image at a
 time, so a one-hour flight is never loaded at once. A real EuRoC folder (IMU
-only, or IMU + camera, no geonav.yaml) opens as it is.
+only, or IMU + camera, no geonav.yaml) opens as it is; so does a photo set (camera
+and GNSS, no IMU: `replay.flight.photos`).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy.typing as npt
 import yaml
 
 from factors.imu import ImuNoise
-from geonav.records import AltitudeBlock, CameraFrame, GroundTruth, ImuBlock
+from geonav.records import AltitudeBlock, CameraFrame, GnssBlock, GroundTruth, ImuBlock
 from replay.flight.format import (
     BARO,
     CAM,
@@ -174,9 +175,11 @@ class Flight:
             tolerant: Mark bad rows and frames and skip them instead of refusing the flight.
             limits: Validation bounds.
 
+        A flight with a camera and no imu0/ (a photo set) opens without an IMU.
+
         Raises:
             FlightLogError: A missing part or bad data (in tolerant mode only what cannot be
-                skipped: a missing IMU stream, unreadable YAML).
+                skipped: a missing IMU stream where there is no camera either, unreadable YAML).
         """
         root = Path(root)
         lim = limits or ValidationLimits()
@@ -185,21 +188,24 @@ class Flight:
             raise FlightLogError(f"{root}: expected a flight folder with {MAV}/ (EuRoC layout)")
         fl = cls(root, tolerant)
         rep = fl.report if tolerant else None
-        fl.imu_info = _read_imu_info(mav / IMU / "sensor.yaml")
-        fl._imu = scan_csv(mav / IMU / "data.csv", 6, IMU, rep, lim.max_imu_gap_s)
-        imu_t = fl._imu.t_ns
-        if len(imu_t) < 2:
-            raise FlightLogError(f"{fl._imu.path}: expected at least 2 IMU samples")
-        measured = 1e9 / float(np.median(np.diff(imu_t)))
-        if abs(measured / fl.imu_info.rate_hz - 1) > lim.imu_rate_tolerance:
-            raise FlightLogError(
-                f"{fl._imu.path}: measured IMU rate {measured:.1f} Hz is far from the "
-                f"rate_hz {fl.imu_info.rate_hz:g} that sensor.yaml declares"
-            )
+        imu_t0: int | None = None
+        if (mav / IMU).is_dir() or not (mav / CAM).is_dir():
+            fl.imu_info = _read_imu_info(mav / IMU / "sensor.yaml")
+            fl._imu = scan_csv(mav / IMU / "data.csv", 6, IMU, rep, lim.max_imu_gap_s)
+            imu_t = fl._imu.t_ns
+            if len(imu_t) < 2:
+                raise FlightLogError(f"{fl._imu.path}: expected at least 2 IMU samples")
+            measured = 1e9 / float(np.median(np.diff(imu_t)))
+            if abs(measured / fl.imu_info.rate_hz - 1) > lim.imu_rate_tolerance:
+                raise FlightLogError(
+                    f"{fl._imu.path}: measured IMU rate {measured:.1f} Hz is far from the "
+                    f"rate_hz {fl.imu_info.rate_hz:g} that sensor.yaml declares"
+                )
+            imu_t0 = int(imu_t[0])
         if (mav / META).is_file():
             fl.meta = _read_meta(mav / META)
         if (mav / CAM).is_dir():
-            fl._open_camera(mav / CAM, int(imu_t[0]), rep)
+            fl._open_camera(mav / CAM, imu_t0, rep)
         if (mav / BARO).is_dir():
             d = _load_yaml(mav / BARO / "sensor.yaml")
             p = mav / BARO / "sensor.yaml"
@@ -220,7 +226,7 @@ class Flight:
             logger.warning("%s: %s", root, rep)
         return fl
 
-    def _open_camera(self, cam_dir: Path, imu_t0: int, rep: ValidationReport | None) -> None:
+    def _open_camera(self, cam_dir: Path, imu_t0: int | None, rep: ValidationReport | None) -> None:
         self.camera_info, _ = read_camera_yaml(cam_dir / "sensor.yaml")
         w, h = self.camera_info.width_px, self.camera_info.height_px
         scan = scan_csv(cam_dir / "data.csv", 1, CAM, rep, None, text_column=True)
@@ -230,7 +236,7 @@ class Flight:
         ):
             img = cam_dir / "data" / name
             problem = None
-            if t < imu_t0:
+            if imu_t0 is not None and t < imu_t0:
                 problem = (
                     "before the IMU",
                     f"camera frame at {t} ns starts before the first IMU sample {imu_t0}",
@@ -262,6 +268,19 @@ class Flight:
         return self._cam is not None
 
     @property
+    def has_imu(self) -> bool:
+        """True when the flight has an IMU stream (a photo set has none)."""
+        return self._imu is not None
+
+    def _require_imu(self) -> CsvScan:
+        if self._imu is None:
+            raise FlightLogError(
+                f"{self.root}: this flight has no IMU stream ({MAV}/{IMU}); a photo set is "
+                "for geonav localize"
+            )
+        return self._imu
+
+    @property
     def has_ground_truth(self) -> bool:
         """True when the flight has state_groundtruth_estimate0."""
         return self._gt is not None
@@ -269,8 +288,7 @@ class Flight:
     @property
     def imu_t_ns(self) -> I64Array:
         """Times of the good IMU samples [ns]."""
-        assert self._imu is not None  # noqa: S101
-        return self._imu.t_ns
+        return self._require_imu().t_ns
 
     @property
     def camera_t_ns(self) -> I64Array:
@@ -279,8 +297,7 @@ class Flight:
 
     def iter_imu(self, chunk_rows: int = 20_000) -> Iterator[ImuBlock]:
         """Good IMU samples in chunks of at most `chunk_rows`, in time order."""
-        assert self._imu is not None  # noqa: S101
-        for t, v in iter_rows(self._imu, 6, chunk_rows):
+        for t, v in iter_rows(self._require_imu(), 6, chunk_rows):
             yield ImuBlock(t, np.ascontiguousarray(v[:, :3]), np.ascontiguousarray(v[:, 3:]))
 
     def read_imu(self) -> ImuBlock:
@@ -328,6 +345,16 @@ class Flight:
             v[:, 13:16].copy(),
         )
 
+    def read_gnss(self) -> GnssBlock | None:
+        """The GNSS reference track (gnss0), or None."""
+        p = self.root / MAV / GNSS / "data.csv"
+        if not p.is_file():
+            return None
+        scan = scan_csv(p, 8, GNSS, None, None)
+        parts = list(iter_rows(scan, 8, 1 << 30))
+        t, v = parts[0] if parts else (np.zeros(0, np.int64), np.zeros((0, 8)))
+        return GnssBlock(t, v[:, 0:3].copy(), v[:, 3:6].copy(), v[:, 6:8].copy())
+
     def frame(self, index: int) -> CameraFrame:
         """Camera frame `index` (of all listed frames), read now."""
         if self._cam is None:
@@ -362,15 +389,14 @@ class Flight:
 
     def summary(self) -> dict[str, Any]:
         """Streams, sample counts and time spans, for `geonav flight info`."""
-        t = self.imu_t_ns
-        out: dict[str, Any] = {
-            "root": str(self.root),
-            "imu": {
+        out: dict[str, Any] = {"root": str(self.root)}
+        if self._imu is not None:
+            t = self._imu.t_ns
+            out["imu"] = {
                 "samples": len(t),
                 "rate_hz": self.imu_info.rate_hz,
                 "duration_s": (int(t[-1]) - int(t[0])) / 1e9,
-            },
-        }
+            }
         if self._cam is not None:
             out["cam0"] = {"frames": len(self._cam.t_ns), "bad": len(self._cam_bad)}
         if self._alt is not None:

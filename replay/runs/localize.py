@@ -61,6 +61,7 @@ def localize_flight(
     out_dir: Path | str,
     method: str = "kernel",
     prior_tum: Path | str | None = None,
+    prior_sigma_m: float | None = None,
     config: LocalizerConfig | None = None,
     threads: int = 2,
     every: int = 1,
@@ -76,7 +77,10 @@ def localize_flight(
         flight_dir: Flight folder (EuRoC layout) with a camera stream.
         out_dir: Run folder to write (atomically).
         method: ``kernel`` (the paper's) or ``nid`` (the MI/NID baseline).
-        prior_tum: Centre windows on this track (TUM, world frame) instead of the truth.
+        prior_tum: Centre windows on this track (TUM, world frame) instead of the truth;
+            ``"gnss"``: on the flight's gnss0 track, placed on the map by its WGS84 position.
+        prior_sigma_m: The prior's horizontal standard deviation [m]: a coarse search of
+            +-3 sigma along the path before the window (None: the window alone).
         config: Localizer settings.
         threads: onnxruntime threads.
         every: Localize every n-th frame only.
@@ -92,6 +96,13 @@ def localize_flight(
         raise InputError(f"--method: expected one of {METHODS}, got {method!r}")
     if every < 1:
         raise InputError(f"--every: expected a positive integer, got {every}")
+    if prior_sigma_m is not None and not (math.isfinite(prior_sigma_m) and prior_sigma_m > 0):
+        raise InputError(
+            f"--prior-sigma: expected a positive number of metres, got {prior_sigma_m}"
+        )
+    search_half_m = None if prior_sigma_m is None else 3.0 * prior_sigma_m
+    if search_half_m is not None and method != "kernel":
+        raise InputError("--prior-sigma: only the kernel method has a coarse search")
     cfg = config or LocalizerConfig()
     flight = Flight.open(flight_dir, tolerant=tolerant)
     if not flight.has_camera:
@@ -101,7 +112,17 @@ def localize_flight(
         path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
         t_cam = flight.camera_t_ns
         index = np.arange(0, len(t_cam), every)[:max_frames]
-        if prior_tum is not None:
+        if prior_tum is not None and str(prior_tum) == "gnss":
+            gnss = flight.read_gnss()
+            if gnss is None or not len(gnss.t_ns):
+                raise InputError(f"{flight_dir}: --prior gnss: the flight has no GNSS (mav0/gnss0)")
+            if not refmap.ortho.world.is_geodetic:
+                raise InputError(f"{map_dir}: --prior gnss: the map has no CRS to place GNSS on")
+            lat_lon = gnss.lat_lon_alt[:, :2]
+            xy = refmap.ortho.world.world_from_lonlat(lat_lon[:, 1], lat_lon[:, 0])
+            stations = prior_stations(path, t_cam[index], gnss.t_ns, xy)
+            window_source = "prior:gnss"
+        elif prior_tum is not None:
             track_t, track_p, _ = read_tum(prior_tum)
             stations = prior_stations(path, t_cam[index], track_t, track_p[:, :2])
             window_source = f"prior:{prior_tum}"
@@ -127,7 +148,14 @@ def localize_flight(
             if frame.image_gray_u8 is None:
                 bad += 1
                 continue
-            fixes.append(loc.localize(frame.image_gray_u8, float(stations[k]), int(frame.t_ns)))
+            station = float(stations[k])
+            if search_half_m is None:
+                fixes.append(loc.localize(frame.image_gray_u8, station, int(frame.t_ns)))
+            else:
+                assert isinstance(loc, Localizer)  # noqa: S101  (checked above)
+                fixes.append(
+                    loc.localize(frame.image_gray_u8, station, int(frame.t_ns), search_half_m)
+                )
         run_info = {
             "kind": "localize",
             "method": method,

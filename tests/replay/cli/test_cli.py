@@ -12,16 +12,7 @@ import numpy as np
 import pytest
 
 from geonav.geo.ortho import Orthophoto
-
-
-def geonav(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "replay.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-        check=False,
-    )
+from tests.conftest import geonav
 
 
 @pytest.fixture(scope="module")

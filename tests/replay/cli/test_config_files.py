@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import tomllib
 from dataclasses import replace
 from pathlib import Path
@@ -16,24 +14,7 @@ from geonav.geo.ortho import Orthophoto
 from geonav.geo.path import PathPolyline
 from geonav.geo.waypoints import read_waypoints
 from geonav.world.build import write_world
-
-
-def geonav(*args: str | Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "replay.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-
-
-def _one_line_exit_2(res: subprocess.CompletedProcess[str], *words: str) -> None:
-    assert res.returncode == 2, res.stderr
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
-    assert lines[0].startswith("geonav: error: ")
-    for word in words:
-        assert word in lines[0], (word, lines[0])
+from tests.conftest import geonav, one_line_exit_2
 
 
 @pytest.fixture(scope="module")
@@ -215,13 +196,13 @@ def test_unknown_key_lists_the_valid_keys(tmp_path: Path) -> None:
     cfg.write_text("[localize.localizer]\nwindow = 3.0\n")
     res = geonav("localize", "--map", tmp_path / "m", "--flight", tmp_path / "f",
                  "--out", tmp_path / "run", "--config", cfg)  # fmt: skip
-    _one_line_exit_2(res, str(cfg), "localize.localizer.window", "top_k, window_half_m")
+    one_line_exit_2(res, str(cfg), "localize.localizer.window", "top_k, window_half_m")
     assert "reject_sigma_m" in res.stderr and "top_k" in res.stderr
 
 
-def test_missing_config_file_is_one_line_exit_2(tmp_path: Path) -> None:
+def test_missing_config_file_isone_line_exit_2(tmp_path: Path) -> None:
     res = geonav("map", "calibrate", tmp_path, "--config", tmp_path / "nope.toml")
-    _one_line_exit_2(res, "nope.toml", "no such config file")
+    one_line_exit_2(res, "nope.toml", "no such config file")
 
 
 def test_bad_flag_over_a_config_file_names_the_flag(tmp_path: Path) -> None:
@@ -229,11 +210,11 @@ def test_bad_flag_over_a_config_file_names_the_flag(tmp_path: Path) -> None:
     cfg.write_text("[localize.localizer]\nreject_sigma_m = 4.0\n")
     res = geonav("localize", "--map", tmp_path / "m", "--flight", tmp_path / "f",
                  "--out", tmp_path / "run", "--config", cfg, "--window", "-1")  # fmt: skip
-    _one_line_exit_2(res, "--window", "positive")
+    one_line_exit_2(res, "--window", "positive")
 
 
 def test_map_train_preset_from_a_file_must_be_a_preset(tmp_path: Path) -> None:
     cfg = tmp_path / "t.toml"
     cfg.write_text('[map.train]\npreset = "huge"\n')
     res = geonav("map", "train", tmp_path / "m", "--config", cfg)
-    _one_line_exit_2(res, str(cfg), "map.train.preset", "'cpu'")
+    one_line_exit_2(res, str(cfg), "map.train.preset", "'cpu'")

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +13,7 @@ from replay.flight.format import AltitudeInfo, FlightMeta, FlightWriter, ImuInfo
 from replay.flight.tum import read_tum
 from replay.runs.nav_fixes import nav_fixes
 from replay.sim.flight import quat_wxyz_from_R
+from tests.conftest import geonav
 from tests.replay.runs.contract import METRIC_KEYS
 
 T0 = 1_403_636_579_758_555_392  # a EuRoC-like epoch [ns]
@@ -77,15 +76,6 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, float]
     fixes = root / "fixes.csv"
     fixes.write_text("\n".join(lines) + "\n")
     return root / "flight", fixes, float(np.sqrt(2.0) * FIX_SIGMA_M)
-
-
-def geonav(*args: str | Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "replay.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
 
 
 def test_nav_fixes_writes_the_run_folder(flight: tuple[Path, Path, float], tmp_path: Path) -> None:

@@ -1,0 +1,184 @@
+"""`geonav localize --prior gnss` on a photo set: photos rendered through a real lens at known
+poses over an orthophoto, their GPS off by a known amount, localized back."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from geonav.geo.ortho import Orthophoto, write_geotiff
+from geonav.imaging.live_camera import LiveCamera
+from geonav.imaging.live_render import LiveRenderer
+from tests.conftest import geonav, textured
+from tests.replay.flight.test_photos import write_photo
+
+X0, Y0 = 580000.0, 6697000.0
+"""Top-left corner of the orthophoto (EPSG:32634), 150 m x 105 m at 0.15 m/px."""
+GPS_ERROR_EN_M = (1.2, -0.8)
+"""What every photo's GPS is off by, east and north [m]."""
+LENS = LiveCamera(480, 270, (260.0, 260.0, 239.5, 134.5))
+"""A photo camera (85 deg across), not the map's."""
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, tuple[float, ...]]]:
+    """A PCA map along a 40 m path, five photos (one image stored turned by 180 deg, one
+    without GPS, one off the map), imported and localized; the photos' true poses."""
+    d = tmp_path_factory.mktemp("photos")
+    ortho = d / "t.tif"
+    write_geotiff(ortho, textured(700, 1000, seed=7), "EPSG:32634", (0.15, 0, X0, 0, -0.15, Y0))
+    path = d / "path.csv"
+    path.write_text(f"x,y\n{X0 + 50},{Y0 - 52}\n{X0 + 90},{Y0 - 52}\n")
+    map_dir = d / "map"
+    res = geonav("map", "build", "--ortho", ortho, "--path", path, "--out", map_dir,
+                 "--lateral", "2", "--hfov", "60", "-q")  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    res = geonav("map", "train", map_dir, "--encoder", "pca", "--calibration-views", "0", "-q")
+    assert res.returncode == 0, res.stderr
+    with Orthophoto.open(ortho) as o:
+        world = o.world
+        x0, y = world.world_from_crs([X0 + 50, Y0 - 52])[0]
+        renderer = LiveRenderer(o, LENS, altitude_m=40.0)
+        # name: (x, y, bearing of the image's up [deg, cw from north], gimbal yaw written)
+        truth = {
+            "p1.jpg": (x0 + 10.0, y + 0.7, 88.0, 90.0),
+            "p2.jpg": (x0 + 20.0, y - 0.5, 93.0, 90.0),
+            "p3.jpg": (x0 + 30.0, y + 0.3, 270.0, 90.0),  # stored upside down
+            "p4.jpg": (x0 + 25.0, y, 90.0, 90.0),  # no GPS
+            "p5.jpg": (x0 + 20.0, y + 30.0, 90.0, 90.0),  # 30 m off the corridor
+        }
+        photos = d / "src"
+        photos.mkdir()
+        for k, (name, (x, yy, bearing, gimbal)) in enumerate(truth.items()):
+            img = renderer.render((x, yy, math.radians(90.0 - bearing)), 40.0)
+            gps = world.lonlat_from_world([x + GPS_ERROR_EN_M[0], yy + GPS_ERROR_EN_M[1]])[0]
+            lat_lon = None if name == "p4.jpg" else (float(gps[1]), float(gps[0]))
+            write_photo(photos / name, img, lat_lon, when=f"2020:01:02 03:04:{10 + k:02d}",
+                        yaw=gimbal, focal_35mm=None)  # fmt: skip
+    cal = d / "cal.yaml"
+    fu, fv, cu, cv = LENS.intrinsics
+    cal.write_text(f"resolution: [480, 270]\nintrinsics: [{fu}, {fv}, {cu}, {cv}]\n"
+                   "distortion_model: none\ndistortion_coefficients: []\n")  # fmt: skip
+    flight = d / "flight"
+    res = geonav("import", "photos", photos, "--camera", cal, "--out", flight, "-q")
+    assert res.returncode == 0, res.stderr
+    out = d / "run"
+    res = geonav("localize", "--map", map_dir, "--flight", flight, "--prior", "gnss",
+                 "--prior-sigma", "1.5", "--out", out, "-q")  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    with Orthophoto.open(ortho) as o:
+        lonlat = {n: tuple(o.world.lonlat_from_world(v[:2])[0]) for n, v in truth.items()}
+    return out, {n: (*lonlat[n], *truth[n]) for n in truth}
+
+
+def test_each_photo_is_localized_or_has_a_status(
+    run: tuple[Path, dict[str, tuple[float, ...]]],
+) -> None:
+    out, truth = run
+    with (out / "photos.csv").open() as f:
+        rows = {r["file"]: r for r in csv.DictReader(f)}
+    assert list(rows["p1.jpg"]) == [
+        "file", "lat_deg", "lon_deg", "std_east_m", "std_north_m", "yaw_deg", "status"
+    ]  # fmt: skip
+    assert rows["p4.jpg"]["status"] == "no_gnss" and rows["p4.jpg"]["lat_deg"] == ""
+    assert rows["p5.jpg"]["status"] == "outside_map"
+    m_per_deg_lat = 111_200.0
+    for name in ("p1.jpg", "p2.jpg", "p3.jpg"):
+        r = rows[name]
+        assert r["status"] == "ok", (name, r)
+        lon, lat, _, _, bearing, _ = truth[name]
+        de = (float(r["lon_deg"]) - lon) * m_per_deg_lat * math.cos(math.radians(lat))
+        dn = (float(r["lat_deg"]) - lat) * m_per_deg_lat
+        assert math.hypot(de, dn) < 0.5, (name, de, dn)
+        dyaw = (float(r["yaw_deg"]) - bearing + 180.0) % 360.0 - 180.0
+        assert abs(dyaw) < 2.0, (name, r["yaw_deg"], bearing)
+        assert 0 < float(r["std_east_m"]) < 2.0 and 0 < float(r["std_north_m"]) < 2.0
+
+
+def test_geojson_has_the_offsets_from_gps_and_the_gimbal(
+    run: tuple[Path, dict[str, tuple[float, ...]]],
+) -> None:
+    out, _ = run
+    feats = {
+        f["properties"]["file"]: f
+        for f in json.loads((out / "photos.geojson").read_text())["features"]
+    }
+    assert feats["p4.jpg"]["geometry"] is None
+    for name in ("p1.jpg", "p2.jpg"):
+        p = feats[name]["properties"]
+        # The fix is at the truth: its offset from the GPS is minus the GPS error.
+        assert p["offset_east_m"] == pytest.approx(-GPS_ERROR_EN_M[0], abs=0.5)
+        assert p["offset_north_m"] == pytest.approx(-GPS_ERROR_EN_M[1], abs=0.5)
+        assert p["image_turn_deg"] == 0.0
+    p3 = feats["p3.jpg"]["properties"]
+    assert p3["image_turn_deg"] == 180.0
+    assert abs(abs(p3["yaw_minus_gimbal_deg"]) - 180.0) < 2.0
+    # WGS84, independently of the map's frames: p1 is 60 m east, 52 m south of the corner.
+    import pyproj
+
+    lon, lat = feats["p1.jpg"]["geometry"]["coordinates"]
+    to_utm = pyproj.Transformer.from_crs("EPSG:4326", "EPSG:32634", always_xy=True)
+    e, n = to_utm.transform(lon, lat)
+    assert (e - X0, n - Y0) == (pytest.approx(60.0, abs=0.5), pytest.approx(-51.3, abs=0.5))
+
+
+def test_a_flight_that_is_not_a_photo_set_is_one_line_exit_2(
+    run: tuple[Path, dict[str, tuple[float, ...]]], tmp_path: Path
+) -> None:
+    out, _ = run
+    info = json.loads((out / "run.json").read_text())
+    res = geonav("localize", "--map", info["map"], "--flight", tmp_path, "--prior", "gnss",
+                 "--out", tmp_path / "r")  # fmt: skip
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "mav0" in res.stderr and not (tmp_path / "r").exists()
+
+
+def test_prior_gnss_centres_the_windows_of_any_flight_on_its_gps(
+    run: tuple[Path, dict[str, tuple[float, ...]]], tmp_path: Path
+) -> None:
+    """A flight in the map's own camera with a GNSS track (no photos.csv): `--prior gnss`
+    centres each frame's window on its GPS, placed on the map through WGS84."""
+    import shutil
+
+    from geonav.imaging.camera import NadirCamera
+    from geonav.imaging.render import Renderer
+
+    out, truth = run
+    map_dir = Path(json.loads((out / "run.json").read_text())["map"])
+    manifest = json.loads((map_dir / "manifest.json").read_text())
+    cam = NadirCamera(320, 160, manifest["camera"]["hfov_deg"])
+    src = tmp_path / "src"
+    src.mkdir()
+    with Orthophoto.open(manifest["ortho"]["path"]) as o:
+        render = Renderer(o, cam, 40.0)
+        for k, name in enumerate(("p1.jpg", "p2.jpg")):
+            _, _, x, y, bearing, _ = truth[name]
+            img = render.render((x, y, math.radians(90.0 - bearing)), altitude_m=40.0)
+            gps = o.world.lonlat_from_world([x + GPS_ERROR_EN_M[0], y + GPS_ERROR_EN_M[1]])[0]
+            write_photo(src / name.replace(".jpg", ".png"), img, (float(gps[1]), float(gps[0])),
+                        when=f"2020:01:02 03:05:{10 + k:02d}", focal_35mm=None)  # fmt: skip
+    cal = tmp_path / "cal.yaml"
+    f = cam.fx_px
+    cal.write_text(f"resolution: [320, 160]\nintrinsics: [{f}, {f}, 159.5, 79.5]\n"
+                   "distortion_model: none\ndistortion_coefficients: []\n")  # fmt: skip
+    flight = tmp_path / "flight"
+    res = geonav("import", "photos", src, "--camera", cal, "--out", flight, "-q")
+    assert res.returncode == 0, res.stderr
+    (flight / "mav0" / "cam0" / "photos.csv").unlink()  # a plain flight with a GNSS track
+    far = tmp_path / "far"
+    res = geonav("localize", "--map", map_dir, "--flight", flight, "--prior", "gnss",
+                 "--prior-sigma", "1.5", "--out", far, "-q")  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    with (far / "fixes.csv").open() as fh:
+        fixes = list(csv.DictReader(fh))
+    assert len(fixes) == 2
+    with Orthophoto.open(manifest["ortho"]["path"]) as o:
+        for fx, name in zip(fixes, ("p1.jpg", "p2.jpg"), strict=True):
+            _, _, x, y, _, _ = truth[name]
+            assert math.hypot(float(fx["x_m"]) - x, float(fx["y_m"]) - y) < 0.5, (name, fx)
+    assert json.loads((far / "run.json").read_text())["window_source"] == "prior:gnss"
+    shutil.rmtree(far)
