@@ -12,7 +12,8 @@ the station of its GNSS position. The run folder gets
 - ``frames.jsonl`` (the `LocalizerFix` of every photo that reached the localizer) and
   ``run.json``.
 
-A photo that cannot be localized gets a status, never an exception: `no_gnss` (no GPS
+A photo that cannot be localized gets a status, never an exception (a set where no photo
+reaches the localizer is an `InputError` naming what each was): `no_gnss` (no GPS
 fix), `no_altitude` (no height above take-off), `not_nadir` (the gimbal more than
 `NADIR_TOLERANCE_DEG` off straight down), `outside_map` (its GNSS is more than one sigma
 outside the map's corridor: most likely it was taken off the map), `not_covered` (no turn
@@ -26,6 +27,7 @@ import csv
 import json
 import logging
 import math
+from collections import Counter
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -155,6 +157,13 @@ def localize_photos(
             row["status"] = fix.status.value
             if fix.accepted:
                 _fill(row, fix, turn, world, gnss_xy)
+        if not fixes:
+            counts = Counter(r["status"] for r in rows)
+            raise InputError(
+                f"{flight_dir}: no photo can be localized on {map_dir} ("
+                + ", ".join(f"{n} {status}" for status, n in sorted(counts.items()))
+                + ")"
+            )
         info = {
             "kind": "localize_photos",
             "map": str(Path(map_dir).resolve()),

@@ -13,7 +13,7 @@ import pytest
 from geonav.geo.ortho import Orthophoto, write_geotiff
 from geonav.imaging.live_camera import LiveCamera
 from geonav.imaging.live_render import LiveRenderer
-from tests.conftest import geonav, textured
+from tests.conftest import geonav, one_line_exit_2, textured
 from tests.replay.flight.test_photos import write_photo
 
 X0, Y0 = 580000.0, 6697000.0
@@ -182,3 +182,23 @@ def test_prior_gnss_centres_the_windows_of_any_flight_on_its_gps(
             assert math.hypot(float(fx["x_m"]) - x, float(fx["y_m"]) - y) < 0.5, (name, fx)
     assert json.loads((far / "run.json").read_text())["window_source"] == "prior:gnss"
     shutil.rmtree(far)
+
+
+def test_a_photo_set_wholly_off_the_map_is_one_line_exit_2(
+    run: tuple[Path, dict[str, tuple[float, ...]]], tmp_path: Path
+) -> None:
+    import shutil
+
+    out, _ = run
+    info = json.loads((out / "run.json").read_text())
+    d = Path(info["flight"]).parent
+    src = tmp_path / "src"
+    src.mkdir()
+    shutil.copy(d / "src" / "p5.jpg", src / "p5.jpg")  # 30 m off the map's corridor
+    flight = tmp_path / "flight"
+    res = geonav("import", "photos", src, "--camera", d / "cal.yaml", "--out", flight, "-q")
+    assert res.returncode == 0, res.stderr
+    res = geonav("localize", "--map", info["map"], "--flight", flight, "--prior", "gnss",
+                 "--out", tmp_path / "r")  # fmt: skip
+    one_line_exit_2(res, "no photo can be localized", "(1 outside_map)")
+    assert not (tmp_path / "r").exists()
