@@ -91,24 +91,35 @@ class LiveRenderer:
 
         A gimbal keeps the camera level whatever `pitch` and `roll` are.
         """
+        return self.render_masked(world_xyyaw, altitude_m, pitch, roll)[0]
+
+    def render_masked(
+        self, world_xyyaw: npt.ArrayLike, altitude_m: float, pitch: float = 0.0, roll: float = 0.0
+    ) -> tuple[U8Array, npt.NDArray[np.bool_]]:
+        """`render`, and which live pixels are not off the orthophoto.
+
+        Pixels not rendered by design (rays beyond `max_off_nadir_deg`) count as on it.
+        """
         x, y, yaw = (float(v) for v in np.asarray(world_xyyaw, dtype=np.float64).ravel())
         live = self.live
         if live.mount == "gimbal":
             pitch = roll = 0.0
         # The camera centre: the body moved by the lever arm.
         centre = live.world_T_cam(np.array([x, y, altitude_m]), yaw, pitch, roll)[:3, 3]
-        wide = self.renderer.render((centre[0], centre[1], yaw), altitude_m=float(centre[2]))
+        wide, valid = self.renderer.render_masked(
+            (centre[0], centre[1], yaw), altitude_m=float(centre[2])
+        )
         xy, ok = self._level_xy(pitch, roll)
         k = self.virtual.K
         shape = (live.height_px, live.width_px)
-        map_x = np.where(ok, k[0, 0] * xy[:, 0] + k[0, 2], -1.0).reshape(shape)
-        map_y = np.where(ok, k[1, 1] * xy[:, 1] + k[1, 2], -1.0).reshape(shape)
+        map_x = np.where(ok, k[0, 0] * xy[:, 0] + k[0, 2], -1.0).reshape(shape).astype(np.float32)
+        map_y = np.where(ok, k[1, 1] * xy[:, 1] + k[1, 2], -1.0).reshape(shape).astype(np.float32)
         view: U8Array = cv2.remap(  # type: ignore[assignment]
-            wide,
-            map_x.astype(np.float32),
-            map_y.astype(np.float32),
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=0,
+            wide, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
         )
-        return view
+        seen = cv2.remap(
+            valid.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_CONSTANT, borderValue=0,
+        )  # fmt: skip
+        on_map = (seen > 0) | ~ok.reshape(shape)
+        return view, on_map

@@ -291,6 +291,9 @@ def _write(
         )
         ct = cam_t_ns / 1e9
         pos, yaw = traj.world_t_body(ct), traj.yaw(ct)
+        seen_by = (
+            "" if camera is None else f" (the {camera.width_px}x{camera.height_px} camera's view)"
+        )
         for i in tqdm(
             range(len(cam_t_ns)),
             desc="render frames",
@@ -301,16 +304,17 @@ def _write(
             if live_renderer is not None:
                 r = traj.world_R_body(ct[i : i + 1])[0]
                 pitch, roll = -math.asin(max(-1.0, min(1.0, r[2, 0]))), math.atan2(r[2, 1], r[2, 2])
-                view = live_renderer.render((pos[i, 0], pos[i, 1], yaw[i]), pos[i, 2], pitch, roll)
-                w.add_frame(int(cam_t_ns[i]), apply_sensor(view, effects, rng))
-                continue
-            view, valid = renderer.render_masked(
-                (pos[i, 0], pos[i, 1], yaw[i]), altitude_m=float(pos[i, 2])
-            )
+                view, valid = live_renderer.render_masked(
+                    (pos[i, 0], pos[i, 1], yaw[i]), pos[i, 2], pitch, roll
+                )
+            else:
+                view, valid = renderer.render_masked(
+                    (pos[i, 0], pos[i, 1], yaw[i]), altitude_m=float(pos[i, 2])
+                )
             if not valid.all():
                 raise InputError(
                     f"{refmap.root}: the simulated flight leaves the orthophoto "
-                    f"at t = {ct[i]:.1f} s"
+                    f"at t = {ct[i]:.1f} s{seen_by}"
                 )
             w.add_frame(int(cam_t_ns[i]), apply_sensor(view, effects, rng))
     logger.info(

@@ -258,3 +258,22 @@ def test_cli_hand_held_start_mount_and_biases_are_what_the_flight_holds(
         check=False,
     )
     assert bad.returncode == 2 and "IMU mount" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_a_camera_that_sees_past_the_orthophoto_is_refused(
+    world_map: tuple[Path, Path], tmp_path: Path
+) -> None:
+    # 160 deg across: 450 m of ground at 40 m, wider than the 260 m world. The map's own
+    # views stay on it, so only the live camera's view can leave it.
+    from geonav.errors import InputError
+    from geonav.imaging.live_camera import LiveCamera
+
+    map_dir, _ = world_map
+    wide = LiveCamera(640, 360, (56.4, 56.4, 319.5, 179.5))
+    with pytest.raises(InputError, match=r"leaves the orthophoto at t = 0\.0 s.*640x360"):
+        simulate_flight(map_dir, tmp_path / "f", _cfg(), camera=wide)
+    assert not (tmp_path / "f").exists()
+    # The same lens narrowed to 60 deg stays on it.
+    narrow = LiveCamera(640, 360, (554.3, 554.3, 319.5, 179.5))
+    out = simulate_flight(map_dir, tmp_path / "g", _cfg(), camera=narrow)
+    assert Flight.open(out).camera_info is not None
