@@ -41,8 +41,9 @@ from geonav.geo.path import PathPolyline
 from geonav.nav.config import ONLINE_BACKENDS, FuseConfig
 from geonav.nav.fix_stream import fuse_fixes
 from geonav.records import AltitudeBlock, FixTable, ImuBlock
+from replay.sim.fix_flight import FixFlight, fix_flight
 from replay.sim.handheld import HandHeldStart, imu_rotation
-from replay.sim.imu import IMU_PRESETS, in_imu_frame, simulate_imu
+from replay.sim.imu import IMU_PRESETS
 from replay.sim.trajectory import Trajectory, TrajectoryConfig
 
 CORNERS_XY = [[0.0, 0.0], [200.0, 0.0], [200.0, 130.0]]
@@ -50,8 +51,8 @@ FIX_SIGMA_M = 0.1
 GAP_S = 10.0
 
 
-def flight(seed: int, args: argparse.Namespace) -> dict[str, Any]:
-    """One seed's simulated flight: the motion, the sensor streams and the gaps."""
+def flight(seed: int, args: argparse.Namespace) -> tuple[FixFlight, list[float]]:
+    """One seed's simulated flight (the motion, the sensor streams) and its gaps' starts."""
     traj = Trajectory.along(
         PathPolyline.from_world_xy(CORNERS_XY), TrajectoryConfig(seed=seed, altitude_m=40.0)
     )
@@ -61,11 +62,6 @@ def flight(seed: int, args: argparse.Namespace) -> dict[str, Any]:
         gyro_bias_init_radps=args.gyro_bias,
         accel_bias_init_mps2=args.accel_bias,
     )
-    body_R_imu = imu_rotation(args.imu_mount)
-    imu = in_imu_frame(simulate_imu(motion, 200.0, spec, seed=seed), body_R_imu)
-    body_T_imu = np.eye(4)
-    body_T_imu[:3, :3] = body_R_imu
-    rng = np.random.default_rng(seed + 200)
     t_fix_s = np.arange(1.0, motion.t1_s, 1.0)
     # three 10 s gaps, spread over the flight after the hand-held start
     flight_s = motion.t1_s - args.hand_held
@@ -73,34 +69,19 @@ def flight(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     held = np.zeros(len(t_fix_s), bool)
     for a in gap_starts:
         held |= (t_fix_s > a) & (t_fix_s < a + GAP_S)
-    t_fix_s = t_fix_s[~held]
-    t_fix = np.round(t_fix_s * 1e9).astype(np.int64)
-    xy = motion.world_t_body(t_fix_s)[:, :2] + rng.normal(0, FIX_SIGMA_M, (len(t_fix), 2))
-    t_alt = np.arange(0, int(motion.t1_s * 1e9), 40_000_000, dtype=np.int64)
-    noise = spec.noise()
-    return {
-        "motion": motion,
-        "imu": ImuBlock(imu.t_ns, imu.gyro_radps, imu.accel_mps2),
-        "fixes": FixTable.from_xy(t_fix, xy, FIX_SIGMA_M),
-        "altitude": AltitudeBlock(
-            t_alt, motion.world_t_body(t_alt * 1e-9)[:, 2] + rng.normal(0, 0.3, len(t_alt))
-        ),
-        "noise": noise,
-        "body_T_imu": body_T_imu,
-        "gap_starts_s": gap_starts,
-        "bias_gyro_radps": imu.bias_gyro_radps,
-        "bias_accel_mps2": imu.bias_accel_mps2,
-    }
+    f = fix_flight(motion, spec, t_fix_s[~held], FIX_SIGMA_M, seed, seed + 200,
+                   body_R_imu=imu_rotation(args.imu_mount))  # fmt: skip
+    return f, gap_starts
 
 
 def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     """One flight, fused online and offline."""
-    f = flight(seed, args)
-    motion, gap_starts = f["motion"], f["gap_starts_s"]
+    f, gap_starts = flight(seed, args)
+    motion = f.motion
     out: dict[str, Any] = {
         "seed": seed,
-        "true_gyro_bias_radps": float(np.linalg.norm(f["bias_gyro_radps"][0])),
-        "true_accel_bias_mps2": float(np.linalg.norm(f["bias_accel_mps2"][0])),
+        "true_gyro_bias_radps": float(np.linalg.norm(f.bias_gyro_radps[0])),
+        "true_accel_bias_mps2": float(np.linalg.norm(f.bias_accel_mps2[0])),
     }
     config = FuseConfig(online_backend=args.backend, startup_hold_s=args.startup_hold_s)
     for mode in args.modes.split(","):
@@ -108,13 +89,13 @@ def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
         signal.alarm(args.limit_s)
         try:
             res = fuse_fixes(
-                f["imu"],
-                f["fixes"],
-                f["altitude"],
-                f["noise"],
+                f.imu,
+                f.fixes,
+                f.altitude,
+                f.noise,
                 mode=mode,
                 config=config,
-                body_T_imu=f["body_T_imu"],
+                body_T_imu=f.body_T_imu,
             )
         except Exception as exc:  # a figure: how it fails
             out[mode] = {"started": False, "error": f"{type(exc).__name__}: {exc}"[:300]}
@@ -155,14 +136,14 @@ def one_seed(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
-def causal_batch_error(f: dict[str, Any], t_end_s: float, config: FuseConfig) -> float:
+def causal_batch_error(f: FixFlight, t_end_s: float, config: FuseConfig) -> float:
     """Horizontal error at `t_end_s` of the batch solution of the log cut there.
 
     Every measurement up to that time, none after: the best a causal estimator can do
     under the same models, the floor of an online estimate's error at that time.
     """
     t_end_ns = round(t_end_s * 1e9) + 1
-    imu, fixes, alt = f["imu"], f["fixes"], f["altitude"]
+    imu, fixes, alt = f.imu, f.fixes, f.altitude
     keep, keep_fix, keep_alt = imu.t_ns <= t_end_ns, fixes.t_ns <= t_end_ns, alt.t_ns <= t_end_ns
     res = fuse_fixes(
         ImuBlock(imu.t_ns[keep], imu.gyro_radps[keep], imu.accel_mps2[keep]),
@@ -172,13 +153,13 @@ def causal_batch_error(f: dict[str, Any], t_end_s: float, config: FuseConfig) ->
             FIX_SIGMA_M,
         ),
         AltitudeBlock(alt.t_ns[keep_alt], alt.altitude_m[keep_alt]),
-        f["noise"],
+        f.noise,
         mode="offline",
         config=config,
-        body_T_imu=f["body_T_imu"],
+        body_T_imu=f.body_T_imu,
     )
     k = int(np.argmin(np.abs(res.t_ns * 1e-9 - t_end_s)))
-    truth = f["motion"].world_t_body(np.array([res.t_ns[k] * 1e-9]))[0, :2]
+    truth = f.motion.world_t_body(np.array([res.t_ns[k] * 1e-9]))[0, :2]
     return float(np.hypot(*(res.world_T_body[k, :2, 3] - truth)))
 
 

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, replace
-from typing import Any
+from dataclasses import replace
 
 import numpy as np
 import numpy.typing as npt
 import pytest
 
-from factors.imu import ImuNoise
 from factors.kernel_pose import chi2_quantile
 from geonav.nav.config import FuseConfig
 from geonav.nav.fix_stream import fuse_fixes
@@ -23,6 +21,7 @@ from replay.flight.kitti import (
     kitti_noise,
     load_kitti,
 )
+from replay.sim.fix_flight import FixFlight, fix_flight
 
 logger = logging.getLogger(__name__)
 
@@ -34,14 +33,7 @@ FloatArray = npt.NDArray[np.float64]
 CHI2_2DOF_3SIGMA = chi2_quantile(0.9973, 2)
 
 
-@dataclass
-class SimFlight:
-    traj: Any
-    imu: ImuBlock
-    altitude: Any
-    noise: ImuNoise
-    fixes: FixTable
-    fix_rmse_m: float
+SimFlight = FixFlight
 
 
 @pytest.fixture(scope="module")
@@ -49,35 +41,19 @@ def sim() -> SimFlight:
     """90 s along an L-shaped path (hover, ramp, cruise 5 m/s, a 90 deg turn), ADIS16448
     IMU at 200 Hz, barometer at 25 Hz (0.3 m), fixes at 10 Hz with sigma 1 m."""
     from geonav.geo.path import PathPolyline
-    from geonav.records import AltitudeBlock
-    from replay.sim.imu import IMU_PRESETS, simulate_imu
+    from replay.sim.imu import IMU_PRESETS
     from replay.sim.trajectory import Trajectory, TrajectoryConfig
 
     traj = Trajectory.along(
         PathPolyline.from_world_xy(CORNERS_XY), TrajectoryConfig(duration_s=90.0)
     )
-    spec = IMU_PRESETS["adis16448"]
-    samples = simulate_imu(traj, 200.0, spec, seed=1)
-    rng = np.random.default_rng(7)
     t_fix = np.arange(0, int(traj.t1_s * 1e9), 100_000_000, dtype=np.int64)
-    truth = traj.world_t_body(t_fix * 1e-9)[:, :2]
-    measured = truth + rng.normal(0, 1.0, truth.shape)
-    t_alt = np.arange(0, int(traj.t1_s * 1e9), 40_000_000, dtype=np.int64)
-    alt = traj.world_t_body(t_alt * 1e-9)[:, 2] + rng.normal(0, 0.3, len(t_alt))
-    noise = spec.noise()
-    return SimFlight(
-        traj,
-        ImuBlock(samples.t_ns, samples.gyro_radps, samples.accel_mps2),
-        AltitudeBlock(t_alt, alt),
-        noise,
-        FixTable.from_xy(t_fix, measured, 1.0),
-        float(np.sqrt(np.mean(np.sum((measured - truth) ** 2, axis=1)))),
-    )
+    return fix_flight(traj, IMU_PRESETS["adis16448"], t_fix * 1e-9, 1.0, imu_seed=1, noise_seed=7)
 
 
 def horizontal_errors(sim: SimFlight, res: FusionResult) -> tuple[np.ndarray, np.ndarray]:
     """Estimate minus truth (K, 2) [m] and the NEES of each keyframe (K,)."""
-    err = res.world_t_body[:, :2] - sim.traj.world_t_body(res.t_ns * 1e-9)[:, :2]
+    err = res.world_t_body[:, :2] - sim.motion.world_t_body(res.t_ns * 1e-9)[:, :2]
     nees = np.einsum("ni,nij,nj->n", err, np.linalg.inv(res.cov_enu_m2[:, :2, :2]), err)
     return err, nees
 
@@ -93,10 +69,10 @@ def test_keyframes_at_fixes_and_evenly_through_gaps_to_the_imu_end(sim: SimFligh
     # each fix is a keyframe; the 0.9 s gap gets 4 evenly spaced IMU-only keyframes (0.18 s
     # apart) and the 0.45 s after the last fix 2 (0.15 s apart), the last at the IMU's end.
     fix_t = np.array([1_000, 1_100, 2_000, 2_050], np.int64) * 1_000_000
-    fixes = FixTable.from_xy(fix_t, sim.traj.world_t_body(fix_t * 1e-9)[:, :2], 1.0)
+    fixes = FixTable.from_xy(fix_t, sim.motion.world_t_body(fix_t * 1e-9)[:, :2], 1.0)
     upto = sim.imu.t_ns <= 2_500_000_000
     imu = ImuBlock(sim.imu.t_ns[upto], sim.imu.gyro_radps[upto], sim.imu.accel_mps2[upto])
-    fixes_yaw = replace(fixes, yaw_rad=sim.traj.yaw(fix_t * 1e-9), std_yaw_rad=np.full(4, 0.1))
+    fixes_yaw = replace(fixes, yaw_rad=sim.motion.yaw(fix_t * 1e-9), std_yaw_rad=np.full(4, 0.1))
     res = fuse_fixes(imu, fixes_yaw, None, sim.noise)
     gap = [1_100 + 180 * i for i in range(1, 5)]
     tail = [2_050 + 150 * i for i in range(1, 4)]
@@ -115,11 +91,11 @@ def test_fused_error_is_below_the_fixes_own(sim: SimFlight) -> None:
     assert 1.0 < nees.mean() < 3.0  # 2 dof: consistent
     # Started without a heading: found from the IMU and the fixes during the ramp.
     assert res.alignment.method == "imu_motion" and res.alignment.static
-    yaw0 = sim.traj.yaw(np.array([res.alignment.t_ns * 1e-9]))[0]
+    yaw0 = sim.motion.yaw(np.array([res.alignment.t_ns * 1e-9]))[0]
     a = res.alignment.world_R_body
     yaw_err = math.atan2(a[1, 0], a[0, 0]) - yaw0
     assert abs(yaw_err) < 3 * res.alignment.yaw_sigma
-    z_err = res.world_t_body[:, 2] - sim.traj.world_t_body(res.t_ns * 1e-9)[:, 2]
+    z_err = res.world_t_body[:, 2] - sim.motion.world_t_body(res.t_ns * 1e-9)[:, 2]
     assert np.sqrt(np.mean(z_err**2)) < 0.2  # barometer 0.3 m per sample
     assert res.fix_accepted[res.fix_index >= 0].mean() > 0.99
     # 10 Hz fixes: a keyframe at each, none between; one more at the end of the IMU.
@@ -156,7 +132,7 @@ def test_fix_yaw_starts_at_once_and_outliers_are_gated(sim: SimFlight) -> None:
     keep = sim.fixes.t_ns < t_end
     t = sim.fixes.t_ns[keep]
     xy = np.column_stack([sim.fixes.x_m, sim.fixes.y_m])[keep].copy()
-    yaw = sim.traj.yaw(t * 1e-9) + np.random.default_rng(3).normal(0, 0.02, len(t))
+    yaw = sim.motion.yaw(t * 1e-9) + np.random.default_rng(3).normal(0, 0.02, len(t))
     xy[150] += [30.0, -20.0]  # one wild fix at 15 s
     fixes = FixTable.from_xy(t, xy, 1.0, yaw_rad=yaw, std_yaw_rad=0.02)
     imu = ImuBlock(
@@ -168,7 +144,7 @@ def test_fix_yaw_starts_at_once_and_outliers_are_gated(sim: SimFlight) -> None:
     assert res.gate_d2[res.fix_index == 150][0] > 100
     err, _ = horizontal_errors(sim, res)
     assert np.abs(err).max() < 1.5
-    yaw_err = np.angle(np.exp(1j * (res.yaw - sim.traj.yaw(res.t_ns * 1e-9))))
+    yaw_err = np.angle(np.exp(1j * (res.yaw - sim.motion.yaw(res.t_ns * 1e-9))))
     assert np.degrees(np.sqrt(np.mean(yaw_err**2))) < 1.0
 
 
@@ -183,10 +159,10 @@ def test_headings_erring_with_the_altitude_are_coupled_to_z(sim: SimFlight) -> N
     keep = sim.fixes.t_ns < t_end
     t = sim.fixes.t_ns[keep]
     xy = np.column_stack([sim.fixes.x_m, sim.fixes.y_m])[keep]
-    z_true = sim.traj.world_t_body(t * 1e-9)[:, 2]
+    z_true = sim.motion.world_t_body(t * 1e-9)[:, 2]
     dz = 0.3 + 0.4 * np.sin(2 * np.pi * t * 1e-9 / 40.0)
     rng = np.random.default_rng(5)
-    yaw = sim.traj.yaw(t * 1e-9) + k * dz + rng.normal(0, sigma, len(t))
+    yaw = sim.motion.yaw(t * 1e-9) + k * dz + rng.normal(0, sigma, len(t))
     imu = ImuBlock(
         *(a[sim.imu.t_ns <= t_end] for a in (sim.imu.t_ns, sim.imu.gyro_radps, sim.imu.accel_mps2))
     )
@@ -201,7 +177,7 @@ def test_headings_erring_with_the_altitude_are_coupled_to_z(sim: SimFlight) -> N
             )  # fmt: skip
         res = fuse_fixes(imu, fixes, sim.altitude, sim.noise, mode="online")  # type: ignore[arg-type]
         late = res.t_ns > 10e9  # past the start-up
-        err = np.angle(np.exp(1j * (res.yaw - sim.traj.yaw(res.t_ns * 1e-9))))[late]
+        err = np.angle(np.exp(1j * (res.yaw - sim.motion.yaw(res.t_ns * 1e-9))))[late]
         nees = np.mean((err / res.yaw_sigma_rad[late]) ** 2)
         return float(np.sqrt(np.mean(err**2))), float(nees)
 
@@ -224,7 +200,7 @@ def test_a_drifting_altitude_gets_an_offset_state(sim: SimFlight) -> None:
     from geonav.records import AltitudeBlock
 
     t = sim.altitude.t_ns
-    z_true = sim.traj.world_t_body(t * 1e-9)[:, 2]
+    z_true = sim.motion.world_t_body(t * 1e-9)[:, 2]
     drift = 0.05  # m/sqrt(s)
     nees: dict[bool, list[float]] = {False: [], True: []}
     rmse: dict[bool, list[float]] = {False: [], True: []}
@@ -239,7 +215,7 @@ def test_a_drifting_altitude_gets_an_offset_state(sim: SimFlight) -> None:
                 altitude_offset_sigma_m=0.01,
             )
             res = fuse_fixes(sim.imu, sim.fixes, alt, sim.noise, mode="offline", config=cfg)
-            dz = res.world_t_body[:, 2] - sim.traj.world_t_body(res.t_ns * 1e-9)[:, 2]
+            dz = res.world_t_body[:, 2] - sim.motion.world_t_body(res.t_ns * 1e-9)[:, 2]
             nees[modelled].append(float(np.mean(dz**2 / res.cov_enu_m2[:, 2, 2])))
             rmse[modelled].append(float(np.sqrt(np.mean(dz**2))))
     # Online the factors stay white (the drift over the 10 s lag is small): the same run.
@@ -278,7 +254,7 @@ def test_repeated_views_at_rest_do_not_average_down(sim: SimFlight) -> None:
     keep = sim.fixes.t_ns < t_end
     t = sim.fixes.t_ns[keep]
     xy = np.column_stack([sim.fixes.x_m, sim.fixes.y_m])[keep]
-    yaw = sim.traj.yaw(t * 1e-9)
+    yaw = sim.motion.yaw(t * 1e-9)
     imu = ImuBlock(
         *(a[sim.imu.t_ns <= t_end] for a in (sim.imu.t_ns, sim.imu.gyro_radps, sim.imu.accel_mps2))
     )
@@ -338,7 +314,7 @@ def _correlated_fixes(
 ) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray, FloatArray]:
     """Fix times, truth, errors (0.9 of a 1 m error correlated over `length_m`), rho."""
     t = sim.fixes.t_ns
-    truth = sim.traj.world_t_body(t * 1e-9)[:, :2]
+    truth = sim.motion.world_t_body(t * 1e-9)[:, :2]
     rho = np.exp(-np.r_[0.0, np.hypot(*np.diff(truth, axis=0).T)] / length_m)
     rng = np.random.default_rng(seed)
     col = np.zeros((len(t), 2))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 import gtsam
@@ -18,24 +18,17 @@ from geonav.geo.path import PathPolyline
 from geonav.nav.config import AlignmentConfig, FuseConfig
 from geonav.nav.fix_stream import fuse_fixes
 from geonav.nav.startup_search import rotated, start_bias_noise
-from geonav.records import AltitudeBlock, FixTable, FusionResult, ImuBlock
+from geonav.records import FusionResult
+from replay.sim.fix_flight import FixFlight, fix_flight
 from replay.sim.handheld import HandHeldStart, imu_rotation
-from replay.sim.imu import IMU_PRESETS, in_imu_frame, simulate_imu
+from replay.sim.imu import IMU_PRESETS
 from replay.sim.trajectory import Trajectory, TrajectoryConfig
 
 HELD_S = 15.0
 GAP_S = (45.0, 55.0)  # fixes withheld
 
 
-@dataclass
-class Flight:
-    motion: HandHeldStart
-    imu: ImuBlock
-    altitude: AltitudeBlock
-    noise: ImuNoise
-    fixes: FixTable
-    body_T_imu: np.ndarray
-    bias_gyro_radps: np.ndarray
+Flight = FixFlight
 
 
 def flight(fix_noise_m: float = 0.1) -> Flight:
@@ -47,27 +40,10 @@ def flight(fix_noise_m: float = 0.1) -> Flight:
     )
     motion = HandHeldStart(traj, HELD_S, seed=11)
     spec = replace(IMU_PRESETS["adis16448"], gyro_bias_init_radps=0.05, accel_bias_init_mps2=0.25)
-    body_R_imu = imu_rotation("x-up")
-    samples = in_imu_frame(simulate_imu(motion, 200.0, spec, seed=3), body_R_imu)
-    body_T_imu = np.eye(4)
-    body_T_imu[:3, :3] = body_R_imu
-    rng = np.random.default_rng(13)
     t_s = np.arange(1.0, motion.t1_s, 1.0)
     t_s = t_s[~((t_s > GAP_S[0]) & (t_s < GAP_S[1]))]
-    t_ns = np.round(t_s * 1e9).astype(np.int64)
-    xy = motion.world_t_body(t_s)[:, :2] + rng.normal(0, fix_noise_m, (len(t_s), 2))
-    t_alt = np.arange(0, int(motion.t1_s * 1e9), 40_000_000, dtype=np.int64)
-    alt = motion.world_t_body(t_alt * 1e-9)[:, 2] + rng.normal(0, 0.3, len(t_alt))
-    noise = spec.noise()
-    return Flight(
-        motion,
-        ImuBlock(samples.t_ns, samples.gyro_radps, samples.accel_mps2),
-        AltitudeBlock(t_alt, alt),
-        noise,
-        FixTable.from_xy(t_ns, xy, 0.1),
-        body_T_imu,
-        samples.bias_gyro_radps,
-    )
+    x_up = imu_rotation("x-up")
+    return fix_flight(motion, spec, t_s, fix_noise_m, 3, 13, body_R_imu=x_up, stated_sigma_m=0.1)
 
 
 @pytest.fixture(scope="module")
