@@ -87,7 +87,7 @@ class Localizer:
                 q,
                 margin=self.config.null_margin,
             )
-            if self.null_peak_weight >= 1.0:  # codes are unit vectors: no peak can beat it
+            if self.null_peak_weight >= 1.0 - 1e-6:  # unit codes: no peak can beat it
                 logger.warning(
                     "%s: the map's views are too alike to tell apart (its null peak is "
                     "%.3f >= 1): no frame can get a fix; a larger reference footprint "

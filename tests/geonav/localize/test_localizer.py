@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -122,3 +123,41 @@ def test_localizer_and_nid_do_not_import_torch() -> None:
         "assert 'torch' not in sys.modules and 'replay' not in sys.modules\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_a_map_whose_views_are_all_alike_warns_and_gives_no_fix(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Stripes across the path: every station's view is the same image, so the null (the
+    # best weight from references one footprint away) is 1 and nothing can beat it.
+    from geonav.codes.encoder import PcaEncoder
+    from geonav.geo.ortho import write_geotiff
+    from geonav.refmap.codestore import write_codes
+    from geonav.refmap.grid import GridConfig
+    from geonav.refmap.store import build_map
+    from tests.conftest import textured
+
+    x0, y0 = 580000.0, 6697000.0
+    rows = textured(800, 1000, seed=3)[:, :1]  # one column, repeated along x
+    write_geotiff(tmp_path / "s.tif", np.repeat(rows, 1000, axis=1), "EPSG:32634",
+                  (0.15, 0, x0, 0, -0.15, y0))  # fmt: skip
+    (tmp_path / "p.csv").write_text(f"x,y\n{x0 + 55},{y0 - 60}\n{x0 + 115},{y0 - 60}\n")
+    root = build_map(tmp_path / "s.tif", tmp_path / "p.csv", tmp_path / "map",
+                     grid_config=GridConfig(0.5, 1.0))  # fmt: skip
+    m = ReferenceMap.open(root)
+    try:
+        views = m.views(np.arange(len(m)))
+        pca = PcaEncoder.fit(views[::3], code_dim=16)
+        write_codes(root, pca.save(tmp_path / "pca.npz"), "pca", pca.encode(views))
+    finally:
+        m.close()
+    m = ReferenceMap.open(root)
+    try:
+        with caplog.at_level("WARNING", logger="geonav.localize.localizer"):
+            loc = Localizer(m)
+        assert loc.null_peak_weight >= 1.0 - 1e-6
+        assert "too alike to tell apart" in caplog.text
+        fix = loc.localize(m.view(len(m) // 2), float(m.grid.station_m[len(m) // 2]))
+        assert fix.status is FixStatus.LOW_PEAK
+    finally:
+        m.close()
