@@ -56,6 +56,7 @@ from factors.noise_models import (
     yaw_gradient,
     yaw_of,
 )
+from factors.tilted_fix import tilted_fix_factor
 
 logger = logging.getLogger(__name__)
 
@@ -132,6 +133,15 @@ class KernelPoseFactor:
             robust(noise, self.loss, self.loss_k),
         )
         return [xy, yaw]
+
+    def tilted(self, key: int, world_R_ref: npt.ArrayLike) -> gtsam.CustomFactor:
+        """The x, y part for a camera fixed to the body (`factors.tilted_fix`).
+
+        Its image was levelled under the attitude `world_R_ref` (3, 3); under this fix's loss.
+        """
+        w = sqrt_information(self.cov[0:2, 0:2])
+        noise = robust(gaussian_sqrt_information(w), self.loss, self.loss_k)
+        return tilted_fix_factor(key, [self.x_m, self.y_m], world_R_ref, noise)
 
     def exact(self, key: int) -> gtsam.CustomFactor:
         """A CustomFactor on [x, y(, yaw)] with the full covariance (Python; slower).

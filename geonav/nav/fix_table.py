@@ -34,6 +34,9 @@ class GrowingFixes:
         "rho_view_prev",
         "yaw_per_z_rad_per_m",
         "yaw_z_ref_m",
+        "ref_yaw_rad",
+        "ref_pitch_rad",
+        "ref_roll_rad",
     )
 
     def __init__(self, capacity: int = 1024) -> None:
@@ -71,6 +74,7 @@ class GrowingFixes:
         yaw_per_z_rad_per_m: float = math.nan,
         yaw_z_ref_m: float = math.nan,
         rho_view_prev: float = math.nan,
+        ref_ypr_rad: tuple[float, float, float] | None = None,
     ) -> int:
         """Add a fix; returns its row.
 
@@ -80,6 +84,8 @@ class GrowingFixes:
         pose share (`FuseConfig.fix_view_fraction`); NaN: none.
         `yaw_per_z_rad_per_m`, `yaw_z_ref_m`: the heading errs by k (z_ref - z) with the
         body's z (`factors.kernel_pose.heading_with_altitude`); NaN: it does not.
+        `ref_ypr_rad`: the attitude a camera fixed to the body was levelled under
+        (`factors.tilted_fix`); None: a gimballed camera's fix.
         """
         if self._n == len(self._t):
             cap = 2 * len(self._t)
@@ -108,6 +114,8 @@ class GrowingFixes:
             "yaw_per_z_rad_per_m": yaw_per_z_rad_per_m,
             "yaw_z_ref_m": yaw_z_ref_m,
         }
+        ypr = (math.nan,) * 3 if ref_ypr_rad is None else ref_ypr_rad
+        values.update(ref_yaw_rad=ypr[0], ref_pitch_rad=ypr[1], ref_roll_rad=ypr[2])
         for c, v in values.items():
             self._cols[c][i] = v
         self._n += 1

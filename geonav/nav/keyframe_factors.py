@@ -203,7 +203,10 @@ class KeyframeFactors:
             fix = self.fix_factor(kf.fix, robust)
             parts = fix.built_in(X(k), ref)
             rho = self._rho_prev(kf.fix)
-            if rho is None:
+            levelled = self.levelled_R(kf.fix)
+            if levelled is not None:  # a camera fixed to the body: the fix moves with the tilt
+                g.add(fix.tilted(X(k), levelled))
+            elif rho is None:
                 g.add(parts[0])
             else:
                 self._error_state(g, k, kf.t_ns, fix, rho, self._rho_prev(kf.fix, "rho_view_prev"))
@@ -252,8 +255,21 @@ class KeyframeFactors:
         rho = float(col[i])
         return min(1.0, max(0.0, rho)) if math.isfinite(rho) else None
 
+    def levelled_R(self, i: int) -> npt.NDArray[np.float64] | None:
+        """world_R_body that fix row i's fixed camera was levelled under; None: a gimbal's."""
+        names = ("ref_yaw_rad", "ref_pitch_rad", "ref_roll_rad")
+        cols = [getattr(self.fixes, c, None) for c in names]
+        if any(c is None for c in cols):
+            return None
+        yaw, pitch, roll = (float(c[i]) for c in cols)  # type: ignore[index]
+        if not all(math.isfinite(v) for v in (yaw, pitch, roll)):
+            return None
+        return np.asarray(gtsam.Rot3.Ypr(yaw, pitch, roll).matrix())
+
     def chained_error(self, i: int, t_ns: int) -> tuple[int, float] | None:
         """The error state fix row i at `t_ns` would chain to, and rho; None: it would not."""
+        if self.levelled_R(i) is not None:
+            return None  # a fixed camera's fixes are taken as independent
         rho = self._rho_prev(i)
         prev = self._e_prev
         if rho is None or rho <= 0.0 or prev is None or not self._chained(t_ns, prev):

@@ -52,6 +52,9 @@ class NavFrame:
     """Factor on the fix's covariance for its correlation with the previous used fix."""
     image: str = "ok"
     """``ok``, or why the frame has no image (``blackout`` when injected)."""
+    levelled_ypr_rad: tuple[float, float, float] | None = None
+    """The attitude a camera fixed to the body was levelled under (yaw, pitch, roll)
+    [rad]; None: a gimballed camera (or no warp)."""
     fault: str = ""
     """``wrong_fix`` or ``biased_fix`` where such a fault was injected."""
     search: str = ""

@@ -58,7 +58,7 @@ from geonav.localize.fixes import FixStatus, LocalizerFix
 from geonav.localize.localizer import Localizer
 from geonav.nav.events import AltitudeSample, Event, ImuSample
 from geonav.nav.fix_model import FixModel, Scaled
-from geonav.nav.frame_warp import NOT_COVERED, FrameWarp, warped_frame
+from geonav.nav.frame_warp import NOT_COVERED, FrameWarp, tilts_with_body, warped_frame
 from geonav.nav.fuser import Fuser
 from geonav.nav.integrity import Innovations
 from geonav.nav.keyframe_factors import Keyframe
@@ -340,8 +340,9 @@ class Navigator(NavigatorChecks):
         nf.search_half_m = search_half
         ta = time.perf_counter()
         if image_u8 is not None and self.frame_warp is not None:
-            image_u8 = warped_frame(self.frame_warp, image_u8, pred, self._map_altitude_m)
+            image_u8, ypr = warped_frame(self.frame_warp, image_u8, pred, self._map_altitude_m)
             nf.image = NOT_COVERED if image_u8 is None else nf.image
+            nf.levelled_ypr_rad = ypr if tilts_with_body(self.frame_warp) else None
         if image_u8 is not None:
             alt = None
             if pred is not None and self.config.scale_to_map_altitude:
@@ -417,6 +418,7 @@ class Navigator(NavigatorChecks):
             *self._fix_z,
             rho_prev=rho,
             rho_view_prev=rho_view,
+            ref_ypr_rad=nf.levelled_ypr_rad,
             yaw_per_z_rad_per_m=k,
             yaw_z_ref_m=float(fix.scale) * self.refmap.altitude_m if math.isfinite(k) else math.nan,
         )

@@ -146,7 +146,7 @@ def _median_rate_hz(t_ns: I64) -> float:
     return 1e9 / float(np.median(np.diff(t_ns)))
 
 
-def _gnss_world(lat_lon_alt: F64) -> tuple[FlightMeta, F64]:
+def gnss_world(lat_lon_alt: F64) -> tuple[FlightMeta, F64]:
     """World ENU positions at the first fix, and the FlightMeta fields naming that frame."""
     lat0, lon0, alt0 = (float(v) for v in lat_lon_alt[0])
     crs = pyproj.CRS.from_epsg(4326)
@@ -196,7 +196,7 @@ def write_flight(
         )
         if len(gnss_t):
             lla, std = g[:, :3], g[:, 3:]
-            world, xyz = _gnss_world(lla)
+            world, xyz = gnss_world(lla)
             meta_kw = {"crs_wkt": world.crs_wkt, "origin_crs_xy": world.origin_crs_xy}
     if frame_t_ns is not None and len(frame_t_ns):
         before = sum(1 for ft in frame_t_ns if ft < t[0])

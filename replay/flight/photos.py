@@ -314,7 +314,7 @@ def import_photos(
     from tqdm import tqdm
 
     from geonav.imaging.live_camera import LiveCamera
-    from replay.flight.import_common import _gnss_world
+    from replay.flight.import_common import gnss_world
     from replay.flight.reader import read_camera_yaml
 
     src = Path(source)
@@ -378,7 +378,7 @@ def import_photos(
     gps_i = [int(i) for i in order if with_gps[i]]
     lla = np.array([[metas[i].lat_deg, metas[i].lon_deg, metas[i].alt_m] for i in gps_i])
     lla[:, 2] = np.where(np.isfinite(lla[:, 2]), lla[:, 2], 0.0)
-    world, xyz = _gnss_world(lla)
+    world, xyz = gnss_world(lla)
     meta = replace(
         world,
         camera_mount=mount,

@@ -159,11 +159,6 @@ def _frame_warp(
         live = live_camera(info, flight.meta.camera_mount)
     except ValueError as exc:
         raise InputError(f"{meta}: {exc}") from None
-    if live.mount == "fixed":
-        raise InputError(
-            f"{meta}: camera_mount fixed is not navigated yet (a fixed camera's fix moves with "
-            "the attitude, which the fix factor does not model); gimbal_nadir is"
-        )
     ref = refmap.camera
     same = (
         live.distortion_model == "none"

@@ -482,10 +482,10 @@ def test_start_up_fixes_that_err_together_are_not_averaged_down(
 
 
 def _calibration(path: Path, mount: str) -> Path:
-    """A 640 x 360 radial-tangential camera (130 deg across) with a lever arm."""
+    """A 640 x 360 radial-tangential camera (90 deg across) with a lever arm."""
     path.write_text(
         "resolution: [640, 360]\n"
-        "intrinsics: [150.0, 151.0, 321.2, 178.9]\n"
+        "intrinsics: [320.0, 321.0, 321.2, 178.9]\n"
         "distortion_model: radial-tangential\n"
         "distortion_coefficients: [-0.1, 0.008, 0.0005, -0.0003]\n"
         "T_BS:\n  cols: 4\n  rows: 4\n  data: [0.0, -1.0, 0.0, 0.1, -1.0, 0.0, 0.0, 0.0,\n"
@@ -535,13 +535,14 @@ def test_a_distorted_higher_resolution_gimballed_camera_navigates_as_the_maps_ow
     assert got["localizer_success_rate"] > 0.9 * ref["localizer_success_rate"]
 
 
-def test_a_fixed_mount_flight_warps_back_with_its_true_attitude_and_is_refused_by_nav(
+def test_a_fixed_mount_flight_warps_back_with_its_true_attitude_and_navigates(
     world: tuple[Path, Path], tmp_path: Path
 ) -> None:
     # Rendered through the camera fixed to the body, each frame warped with the true
     # roll and pitch matches the map camera's own render of the same flight; warped level
-    # it does not where the body tilts. `geonav nav` refuses the mount (its fixes move
-    # with the attitude, which the fix factor does not model yet).
+    # it does not where the body tilts. Navigated, each frame is levelled under the
+    # predicted attitude and its fix is a `factors.tilted_fix` factor: a pose every frame,
+    # not yet as accurate as the map's own camera (the tilt error moves the fixes).
     m, _ = world
     calib = _calibration(tmp_path / "camera.yaml", "fixed")
     ref = Flight.open(simulate_flight(m, tmp_path / "ref", SHORT))
@@ -562,14 +563,29 @@ def test_a_fixed_mount_flight_warps_back_with_its_true_attitude_and_is_refused_b
         q = gt.world_quat_wxyz_body[np.searchsorted(gt.t_ns, f.t_ns)]
         rot = gtsam.Rot3.Quaternion(*q)
         b = ref_frames[f.t_ns].astype(np.float64).ravel()
-        for corr, (p, rr) in ((true_corr, (rot.pitch(), rot.roll())), (level_corr, (0, 0))):
-            a = warp(f.image_gray_u8, altitude_m, p, rr).astype(np.float64).ravel()
+        try:  # a tilt the 90 deg camera cannot cover the map's 90 deg view under
+            pair = [warp(f.image_gray_u8, altitude_m, p, rr).astype(np.float64).ravel()
+                    for p, rr in ((rot.pitch(), rot.roll()), (0, 0))]  # fmt: skip
+        except ValueError:
+            continue
+        for corr, a in zip((true_corr, level_corr), pair, strict=True):
             corr.append(np.corrcoef(a, b)[0, 1])
         tilt.append(math.hypot(rot.pitch(), rot.roll()))
     tilted = np.array(tilt) > math.radians(2.0)
     assert tilted.sum() >= 2
     assert min(true_corr) > 0.85  # measured: 0.93-0.96 (the ref render has sensor effects)
     assert max(np.array(level_corr)[tilted]) < min(np.array(true_corr)[tilted]) - 0.1
-    r = _geonav("nav", "--map", m, "--flight", tmp_path / "live", "--out", tmp_path / "run", "-q")
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    assert "camera_mount fixed" in r.stderr and "geonav.yaml" in r.stderr
+    runs = {}
+    for name, flight in (("ref", ref.root), ("fixed", tmp_path / "live")):
+        runs[name] = json.loads(
+            (nav_flight(m, flight, tmp_path / f"run_{name}") / "metrics.json").read_text()
+        )
+    got, own = runs["fixed"], runs["ref"]
+    logger.info(
+        "fixed 640 x 360 camera: %.3f m (NEES %.2f) against the map's own %.3f m",
+        got["rmse_horizontal_m"],
+        got["nees_mean"],
+        own["rmse_horizontal_m"],
+    )
+    assert got["frames_with_pose"] == got["frames"]
+    assert got["rmse_horizontal_m"] < 4.0 * own["rmse_horizontal_m"]  # measured 0.95, 0.28 m
