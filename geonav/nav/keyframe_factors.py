@@ -203,13 +203,12 @@ class KeyframeFactors:
             fix = self.fix_factor(kf.fix, robust)
             parts = fix.built_in(X(k), ref)
             rho = self._rho_prev(kf.fix)
-            levelled = self.levelled_R(kf.fix)
-            if levelled is not None:  # a camera fixed to the body: the fix moves with the tilt
-                g.add(fix.tilted(X(k), levelled))
-            elif rho is None:
-                g.add(parts[0])
+            levelled = self.levelled_R(kf.fix)  # a camera fixed to the body: moves with the tilt
+            if rho is None:
+                g.add(parts[0] if levelled is None else fix.tilted(X(k), levelled))
             else:
-                self._error_state(g, k, kf.t_ns, fix, rho, self._rho_prev(kf.fix, "rho_view_prev"))
+                rho_view = self._rho_prev(kf.fix, "rho_view_prev")
+                self._error_state(g, k, kf.t_ns, fix, rho, rho_view, levelled)
             heading = self._heading_with_altitude(X(k), kf.fix, robust)
             for factor in parts[1:]:  # heading
                 g.add(factor if heading is None else heading)
@@ -268,8 +267,6 @@ class KeyframeFactors:
 
     def chained_error(self, i: int, t_ns: int) -> tuple[int, float] | None:
         """The error state fix row i at `t_ns` would chain to, and rho; None: it would not."""
-        if self.levelled_R(i) is not None:
-            return None  # a fixed camera's fixes are taken as independent
         rho = self._rho_prev(i)
         prev = self._e_prev
         if rho is None or rho <= 0.0 or prev is None or not self._chained(t_ns, prev):
@@ -288,8 +285,12 @@ class KeyframeFactors:
         fix: KernelPoseFactor,
         rho: float,
         rho_view: float | None = None,
+        levelled: FloatArray | None = None,
     ) -> None:
-        """The fix as z = t_xy + e_k (+ w_k) + white, each state chained to its previous one."""
+        """The fix as z = t_xy + e_k (+ w_k) + white, each state chained to its previous one.
+
+        With `levelled`, t_xy is where a fixed camera levelled under it sees (`tilted_fix`).
+        """
         cov = np.asarray(fix.cov, dtype=np.float64)[0:2, 0:2]
         beta = self.cfg.fix_coloured_fraction
         keys = [self._chain(g, E, k, t_ns, rho, beta * cov, "_e_prev", self.e_keys)]
@@ -300,7 +301,8 @@ class KeyframeFactors:
                 w_key = self._chain(g, W, k, t_ns, rho_view, view * cov, "_w_prev", self.w_keys)
                 keys.append(w_key)
                 white -= view
-        g.add(fix_with_error(X(k), keys, fix.x_m, fix.y_m, white * cov, fix.loss, fix.loss_k))
+        g.add(fix_with_error(X(k), keys, fix.x_m, fix.y_m, white * cov, fix.loss, fix.loss_k,
+                             levelled))  # fmt: skip
 
     def _chain(
         self,

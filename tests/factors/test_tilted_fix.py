@@ -68,3 +68,34 @@ def test_a_graph_explains_a_moved_fix_by_the_tilt_the_fix_sees() -> None:
     est = gtsam.LevenbergMarquardtOptimizer(graph, init).optimize().atPose3(x)
     assert math.degrees(est.rotation().pitch()) == pytest.approx(1.0, abs=0.05)
     assert np.linalg.norm(est.translation()[:2]) < 0.02
+
+
+def test_the_fix_with_error_states_takes_the_tilted_position_and_its_jacobian() -> None:
+    from factors.fix_error import fix_with_error
+
+    rng = np.random.default_rng(2)
+    ref = rot_zyx(0.3, 0.05, -0.04)
+    pose = _pose(0.3, 0.07, -0.01, (4.0, -2.0, 40.0))
+    x, e = gtsam.symbol("x", 1), gtsam.symbol("e", 1)
+    values = gtsam.Values()
+    values.insert(x, pose)
+    values.insert(e, rng.normal(0, 0.2, 2))
+    f = fix_with_error(x, e, 3.0, -1.0, np.eye(2) * 0.04, levelled_R=ref)
+    h, _ = tilted_fix_h(pose, ref.T)
+    want = h + values.atVector(e) - np.array([3.0, -1.0])
+    assert f.unwhitenedError(values) == pytest.approx(want, abs=1e-12)
+    lin = f.linearize(values)
+    a, _ = lin.jacobian()
+    # Numerical Jacobian of the whitened error over [pose tangent, e].
+    sigma = 0.2
+    num = np.zeros((2, 8))
+    for j in range(8):
+        d = np.zeros(8)
+        d[j] = 1e-6
+        vp, vm = gtsam.Values(), gtsam.Values()
+        vp.insert(x, pose.retract(d[:6]))
+        vm.insert(x, pose.retract(-d[:6]))
+        vp.insert(e, values.atVector(e) + d[6:])
+        vm.insert(e, values.atVector(e) - d[6:])
+        num[:, j] = (f.unwhitenedError(vp) - f.unwhitenedError(vm)) / 2e-6 / sigma
+    assert a == pytest.approx(num, abs=1e-4)

@@ -588,4 +588,4 @@ def test_a_fixed_mount_flight_warps_back_with_its_true_attitude_and_navigates(
         own["rmse_horizontal_m"],
     )
     assert got["frames_with_pose"] == got["frames"]
-    assert got["rmse_horizontal_m"] < 4.0 * own["rmse_horizontal_m"]  # measured 0.95, 0.28 m
+    assert got["rmse_horizontal_m"] < 2.5 * own["rmse_horizontal_m"]  # measured 0.57, 0.28 m
