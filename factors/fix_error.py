@@ -46,13 +46,13 @@ def fix_with_error(
     cov_white_m2: npt.ArrayLike,
     loss: str | None = None,
     loss_k: float = 3.0,
-    levelled_R: npt.ArrayLike | None = None,
+    world_R_levelled: npt.ArrayLike | None = None,
 ) -> gtsam.CustomFactor:
     """The fix z = (x, y) on a Pose3 (world_T_body) and its error states (2-vectors).
 
     Error ``t_xy + sum(e) - z`` over the error keys (one, or several parts of the error
     that decorrelate differently); Jacobians ``[0, R_xy]`` (GTSAM's Pose3 tangent is
-    rotation then body-frame translation) and the identity for each. With `levelled_R`
+    rotation then body-frame translation) and the identity for each. With `world_R_levelled`
     (a camera fixed to the body, levelled under that attitude), t_xy is
     `factors.tilted_fix.tilted_fix_h` instead.
     """
@@ -60,8 +60,10 @@ def fix_with_error(
     noise = robust(gtsam.noiseModel.Gaussian.Covariance(cov), loss, loss_k)
     z = np.array([x_m, y_m], dtype=np.float64)
     error_keys = [error_key] if isinstance(error_key, int) else list(error_key)
-    ref_R_world = (
-        None if levelled_R is None else np.asarray(levelled_R, dtype=np.float64).reshape(3, 3).T
+    levelled_R_world = (
+        None
+        if world_R_levelled is None
+        else np.asarray(world_R_levelled, dtype=np.float64).reshape(3, 3).T
     )
     if not error_keys:
         raise ValueError("fix_with_error needs at least one error key")
@@ -69,14 +71,14 @@ def fix_with_error(
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: Any) -> FloatArray:
         keys = this.keys()
         pose = values.atPose3(keys[0])
-        if ref_R_world is None:
+        if levelled_R_world is None:
             out: FloatArray = np.asarray(pose.translation(), dtype=np.float64)[:2] - z
             j = None
             if jacobians is not None:
                 j = np.zeros((2, 6))
                 j[:, 3:6] = pose.rotation().matrix()[0:2, :]
         else:
-            h, j = tilted_fix_h(pose, ref_R_world, jacobians is not None)
+            h, j = tilted_fix_h(pose, levelled_R_world, jacobians is not None)
             out = h - z
         for key in keys[1:]:
             out = out + values.atVector(key)

@@ -134,14 +134,14 @@ class KernelPoseFactor:
         )
         return [xy, yaw]
 
-    def tilted(self, key: int, world_R_ref: npt.ArrayLike) -> gtsam.CustomFactor:
+    def tilted(self, key: int, world_R_levelled: npt.ArrayLike) -> gtsam.CustomFactor:
         """The x, y part for a camera fixed to the body (`factors.tilted_fix`).
 
-        Its image was levelled under the attitude `world_R_ref` (3, 3); under this fix's loss.
+        Its image was levelled under the attitude `world_R_levelled` (3, 3); under this fix's loss.
         """
         w = sqrt_information(self.cov[0:2, 0:2])
         noise = robust(gaussian_sqrt_information(w), self.loss, self.loss_k)
-        return tilted_fix_factor(key, [self.x_m, self.y_m], world_R_ref, noise)
+        return tilted_fix_factor(key, [self.x_m, self.y_m], world_R_levelled, noise)
 
     def exact(self, key: int) -> gtsam.CustomFactor:
         """A CustomFactor on [x, y(, yaw)] with the full covariance (Python; slower).

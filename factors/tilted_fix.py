@@ -32,15 +32,15 @@ def _skew(v: FloatArray) -> FloatArray:
 
 
 def tilted_fix_h(
-    pose: gtsam.Pose3, ref_R_world: FloatArray, jacobian: bool = False
+    pose: gtsam.Pose3, levelled_R_world: FloatArray, jacobian: bool = False
 ) -> tuple[FloatArray, FloatArray | None]:
     """h(X) (2,) and, with `jacobian`, dh/dX (2, 6) in GTSAM's Pose3 tangent [omega, v].
 
-    `ref_R_world` is R_ref^T (3, 3).
+    `levelled_R_world` is R_ref^T (3, 3), R_ref the attitude the image was levelled under.
     """
     R = pose.rotation().matrix()
     p = pose.translation()
-    c = ref_R_world @ E_DOWN  # the reference's down, in the body frame
+    c = levelled_R_world @ E_DOWN  # the reference's down, in the body frame
     d = R @ c
     s = d[:2] / -d[2]
     h = p[:2] + p[2] * s
@@ -55,13 +55,13 @@ def tilted_fix_h(
 
 def _error(
     measured_xy: FloatArray,
-    ref_R_world: FloatArray,
+    levelled_R_world: FloatArray,
     this: gtsam.CustomFactor,
     values: gtsam.Values,
     jacobians: list[FloatArray] | None,
 ) -> FloatArray:
     pose = values.atPose3(this.keys()[0])
-    h, H = tilted_fix_h(pose, ref_R_world, jacobians is not None)
+    h, H = tilted_fix_h(pose, levelled_R_world, jacobians is not None)
     if jacobians is not None and H is not None:
         jacobians[0] = H
     return h - measured_xy
@@ -70,11 +70,11 @@ def _error(
 def tilted_fix_factor(
     key: int,
     measured_xy: npt.ArrayLike,
-    ref_R: npt.ArrayLike,
+    world_R_levelled: npt.ArrayLike,
     noise: gtsam.noiseModel.Base,
 ) -> gtsam.CustomFactor:
-    """The factor on Pose3 `key`: h(X) - measured_xy, with `ref_R` the levelling attitude."""
+    """The factor on Pose3 `key`: h(X) - measured_xy, levelled under `world_R_levelled`."""
     xy = np.asarray(measured_xy, dtype=np.float64).reshape(2)
-    ref_R_world = np.asarray(ref_R, dtype=np.float64).reshape(3, 3).T.copy()
-    fn: Any = partial(_error, xy, ref_R_world)
+    levelled_R_world = np.asarray(world_R_levelled, dtype=np.float64).reshape(3, 3).T.copy()
+    fn: Any = partial(_error, xy, levelled_R_world)
     return gtsam.CustomFactor(noise, [key], fn)

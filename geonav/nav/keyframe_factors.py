@@ -203,7 +203,9 @@ class KeyframeFactors:
             fix = self.fix_factor(kf.fix, robust)
             parts = fix.built_in(X(k), ref)
             rho = self._rho_prev(kf.fix)
-            levelled = self.levelled_R(kf.fix)  # a camera fixed to the body: moves with the tilt
+            levelled = self.world_R_levelled(
+                kf.fix
+            )  # a camera fixed to the body: moves with the tilt
             if rho is None:
                 g.add(parts[0] if levelled is None else fix.tilted(X(k), levelled))
             else:
@@ -254,7 +256,7 @@ class KeyframeFactors:
         rho = float(col[i])
         return min(1.0, max(0.0, rho)) if math.isfinite(rho) else None
 
-    def levelled_R(self, i: int) -> npt.NDArray[np.float64] | None:
+    def world_R_levelled(self, i: int) -> npt.NDArray[np.float64] | None:
         """world_R_body that fix row i's fixed camera was levelled under; None: a gimbal's."""
         names = ("ref_yaw_rad", "ref_pitch_rad", "ref_roll_rad")
         cols = [getattr(self.fixes, c, None) for c in names]

@@ -27,12 +27,15 @@ LOCALIZE = Section("localize", _settings)
 
 
 def _cmd_localize(args: argparse.Namespace) -> None:
+    from geonav.errors import InputError
     from replay.flight.photos import read_photo_table
     from replay.runs.localize import localize_flight
     from replay.runs.photos import localize_photos
 
     s = LOCALIZE.resolve(args)
     if args.prior == "gnss" and read_photo_table(args.flight) is not None:
+        if s.method != "kernel":
+            raise InputError(f"--method {s.method}: a photo set is localized with the kernel")
         out = localize_photos(
             args.map,
             args.flight,

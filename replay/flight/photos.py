@@ -97,6 +97,8 @@ class PhotoMeta:
     focal_plane_px_per_mm: float = NAN
     """EXIF FocalPlaneXResolution in pixels per mm of the sensor at `exif_width_px`."""
     model: str = ""
+    image_size_px: tuple[int, int] = (0, 0)
+    """The image's own (width, height), as read (0, 0: not read)."""
 
     @property
     def has_gps(self) -> bool:
@@ -144,6 +146,7 @@ def read_exif(path: Path) -> PhotoMeta:
     ex = exif.get_ifd(0x8769)  # Exif IFD
     gps = exif.get_ifd(0x8825)  # GPS IFD
     kw: dict[str, Any] = {"file": path.name, "model": str(exif.get(0x0110, "")).strip("\x00 ")}
+    kw["image_size_px"] = (int(size[0]), int(size[1]))
     if 2 in gps and 4 in gps:
         kw["lat_deg"] = _dms(gps[2], gps.get(1, "N"), "S")
         kw["lon_deg"] = _dms(gps[4], gps.get(3, "E"), "W")
@@ -303,7 +306,8 @@ def import_photos(
         camera_yaml: A calibration (cam0/sensor.yaml keys); None: from the EXIF focal length.
         metadata_csv: Metadata by file name (`METADATA_COLUMNS`), for photos without EXIF;
             where both say something the CSV wins. With it, the photos are its rows.
-        gnss_sigma_m: Horizontal standard deviation written for the photos' GNSS [m].
+        gnss_sigma_m: Horizontal standard deviation written for the photos' GNSS [m]. A
+            photo without a GPS altitude gets 0 m in gnss0 (nothing navigates on it).
         overwrite: Replace an existing flight folder.
         progress: Show a progress bar.
 
@@ -335,11 +339,11 @@ def import_photos(
     metas, sizes = [], []
     for p in tqdm(files, desc="read photos", disable=not progress):
         m = read_exif(p)
+        sizes.append(m.image_size_px)
         row = table.get(p.name)
         if row is not None:
             m = replace(row, focal_plane_px_per_mm=m.focal_plane_px_per_mm)
         metas.append(m)
-        sizes.append(_image_size(p))
     if len(set(sizes)) > 1:
         raise InputError(
             f"{src}: photos of more than one size "
@@ -415,16 +419,6 @@ def import_photos(
         w.add_text(PHOTOS_TABLE, "\n".join(rows) + "\n")
     logger.info("%s: %d photos, %d with GPS", out, len(files), len(gps_i))
     return Path(out)
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            return im.size
-    except (OSError, UnidentifiedImageError) as e:
-        raise InputError(f"{path}: not a readable image ({e})") from None
 
 
 @dataclass(frozen=True)

@@ -33,8 +33,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from tqdm import tqdm
 
+from factors.noise_models import wrap_angle
 from geonav.errors import InputError
 from geonav.evaluate import json_safe
 from geonav.files import atomic_dir
@@ -49,6 +51,7 @@ from replay.flight.photos import read_photo_table
 from replay.flight.reader import Flight
 
 logger = logging.getLogger(__name__)
+FloatArray = npt.NDArray[np.float64]
 
 PHOTOS_COLUMNS = ("file", "lat_deg", "lon_deg", "std_east_m", "std_north_m", "yaw_deg", "status")
 TURNS_DEG = (0.0, 90.0, 180.0, 270.0)
@@ -132,15 +135,9 @@ def localize_photos(
                 row["status"] = "not_nadir"
                 continue
             gnss_xy = world.world_from_lonlat(lon, lat)[0]
-            station, lateral = (float(v[0]) for v in path.project(gnss_xy))
+            station = float(path.project(gnss_xy)[0][0])
             margin = 3.0 * prior_sigma_m
-            off_end = max(-station, station - path.length_m, 0.0)
-            corridor_m = lateral_m + prior_sigma_m
-            if (
-                off_end > prior_sigma_m
-                or abs(lateral) > corridor_m
-                or math.hypot(*(path.point_at(station)[0] - gnss_xy)) > corridor_m
-            ):
+            if outside_corridor_m(path, gnss_xy, lateral_m) > prior_sigma_m:
                 row["status"] = "outside_map"
                 continue
             frame = flight.frame(k)
@@ -187,6 +184,19 @@ def localize_photos(
     return out
 
 
+def outside_corridor_m(path: PathPolyline, world_xy: FloatArray, lateral_m: float) -> float:
+    """How far a point lies outside the map's corridor (the path +-`lateral_m`) [m]; 0 inside.
+
+    Past an end of the path the distance along the end's tangent counts in full.
+    """
+    station = path.project(world_xy)[0]
+    d = np.asarray(world_xy, dtype=np.float64).reshape(2) - path.point_at(station)[0]
+    yaw = float(path.tangent_yaw_at(station)[0])
+    along = abs(d[0] * math.cos(yaw) + d[1] * math.sin(yaw))  # > 0 only past an end
+    cross = abs(-d[0] * math.sin(yaw) + d[1] * math.cos(yaw))
+    return math.hypot(along, max(cross - lateral_m, 0.0))
+
+
 def _turned(live: LiveCamera, turn_deg: float) -> LiveCamera:
     """The camera turned about the body's z axis: its image up at `turn_deg` CCW from forward."""
     c, s = math.cos(math.radians(turn_deg)), math.sin(math.radians(turn_deg))
@@ -224,7 +234,7 @@ def _best_turn(
             warped = warp(image_u8, altitude_m)
         except ValueError:
             continue
-        offset = 0.0 if yaw0 is None else _wrap(yaw0 - tangent)
+        offset = 0.0 if yaw0 is None else wrap_angle(yaw0 - tangent)
         fix = loc.localize(
             warped, station, t_ns, search_half_m=search_half_m, yaw_offset_rad=offset,
             altitude_m=altitude_m,
@@ -233,10 +243,6 @@ def _best_turn(
         if best is None or peak > best[0]:
             best = (peak, turn, fix)
     return None if best is None else (best[1], best[2])
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def _fill(
@@ -258,7 +264,7 @@ def _fill(
         row["yaw_deg"] = bearing_deg(fix.yaw_rad + math.radians(turn_deg))
         if math.isfinite(row.get("gimbal_yaw_deg", math.nan)):
             row["yaw_minus_gimbal_deg"] = math.degrees(
-                _wrap(math.radians(row["yaw_deg"] - row["gimbal_yaw_deg"]))
+                wrap_angle(math.radians(row["yaw_deg"] - row["gimbal_yaw_deg"]))
             )
 
 

@@ -202,3 +202,24 @@ def test_a_photo_set_wholly_off_the_map_is_one_line_exit_2(
                  "--out", tmp_path / "r")  # fmt: skip
     one_line_exit_2(res, "no photo can be localized", "(1 outside_map)")
     assert not (tmp_path / "r").exists()
+
+
+def test_outside_corridor_counts_past_the_ends_and_beyond_the_lateral_extent() -> None:
+    from geonav.geo.path import PathPolyline
+    from replay.runs.photos import outside_corridor_m
+
+    path = PathPolyline.from_world_xy([[0.0, 0.0], [40.0, 0.0]])
+    assert outside_corridor_m(path, [20.0, 1.5], 2.0) == 0.0
+    assert outside_corridor_m(path, [20.0, -5.0], 2.0) == pytest.approx(3.0)
+    assert outside_corridor_m(path, [46.5, 0.0], 2.0) == pytest.approx(6.5)  # past the end
+    assert outside_corridor_m(path, [-3.0, 6.0], 2.0) == pytest.approx(5.0)  # hypot(3, 4)
+
+
+def test_a_photo_set_with_the_nid_method_is_one_line_exit_2(
+    run: tuple[Path, dict[str, tuple[float, ...]]], tmp_path: Path
+) -> None:
+    out, _ = run
+    info = json.loads((out / "run.json").read_text())
+    res = geonav("localize", "--map", info["map"], "--flight", info["flight"], "--prior", "gnss",
+                 "--method", "nid", "--out", tmp_path / "r")  # fmt: skip
+    one_line_exit_2(res, "--method nid", "kernel")
