@@ -18,7 +18,8 @@ up direction points at, clockwise from north), the kernel's peak and the map's
 threshold for it (`LocalizerConfig.null_quantile` and `null_margin`), whether the fix
 was accepted or not; and the accepted photos' summary.
 
-Run: `.venv/bin/python bench/brighton.py [--hfov 40] [--encoder pca] [--keep DIR]`.
+Run: `.venv/bin/python bench/brighton.py [--hfov 40] [--encoder pca] [--input-norm grad]
+[--keep DIR]`.
 """
 
 from __future__ import annotations
@@ -51,7 +52,9 @@ LATERAL_M = 2.0
 PRIOR_SIGMA_M = 2.0
 
 
-def _path_csv(out: Path, meta: Path, ortho: Path, hfov_deg: float, lead_m: float = 6.0) -> Path:
+def _path_csv(
+    out: Path, meta: Path, ortho: Path, hfov_deg: float, lateral_m: float, lead_m: float = 6.0
+) -> Path:
     """The photo line, `lead_m` longer at the start, ended where the map would leave `ortho`."""
     with meta.open() as f:
         rows = list(csv.DictReader(f))
@@ -66,7 +69,7 @@ def _path_csv(out: Path, meta: Path, ortho: Path, hfov_deg: float, lead_m: float
         out.write_text(f"lat,lon\n{start[0]:.10f},{start[1]:.10f}\n{end[0]:.10f},{end[1]:.10f}\n")
         try:
             probe = out.parent / "probe_map"
-            build_map(ortho, out, probe, ALTITUDE_M, GridConfig(0.5, LATERAL_M),
+            build_map(ortho, out, probe, ALTITUDE_M, GridConfig(0.5, lateral_m),
                       NadirCamera(320, 160, hfov_deg), overwrite=True)  # fmt: skip
             shutil.rmtree(probe)
             return out
@@ -81,6 +84,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--hfov", type=float, default=40.0, help="reference camera hfov, deg")
     ap.add_argument("--encoder", choices=("pca", "ae"), default="pca")
+    ap.add_argument(
+        "--input-norm",
+        choices=("unit", "lcn", "grad"),
+        default=None,
+        help="the encoder's input preprocessing (default: the encoder's own)",
+    )
+    ap.add_argument("--lateral", type=float, default=LATERAL_M, help="map's +- lateral, m")
+    ap.add_argument("--prior-sigma", type=float, default=PRIOR_SIGMA_M, help="GPS sigma, m")
     ap.add_argument("--keep", type=Path, default=None, help="keep the map, flight and run here")
     args = ap.parse_args()
     if not DATA.is_dir():
@@ -90,11 +101,11 @@ def main() -> int:
     work.mkdir(parents=True, exist_ok=True)
     meta, ortho = DATA / "photo_metadata.csv", DATA / "orthophoto.tif"
     flight = import_photos(DATA, work / "flight", metadata_csv=meta, overwrite=True)
-    path = _path_csv(work / "path.csv", meta, ortho, args.hfov)
-    map_dir = build_map(ortho, path, work / "map", ALTITUDE_M, GridConfig(0.5, LATERAL_M),
+    path = _path_csv(work / "path.csv", meta, ortho, args.hfov, args.lateral)
+    map_dir = build_map(ortho, path, work / "map", ALTITUDE_M, GridConfig(0.5, args.lateral),
                         NadirCamera(320, 160, args.hfov), overwrite=True)  # fmt: skip
-    train_map(map_dir, encoder_kind=args.encoder)
-    run = localize_photos(map_dir, flight, work / "run", PRIOR_SIGMA_M, overwrite=True)
+    train_map(map_dir, encoder_kind=args.encoder, input_norm=args.input_norm)
+    run = localize_photos(map_dir, flight, work / "run", args.prior_sigma, overwrite=True)
     with (run / "photos.csv").open() as f:
         rows = {r["file"]: r for r in csv.DictReader(f)}
     feats = json.loads((run / "photos.geojson").read_text())["features"]
@@ -133,11 +144,13 @@ def main() -> int:
     result = {
         "data": "real: shared/data/brighton_beach (6 DJI FC300S photos, 0.5 m/px orthophoto)",
         "encoder": args.encoder,
+        "input_norm": args.input_norm,
         "reference_camera": {"size_px": [320, 160], "hfov_deg": args.hfov,
                              "footprint_m": [round(v, 1) for v in
                                              NadirCamera(320, 160, args.hfov).footprint_m(40.0)]},
         "path_length_m": round(length_m, 1),
-        "prior_sigma_m": PRIOR_SIGMA_M,
+        "prior_sigma_m": args.prior_sigma,
+        "lateral_m": args.lateral,
         "peak_threshold": round(threshold, 3),
         "photos": photos,
         "localized": f"{len(ok)} of {len(photos)}",

@@ -78,3 +78,19 @@ def tilted_fix_factor(
     levelled_R_world = np.asarray(world_R_levelled, dtype=np.float64).reshape(3, 3).T.copy()
     fn: Any = partial(_error, xy, levelled_R_world)
     return gtsam.CustomFactor(noise, [key], fn)
+
+
+def up_factor(
+    key: int, body_up: npt.ArrayLike, sigma_rad: float, noise_wrap: Any = None
+) -> gtsam.NonlinearFactor:
+    """The factor on Pose3 `key`: the world's up is `body_up` in the body frame.
+
+    R body_up = e_z, each of the two directions with `sigma_rad` (GTSAM's AttitudeFactor).
+
+    `noise_wrap` turns the Gaussian noise model into another (a robust loss); None: none.
+    """
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, float(sigma_rad))
+    if noise_wrap is not None:
+        noise = noise_wrap(noise)
+    up = gtsam.Unit3(np.asarray(body_up, dtype=np.float64).reshape(3))
+    return gtsam.AttitudeFactorPose3(key, gtsam.Unit3(np.array([0.0, 0.0, 1.0])), noise, up)

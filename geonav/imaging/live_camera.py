@@ -30,8 +30,10 @@ Maps = npt.NDArray[np.float32]
 DISTORTION_MODELS = {"none": (0,), "radial-tangential": (4, 5), "equidistant": (4,)}
 """Distortion model names (EuRoC/Kalibr) and the coefficient counts each takes."""
 MOUNTS = ("gimbal", "fixed")
-NEWTON_STEPS = 10
 """A gimballed camera stays level; a fixed one tilts with the body."""
+NEWTON_STEPS = 10
+PREFILTER_MIN_RATIO = 1.25
+"""`ReferenceWarp` shrinks a halved live image on if it is still this much finer."""
 
 
 def _nadir_body_T_cam() -> FloatArray:
@@ -188,15 +190,23 @@ class ReferenceWarp:
     interpolated bilinearly in between (two small matrix products): the lens and the ground-plane
     homography are smooth, so 4 px nodes stay within 0.05 px of the per-pixel maps on the
     test lenses (`tests/geonav/imaging/test_live_camera.py`) at a small part of their cost.
-    The last maps are kept: a gimbal's depend on the altitude only.
+    The last maps are kept: a gimbal's depend on the altitude only. A live image finer than
+    the reference camera (in focal length) is first shrunk to its resolution: halved by
+    `cv2.pyrDown` `prefilter_levels` times, then by `cv2.INTER_AREA` to `prefilter_size`
+    where at least `PREFILTER_MIN_RATIO` is left, so that the bilinear remap does not alias.
     """
 
-    def __init__(self, live: LiveCamera, ref: NadirCamera, step_px: int = 4) -> None:
+    def __init__(
+        self, live: LiveCamera, ref: NadirCamera, step_px: int = 4, max_uncovered: float = 0.0
+    ) -> None:
         if step_px < 1:
             raise ValueError(f"step_px must be >= 1, got {step_px!r}")
         if ref.width_px < 2 or ref.height_px < 2:
             raise ValueError(f"the reference camera must be 2x2 px or more, got {ref}")
         self.live, self.ref = live, ref
+        self.max_uncovered = float(max_uncovered)
+        """Share of the reference view the live image may leave uncovered (filled with the
+        image's mean) before a pose is refused [-]."""
         nodes_u = _nodes(ref.width_px, step_px)
         nodes_v = _nodes(ref.height_px, step_px)
         u, v = np.meshgrid(nodes_u, nodes_v)
@@ -206,6 +216,21 @@ class ReferenceWarp:
         self._w_u = _linear_weights(ref.width_px, nodes_u).T.copy()  # (nodes, W)
         self._w_v = _linear_weights(ref.height_px, nodes_v)  # (H, nodes)
         self._last: tuple[tuple[float, float, float], tuple[Maps, Maps]] | None = None
+        # The live image shrunk to the reference's resolution before the remap (a bilinear
+        # remap that skips pixels aliases): halvings (`cv2.pyrDown`), then the rest.
+        ratio = float(live.intrinsics[0]) / ref.fx_px
+        self.prefilter_levels = max(0, math.floor(math.log2(max(ratio, 1e-9)) + 1e-6))
+        """How many times the live image is halved first (`cv2.pyrDown`)."""
+        w, h = live.width_px, live.height_px
+        for _ in range(self.prefilter_levels):
+            w, h = (w + 1) // 2, (h + 1) // 2
+        rest = ratio / 2**self.prefilter_levels
+        self.prefilter_size: tuple[int, int] | None = None
+        """(width, height) the halved image is then shrunk to (`cv2.INTER_AREA`); None: not."""
+        if rest >= PREFILTER_MIN_RATIO:
+            self.prefilter_size = (max(2, round(w / rest)), max(2, round(h / rest)))
+        self._halved_size = (w, h)
+        self._scaled: tuple[tuple[float, float, float], tuple[Maps, Maps]] | None = None
 
     def maps(self, altitude_m: float, pitch: float = 0.0, roll: float = 0.0) -> tuple[Maps, Maps]:
         """map_x, map_y (H, W) float32 into the live image, for the body's altitude and tilt.
@@ -242,7 +267,7 @@ class ReferenceWarp:
             & (px[:, 1] >= -0.5)
             & (px[:, 1] <= live.height_px - 0.5)
         )
-        if not inside.all():
+        if 1.0 - inside.mean() > self.max_uncovered:
             raise ValueError(
                 f"the live camera ({live.width_px}x{live.height_px}) does not cover the "
                 f"reference view ({ref.width_px}x{ref.height_px}, {ref.hfov_deg:g} deg) at "
@@ -270,7 +295,26 @@ class ReferenceWarp:
                 f"{live.width_px}x{live.height_px}"
             )
         map_x, map_y = self.maps(altitude_m, pitch, roll)
-        out = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        n, size = self.prefilter_levels, self.prefilter_size
+        if n > 0 or size is not None:
+            key = self._last[0] if self._last is not None else None
+            if self._scaled is None or self._scaled[0] != key:
+                mx, my = map_x / 2**n, map_y / 2**n  # pyrDown keeps pixel 2i at i
+                if size is not None:  # INTER_AREA: shrunk pixel i is centred at (i + 0.5) s - 0.5
+                    sx, sy = self._halved_size[0] / size[0], self._halved_size[1] / size[1]
+                    mx, my = (mx + 0.5) / sx - 0.5, (my + 0.5) / sy - 0.5
+                self._scaled = (key, (mx, my))  # type: ignore[assignment]
+            map_x, map_y = self._scaled[1]  # type: ignore[index]
+            for _ in range(n):
+                image = cv2.pyrDown(image)  # type: ignore[assignment]
+            if size is not None:
+                image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)  # type: ignore[assignment]
+        if self.max_uncovered > 0.0:
+            fill = float(np.mean(image))
+            out = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=fill)  # fmt: skip
+        else:
+            out = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return out  # type: ignore[return-value]
 
 

@@ -37,6 +37,10 @@ class GrowingFixes:
         "ref_yaw_rad",
         "ref_pitch_rad",
         "ref_roll_rad",
+        "tilt_up_x",
+        "tilt_up_y",
+        "tilt_up_z",
+        "std_tilt_rad",
     )
 
     def __init__(self, capacity: int = 1024) -> None:
@@ -75,6 +79,8 @@ class GrowingFixes:
         yaw_z_ref_m: float = math.nan,
         rho_view_prev: float = math.nan,
         ref_ypr_rad: tuple[float, float, float] | None = None,
+        tilt_up_body: npt.ArrayLike | None = None,
+        std_tilt_rad: float = math.nan,
     ) -> int:
         """Add a fix; returns its row.
 
@@ -86,6 +92,8 @@ class GrowingFixes:
         body's z (`factors.kernel_pose.heading_with_altitude`); NaN: it does not.
         `ref_ypr_rad`: the attitude a camera fixed to the body was levelled under
         (`factors.tilted_fix`); None: a gimballed camera's fix.
+        `tilt_up_body`, `std_tilt_rad`: the world's up in the body frame as the image
+        measured it, and its sigma per axis (`geonav.imaging.tilt`); None: not measured.
         """
         if self._n == len(self._t):
             cap = 2 * len(self._t)
@@ -116,6 +124,8 @@ class GrowingFixes:
         }
         ypr = (math.nan,) * 3 if ref_ypr_rad is None else ref_ypr_rad
         values.update(ref_yaw_rad=ypr[0], ref_pitch_rad=ypr[1], ref_roll_rad=ypr[2])
+        up = (math.nan,) * 3 if tilt_up_body is None else np.asarray(tilt_up_body).reshape(3)
+        values.update(tilt_up_x=up[0], tilt_up_y=up[1], tilt_up_z=up[2], std_tilt_rad=std_tilt_rad)
         for c, v in values.items():
             self._cols[c][i] = v
         self._n += 1

@@ -22,6 +22,38 @@ def tilts_with_body(warp: FrameWarp | None) -> bool:
     return getattr(live, "mount", "gimbal") == "fixed"
 
 
+def levelling(pred: Any | None, map_altitude_m: float) -> tuple[float, tuple[float, float, float]]:
+    """The altitude [m] and (yaw, pitch, roll) [rad] a frame is levelled under (`warped_frame`)."""
+    if pred is None:
+        return map_altitude_m, (0.0, 0.0, 0.0)
+    pose = pred[0].pose()
+    z = float(pose.z()) if pose.z() > 0.25 * map_altitude_m else map_altitude_m
+    r = pose.rotation()
+    return z, (float(r.yaw()), float(r.pitch()), float(r.roll()))
+
+
+def tilt_meter(warp: FrameWarp | None, refmap: Any) -> Any | None:
+    """A `geonav.imaging.tilt.TiltMeter` for a camera fixed to the body; None for a gimbal."""
+    if not tilts_with_body(warp):
+        return None
+    from geonav.imaging.tilt import TiltMeter
+
+    live = warp.live  # type: ignore[union-attr]
+    return TiltMeter(refmap.ortho, live, float(refmap.altitude_m))
+
+
+def measure_tilt(
+    meter: Any, image_u8: U8Array, nf: Any, pred: Any | None, map_altitude_m: float
+) -> None:
+    """Set `nf.tilt_up_body` and `nf.tilt_sigma_rad` from the live `image_u8` at nf's fix."""
+    if nf.fix is None or nf.levelled_ypr_rad is None:
+        return
+    z, _ = levelling(pred, map_altitude_m)
+    m = meter.measure(image_u8, nf.fix.world_xy, z, nf.levelled_ypr_rad)
+    if m is not None:
+        nf.tilt_up_body, nf.tilt_sigma_rad = m.body_up, m.sigma_rad
+
+
 def warped_frame(
     warp: FrameWarp, image_u8: U8Array, pred: Any | None, map_altitude_m: float
 ) -> tuple[U8Array | None, tuple[float, float, float]]:
@@ -31,12 +63,7 @@ def warped_frame(
     altitude, pitch and roll; before the start-up (`pred` None), or under an altitude below
     a quarter of the map's, level at the map's altitude.
     """
-    z, yaw, pitch, roll = map_altitude_m, 0.0, 0.0, 0.0
-    if pred is not None:
-        pose = pred[0].pose()
-        z = float(pose.z()) if pose.z() > 0.25 * map_altitude_m else z
-        r = pose.rotation()
-        yaw, pitch, roll = float(r.yaw()), float(r.pitch()), float(r.roll())
+    z, (yaw, pitch, roll) = levelling(pred, map_altitude_m)
     try:
         warped: U8Array = warp(image_u8, z, pitch, roll)
     except ValueError:

@@ -32,6 +32,8 @@ from factors.altitude import (
 from factors.fix_error import error_chain, error_prior, fix_with_error
 from factors.imu import combined_imu_factor
 from factors.kernel_pose import KernelPoseFactor, heading_with_altitude
+from factors.noise_models import robust as robust_noise
+from factors.tilted_fix import up_factor
 from geonav.nav.config import FuseConfig
 
 FloatArray = npt.NDArray[np.float64]
@@ -217,7 +219,24 @@ class KeyframeFactors:
             z, sz = float(self.fixes.z_m[kf.fix]), float(self.fixes.std_z_m[kf.fix])
             if math.isfinite(z):
                 g.add(altitude_factor(X(k), z, sz))
+            tilt = self.tilt_factor(X(k), kf.fix, robust)
+            if tilt is not None:
+                g.add(tilt)
         return g
+
+    def tilt_factor(self, key: int, i: int, robust: bool = True) -> gtsam.NonlinearFactor | None:
+        """Fix row i's measured tilt as an attitude factor on `key`; None: not measured."""
+        f = self.fixes
+        names = ("tilt_up_x", "tilt_up_y", "tilt_up_z", "std_tilt_rad")
+        cols = [getattr(f, c, None) for c in names]
+        if any(c is None for c in cols):
+            return None
+        ux, uy, uz, sigma = (float(c[i]) for c in cols)  # type: ignore[index]
+        if not all(math.isfinite(v) for v in (ux, uy, uz, sigma)):
+            return None
+        loss, k = (self.cfg.fix_loss, self.cfg.fix_loss_k) if robust else (None, 0.0)
+        wrap = None if loss is None else (lambda n: robust_noise(n, loss, k))
+        return up_factor(key, (ux, uy, uz), sigma, wrap)
 
     def stream_altitude(self, k: int, kf: Keyframe) -> gtsam.NonlinearFactorGraph:
         """Keyframe k's altitude factor from the stream, white (online), or none.

@@ -55,6 +55,11 @@ class NavFrame:
     levelled_ypr_rad: tuple[float, float, float] | None = None
     """The attitude a camera fixed to the body was levelled under (yaw, pitch, roll)
     [rad]; None: a gimballed camera (or no warp)."""
+    tilt_up_body: FloatArray | None = None
+    """The world's up in the body frame as the fixed camera's image measured it (3,);
+    None: not measured (`NavigatorConfig.tilt_from_image`)."""
+    tilt_sigma_rad: float = math.nan
+    """Its standard deviation per axis [rad]."""
     fault: str = ""
     """``wrong_fix`` or ``biased_fix`` where such a fault was injected."""
     search: str = ""
@@ -135,6 +140,8 @@ class NavFrame:
             "fix_used": self.fix_used,
             "gate_d2": self.gate_d2,
             "fix_inflation": self.fix_inflation,
+            "tilt_up_body": arr(self.tilt_up_body),
+            "tilt_sigma_rad": self.tilt_sigma_rad,
             "timings_ms": dict(self.timings_ms),
             "status": self.status,
             "fix_check": self.fix_check,
@@ -163,6 +170,8 @@ class NavFrame:
                 fix_used=bool(d["fix_used"]),
                 gate_d2=num(d.get("gate_d2")),
                 fix_inflation=num(d.get("fix_inflation")),
+                tilt_up_body=arr(d.get("tilt_up_body")),
+                tilt_sigma_rad=num(d.get("tilt_sigma_rad")),
                 image=str(d.get("image", "ok")),
                 fault=str(d.get("fault", "")),
                 search=str(d.get("search", "")),

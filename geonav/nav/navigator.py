@@ -54,11 +54,18 @@ from geonav.errors import GeonavError
 from geonav.geo.path import PathPolyline
 from geonav.localize.calibration_store import stored_calibration
 from geonav.localize.config import map_scale
-from geonav.localize.fixes import FixStatus, LocalizerFix
+from geonav.localize.fixes import FixStatus
 from geonav.localize.localizer import Localizer
 from geonav.nav.events import AltitudeSample, Event, ImuSample
 from geonav.nav.fix_model import FixModel, Scaled
-from geonav.nav.frame_warp import NOT_COVERED, FrameWarp, tilts_with_body, warped_frame
+from geonav.nav.frame_warp import (
+    NOT_COVERED,
+    FrameWarp,
+    measure_tilt,
+    tilt_meter,
+    tilts_with_body,
+    warped_frame,
+)
 from geonav.nav.fuser import Fuser
 from geonav.nav.integrity import Innovations
 from geonav.nav.keyframe_factors import Keyframe
@@ -119,6 +126,8 @@ class Navigator(NavigatorChecks):
     ) -> None:
         cfg = config or NavigatorConfig()
         self.frame_warp = frame_warp
+        self.tilt_meter = tilt_meter(frame_warp, refmap) if cfg.tilt_from_image else None
+        self._last_tilt_ns: int | None = None
         self.config = cfg
         self.refmap = refmap
         self.start = start
@@ -229,34 +238,6 @@ class Navigator(NavigatorChecks):
         nf.fix_inflation = self.model.kappa(x)
         return self.model.scaled(nf.fix, x, moved)
 
-    def _fix_motion(self, fix: LocalizerFix) -> tuple[float, float] | None:
-        """Motion (along, across the path) from the newest fix in the table to `fix` [m].
-
-        Before the graph runs there is no prediction: the start-up fixes are chained over
-        the distance between them (their errors are alike, so their difference is nearly
-        the motion). None without a previous fix.
-        """
-        if self._last_added_xy is None:
-            return None
-        d = np.asarray(fix.world_xy, dtype=np.float64) - self._last_added_xy
-        station, _ = self.path.project(self._last_added_xy)
-        tangent = float(self.path.tangent_yaw_at(station)[0])
-        c, s = math.cos(tangent), math.sin(tangent)
-        return float(c * d[0] + s * d[1]), float(-s * d[0] + c * d[1])
-
-    def _motion(self, t_ns: int, pred: Any | None) -> tuple[float, float] | None:
-        """Predicted motion (along, across the path) since the last used fix [m], or None."""
-        if pred is None or self._last_used_ns is None:
-            return None
-        v = np.asarray(pred[0].velocity(), dtype=np.float64)[:2]
-        xy = np.asarray(pred[0].pose().translation(), dtype=np.float64)[:2]
-        station, _ = self.path.project(xy)
-        tangent = float(self.path.tangent_yaw_at(station)[0])
-        dt = (t_ns - self._last_used_ns) * 1e-9
-        da = dt * (math.cos(tangent) * v[0] + math.sin(tangent) * v[1])
-        dc = dt * (-math.sin(tangent) * v[0] + math.cos(tangent) * v[1])
-        return da, dc
-
     # -- events ---------------------------------------------------------------------------------
 
     def feed(self, event: Event) -> list[NavFrame]:
@@ -339,6 +320,7 @@ class Navigator(NavigatorChecks):
         nf.search, nf.predicted_xy, nf.predicted_sigma_along_m = how, pred_xy, sigma_along
         nf.search_half_m = search_half
         ta = time.perf_counter()
+        raw_u8 = image_u8
         if image_u8 is not None and self.frame_warp is not None:
             image_u8, ypr = warped_frame(self.frame_warp, image_u8, pred, self._map_altitude_m)
             nf.image = NOT_COVERED if image_u8 is None else nf.image
@@ -354,6 +336,13 @@ class Navigator(NavigatorChecks):
         scaled = None
         if nf.fix is not None and nf.fix.status is FixStatus.OK:
             scaled = self._take_as(nf, self._motion(t_ns, pred))
+            last, every_ns = self._last_tilt_ns, self.config.tilt_every_s * 1e9
+            due = last is None or t_ns - last >= every_ns
+            if self.tilt_meter is not None and raw_u8 is not None and due:
+                ta = time.perf_counter()
+                measure_tilt(self.tilt_meter, raw_u8, nf, pred, self._map_altitude_m)
+                self._last_tilt_ns = t_ns if nf.tilt_up_body is not None else last
+                tm["tilt"] = _ms(ta)
 
         # 4. factors and update
         ta = time.perf_counter()
@@ -419,6 +408,8 @@ class Navigator(NavigatorChecks):
             rho_prev=rho,
             rho_view_prev=rho_view,
             ref_ypr_rad=nf.levelled_ypr_rad,
+            tilt_up_body=nf.tilt_up_body,
+            std_tilt_rad=nf.tilt_sigma_rad,
             yaw_per_z_rad_per_m=k,
             yaw_z_ref_m=float(fix.scale) * self.refmap.altitude_m if math.isfinite(k) else math.nan,
         )

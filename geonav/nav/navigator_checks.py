@@ -14,13 +14,15 @@
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from factors.kernel_pose import chi2_quantile
-from geonav.localize.fixes import FixStatus
+from geonav.geo.path import PathPolyline
+from geonav.localize.fixes import FixStatus, LocalizerFix
 from geonav.nav.fix_model import Scaled
 from geonav.nav.fuser import Fuser
 from geonav.nav.integrity import (
@@ -61,6 +63,8 @@ class NavigatorChecks:
     _last_used_ns: int | None
     _last_added_xy: FloatArray | None
     _map_altitude_m: float
+
+    path: PathPolyline
 
     def _push(self, nf: NavFrame, scaled: Scaled | None, pred: Any | None) -> list[NavFrame]:
         raise NotImplementedError
@@ -309,3 +313,33 @@ class NavigatorChecks:
         self.innovations.clear()
         self._last_used_ns = None
         self._last_added_xy = None
+
+    # -- motion between fixes ------------------------------------------------------------------
+
+    def _fix_motion(self, fix: LocalizerFix) -> tuple[float, float] | None:
+        """Motion (along, across the path) from the newest fix in the table to `fix` [m].
+
+        Before the graph runs there is no prediction: the start-up fixes are chained over
+        the distance between them (their errors are alike, so their difference is nearly
+        the motion). None without a previous fix.
+        """
+        if self._last_added_xy is None:
+            return None
+        d = np.asarray(fix.world_xy, dtype=np.float64) - self._last_added_xy
+        station, _ = self.path.project(self._last_added_xy)
+        tangent = float(self.path.tangent_yaw_at(station)[0])
+        c, s = math.cos(tangent), math.sin(tangent)
+        return float(c * d[0] + s * d[1]), float(-s * d[0] + c * d[1])
+
+    def _motion(self, t_ns: int, pred: Any | None) -> tuple[float, float] | None:
+        """Predicted motion (along, across the path) since the last used fix [m], or None."""
+        if pred is None or self._last_used_ns is None:
+            return None
+        v = np.asarray(pred[0].velocity(), dtype=np.float64)[:2]
+        xy = np.asarray(pred[0].pose().translation(), dtype=np.float64)[:2]
+        station, _ = self.path.project(xy)
+        tangent = float(self.path.tangent_yaw_at(station)[0])
+        dt = (t_ns - self._last_used_ns) * 1e-9
+        da = dt * (math.cos(tangent) * v[0] + math.sin(tangent) * v[1])
+        dc = dt * (-math.sin(tangent) * v[0] + math.cos(tangent) * v[1])
+        return da, dc

@@ -130,9 +130,18 @@ class NavigatorConfig:
     """... and the offset is at most this [rad]."""
     start_search_frames: int = 20
     """With a start pose: frames without a fix before the whole map is searched [-]."""
+    tilt_from_image: bool = True
+    """A camera fixed to the body also measures the body's tilt: its image, levelled under
+    the prediction, aligned to the orthophoto rendered at its fix
+    (`geonav.imaging.tilt.TiltMeter`), enters as an attitude factor on the fix's keyframe.
+    Without it a fixed camera's fix moves with every error of the predicted tilt (0.7 m
+    per degree at 40 m), which the IMU alone separates from an accelerometer bias only
+    in turns."""
+    tilt_every_s: float = 0.5
+    """At most one tilt measurement per this long [s]."""
 
     def __post_init__(self) -> None:
-        for name in ("search_sigmas", "max_search_half_m", "max_speed_mps"):
+        for name in ("search_sigmas", "max_search_half_m", "max_speed_mps", "tilt_every_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")

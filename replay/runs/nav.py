@@ -143,6 +143,11 @@ def nav_flight(
         refmap.close()
 
 
+MAX_UNCOVERED = 0.15
+"""Share of the map's view a tilted live camera may leave uncovered (filled with the image's
+mean) and still be localized; level at the map's altitude it must cover all of it."""
+
+
 def _frame_warp(
     flight: Flight, flight_dir: Path | str, refmap: ReferenceMap, map_dir: Path | str
 ) -> ReferenceWarp | None:
@@ -169,11 +174,11 @@ def _frame_warp(
     )
     if same:
         return None
-    warp = ReferenceWarp(live, ref)
     try:
-        warp.maps(refmap.altitude_m)  # level, at the map's altitude
+        ReferenceWarp(live, ref).maps(refmap.altitude_m)  # level, at the map's altitude
     except ValueError as exc:
         raise InputError(f"{flight_dir}: {exc} (the map {map_dir})") from None
+    warp = ReferenceWarp(live, ref, max_uncovered=MAX_UNCOVERED)
     return warp
 
 

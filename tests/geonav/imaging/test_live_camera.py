@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -183,3 +184,41 @@ def test_bad_calibrations_are_refused(kwargs: dict[str, object], message: str) -
     }
     with pytest.raises(ValueError, match=message):
         LiveCamera(**args)  # type: ignore[arg-type]
+
+
+def test_detail_finer_than_the_reference_camera_is_filtered_not_aliased() -> None:
+    # A 1280 x 720 pinhole (f = 640 px) into the 320 x 160, 90 deg reference (f = 160 px):
+    # stripes of a 3 px period in the live image are past the reference's Nyquist limit,
+    # so its view must be the stripes' mean grey; a coarse 64 px pattern must stay.
+    live = LiveCamera(1280, 720, (640.0, 640.0, 639.5, 359.5))
+    warp = ReferenceWarp(live, NadirCamera(320, 160, 90.0))
+    assert warp.prefilter_levels == 2 and warp.prefilter_size is None
+    u = np.arange(1280)[None, :].repeat(720, axis=0)
+    fine = np.where(u % 3 == 0, 200, 50).astype(np.uint8)
+    coarse = np.where((u // 32) % 2 == 0, 200, 50).astype(np.uint8)
+    out_fine = warp(fine, 40.0).astype(np.float64)
+    out_coarse = warp(coarse, 40.0).astype(np.float64)
+    assert abs(out_fine.mean() - fine.mean()) < 3.0
+    assert out_fine[10:-10, 10:-10].std() < 10.0  # aliased, it would be stripes of +-75
+    assert out_coarse[10:-10, 10:-10].std() > 60.0
+
+
+def test_a_view_partly_off_the_live_image_is_filled_with_its_mean_up_to_the_limit() -> None:
+    # A 1280 x 720, 90 deg pinhole fixed to the body covers the 90 deg reference view when
+    # level and loses its right edge under 3 deg of roll: strict, that is refused; allowed
+    # a share, the part off the image is the image's mean grey, the rest as before.
+    live = replace(LiveCamera(1280, 720, (640.0, 640.0, 639.5, 359.5)), mount="fixed")
+    image = np.tile(np.linspace(0, 255, 1280).astype(np.uint8), (720, 1))
+    strict = ReferenceWarp(live, REF)
+    lenient = ReferenceWarp(live, REF, max_uncovered=0.2)
+    with pytest.raises(ValueError, match="does not cover"):
+        strict(image, ALTITUDE_M, 0.0, math.radians(3.0))
+    with pytest.raises(ValueError, match="does not cover"):
+        lenient(image, ALTITUDE_M, 0.0, math.radians(25.0))
+    level = strict(image, ALTITUDE_M).astype(np.float64)
+    out = lenient(image, ALTITUDE_M, 0.0, math.radians(3.0)).astype(np.float64)
+    mx, _ = lenient.maps(ALTITUDE_M, 0.0, math.radians(3.0))
+    off = (mx < -0.5) | (mx > 1279.5)
+    assert 0 < off.mean() < 0.2
+    assert np.all(np.abs(out[off] - image.mean()) < 1.0)
+    assert np.allclose(out[:, 150:170], level[:, 150:170], atol=40.0)  # the middle: alike

@@ -73,8 +73,10 @@ def test_nav_frame_json_round_trip() -> None:
     nf = NavFrame(7, 5, fix=fix, fix_used=True, gate_d2=1.5, search="coarse",
                   predicted_xy=np.array([1.1, 2.1]), world_T_body=T,
                   cov_enu_m2=np.eye(3) * 0.01, timings_ms={"total": 3.0},
-                  recovery="restarted from x3")  # fmt: skip
+                  recovery="restarted from x3", tilt_up_body=np.array([0.01, -0.02, 1.0]),
+                  tilt_sigma_rad=4e-4)  # fmt: skip
     back = NavFrame.from_json(json.loads(json.dumps(json_safe(nf.to_json()))))
+    assert np.allclose(back.tilt_up_body, [0.01, -0.02, 1.0]) and back.tilt_sigma_rad == 4e-4
     assert back.frame_index == 7 and back.fix_used and back.search == "coarse"
     assert back.recovery == "restarted from x3"
     # a recovery in run.json and metrics.json names its camera frame by the keyframe's time
@@ -90,6 +92,7 @@ def test_nav_frame_json_round_trip() -> None:
     assert math.isnan(back.yaw_sigma_rad)
     empty = NavFrame.from_json(json_safe(NavFrame(0, 1, image="blackout").to_json()))
     assert not empty.has_pose and empty.fix is None and empty.image == "blackout"
+    assert empty.tilt_up_body is None and math.isnan(empty.tilt_sigma_rad)
     with pytest.raises(ValueError, match="newer"):
         NavFrame.from_json({**nf.to_json(), "version": 99})
 

@@ -541,8 +541,9 @@ def test_a_fixed_mount_flight_warps_back_with_its_true_attitude_and_navigates(
     # Rendered through the camera fixed to the body, each frame warped with the true
     # roll and pitch matches the map camera's own render of the same flight; warped level
     # it does not where the body tilts. Navigated, each frame is levelled under the
-    # predicted attitude and its fix is a `factors.tilted_fix` factor: a pose every frame,
-    # not yet as accurate as the map's own camera (the tilt error moves the fixes).
+    # predicted attitude, its fix is a `factors.tilted_fix` factor and its image measures
+    # the tilt (`geonav.imaging.tilt`): a pose every frame, as accurate as the map's own
+    # camera (without the tilt from the image: twice its error).
     m, _ = world
     calib = _calibration(tmp_path / "camera.yaml", "fixed")
     ref = Flight.open(simulate_flight(m, tmp_path / "ref", SHORT))
@@ -588,4 +589,14 @@ def test_a_fixed_mount_flight_warps_back_with_its_true_attitude_and_navigates(
         own["rmse_horizontal_m"],
     )
     assert got["frames_with_pose"] == got["frames"]
-    assert got["rmse_horizontal_m"] < 2.5 * own["rmse_horizontal_m"]  # measured 0.57, 0.28 m
+    assert got["rmse_horizontal_m"] < 1.2 * own["rmse_horizontal_m"]  # measured 0.229, 0.280 m
+    assert got["nees_mean"] < 2.5  # measured 0.82
+    lines = (tmp_path / "run_fixed" / "frames.jsonl").read_text().splitlines()
+    records = [json.loads(x) for x in lines]
+    tilts = [r for r in records if r["tilt_up_body"] is not None]
+    assert len(tilts) > 0.5 * len(records) / 5  # at most one per 0.5 s of 10 Hz frames
+    for r in tilts[::5]:  # against the truth's up
+        q = gt.world_quat_wxyz_body[np.searchsorted(gt.t_ns, r["t_ns"])]
+        up = gtsam.Rot3.Quaternion(*q).matrix().T @ np.array([0.0, 0.0, 1.0])
+        err = math.acos(min(1.0, float(up @ np.array(r["tilt_up_body"]))))
+        assert err < 4 * r["tilt_sigma_rad"]
