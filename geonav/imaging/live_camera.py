@@ -32,8 +32,6 @@ DISTORTION_MODELS = {"none": (0,), "radial-tangential": (4, 5), "equidistant": (
 MOUNTS = ("gimbal", "fixed")
 """A gimballed camera stays level; a fixed one tilts with the body."""
 NEWTON_STEPS = 10
-PREFILTER_MIN_RATIO = 1.25
-"""`ReferenceWarp` shrinks a halved live image on if it is still this much finer."""
 
 
 def _nadir_body_T_cam() -> FloatArray:
@@ -191,9 +189,9 @@ class ReferenceWarp:
     homography are smooth, so 4 px nodes stay within 0.05 px of the per-pixel maps on the
     test lenses (`tests/geonav/imaging/test_live_camera.py`) at a small part of their cost.
     The last maps are kept: a gimbal's depend on the altitude only. A live image finer than
-    the reference camera (in focal length) is first shrunk to its resolution: halved by
-    `cv2.pyrDown` `prefilter_levels` times, then by `cv2.INTER_AREA` to `prefilter_size`
-    where at least `PREFILTER_MIN_RATIO` is left, so that the bilinear remap does not alias.
+    the reference camera (in focal length) is first halved by `cv2.pyrDown`
+    `prefilter_levels` times (the power of two nearest the ratio), so that the bilinear
+    remap does not alias (`cv2.INTER_AREA` to the exact ratio cost 4.5 ms on 1280 x 720).
     """
 
     def __init__(
@@ -216,20 +214,11 @@ class ReferenceWarp:
         self._w_u = _linear_weights(ref.width_px, nodes_u).T.copy()  # (nodes, W)
         self._w_v = _linear_weights(ref.height_px, nodes_v)  # (H, nodes)
         self._last: tuple[tuple[float, float, float], tuple[Maps, Maps]] | None = None
-        # The live image shrunk to the reference's resolution before the remap (a bilinear
-        # remap that skips pixels aliases): halvings (`cv2.pyrDown`), then the rest.
+        # The live image halved (`cv2.pyrDown`) to about the reference's resolution before
+        # the remap (a bilinear remap that skips pixels aliases): the nearest power of two.
         ratio = float(live.intrinsics[0]) / ref.fx_px
-        self.prefilter_levels = max(0, math.floor(math.log2(max(ratio, 1e-9)) + 1e-6))
-        """How many times the live image is halved first (`cv2.pyrDown`)."""
-        w, h = live.width_px, live.height_px
-        for _ in range(self.prefilter_levels):
-            w, h = (w + 1) // 2, (h + 1) // 2
-        rest = ratio / 2**self.prefilter_levels
-        self.prefilter_size: tuple[int, int] | None = None
-        """(width, height) the halved image is then shrunk to (`cv2.INTER_AREA`); None: not."""
-        if rest >= PREFILTER_MIN_RATIO:
-            self.prefilter_size = (max(2, round(w / rest)), max(2, round(h / rest)))
-        self._halved_size = (w, h)
+        self.prefilter_levels = max(0, round(math.log2(max(ratio, 1e-9))))
+        """How many times the live image is halved before the remap."""
         self._scaled: tuple[tuple[float, float, float], tuple[Maps, Maps]] | None = None
 
     def maps(self, altitude_m: float, pitch: float = 0.0, roll: float = 0.0) -> tuple[Maps, Maps]:
@@ -295,20 +284,15 @@ class ReferenceWarp:
                 f"{live.width_px}x{live.height_px}"
             )
         map_x, map_y = self.maps(altitude_m, pitch, roll)
-        n, size = self.prefilter_levels, self.prefilter_size
-        if n > 0 or size is not None:
+        n = self.prefilter_levels
+        if n > 0:
             key = self._last[0] if self._last is not None else None
             if self._scaled is None or self._scaled[0] != key:
-                mx, my = map_x / 2**n, map_y / 2**n  # pyrDown keeps pixel 2i at i
-                if size is not None:  # INTER_AREA: shrunk pixel i is centred at (i + 0.5) s - 0.5
-                    sx, sy = self._halved_size[0] / size[0], self._halved_size[1] / size[1]
-                    mx, my = (mx + 0.5) / sx - 0.5, (my + 0.5) / sy - 0.5
-                self._scaled = (key, (mx, my))  # type: ignore[assignment]
+                # pyrDown keeps pixel 2i at i: a live coordinate halves per level
+                self._scaled = (key, (map_x / 2**n, map_y / 2**n))  # type: ignore[assignment]
             map_x, map_y = self._scaled[1]  # type: ignore[index]
             for _ in range(n):
                 image = cv2.pyrDown(image)  # type: ignore[assignment]
-            if size is not None:
-                image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)  # type: ignore[assignment]
         if self.max_uncovered > 0.0:
             fill = float(np.mean(image))
             out = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR,

@@ -192,7 +192,7 @@ def test_detail_finer_than_the_reference_camera_is_filtered_not_aliased() -> Non
     # so its view must be the stripes' mean grey; a coarse 64 px pattern must stay.
     live = LiveCamera(1280, 720, (640.0, 640.0, 639.5, 359.5))
     warp = ReferenceWarp(live, NadirCamera(320, 160, 90.0))
-    assert warp.prefilter_levels == 2 and warp.prefilter_size is None
+    assert warp.prefilter_levels == 2
     u = np.arange(1280)[None, :].repeat(720, axis=0)
     fine = np.where(u % 3 == 0, 200, 50).astype(np.uint8)
     coarse = np.where((u // 32) % 2 == 0, 200, 50).astype(np.uint8)
