@@ -22,6 +22,8 @@ import numpy as np
 import numpy.typing as npt
 
 from geonav.imaging.camera import BODY_R_CAM, NadirCamera, rot_zyx
+from geonav.imaging.live_camera import ReferenceWarp
+from geonav.imaging.render import Renderer
 
 FloatArray = npt.NDArray[np.float64]
 F32Array = npt.NDArray[np.float32]
@@ -305,9 +307,6 @@ class TiltMeter:
         sigma_scale: float = SIGMA_SCALE,
         sigma_floor_rad: float = math.radians(0.02),
     ) -> None:
-        from geonav.imaging.live_camera import ReferenceWarp
-        from geonav.imaging.render import Renderer
-
         if camera is None:
             fu = float(live.intrinsics[0])
             live_hfov = math.degrees(2.0 * math.atan(0.5 * live.width_px / fu))
