@@ -266,6 +266,11 @@ def _bench(refmap: ReferenceMap, args: argparse.Namespace, out: dict[str, Any]) 
         batch = np.repeat(img[None], b, axis=0)
         encoder.encode(batch)
         bare[f"batch{b}_ms"] = _stats(_time_ms(lambda batch=batch: encoder.encode(batch), 40))
+    # The halves the localizer calls: one normalisation, then the network on 11 images.
+    normed = encoder.normalise(img[None])
+    bare["normalise1_ms"] = _stats(_time_ms(lambda: encoder.normalise(img[None]), 40))
+    batch11 = np.repeat(normed, 11, axis=0)
+    bare["network11_ms"] = _stats(_time_ms(lambda: encoder.encode_normalised(batch11), 40))
     out["bare_encoder"] = bare
 
     base = LocalizerConfig()

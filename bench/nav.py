@@ -5,8 +5,8 @@ Two parts, one JSON object:
 - ``step``: `geonav.nav.navigator.Navigator` fed a logged flight's events (default: the
   turku noon flight of bench/turku_localize.py, or any ``--map`` / ``--flight``), online
   (fixed-lag), per frame: median and p95 of the whole step and of its stages (predict,
-  localize, update), beside the bare encoder call on the same batch the localizer
-  encodes (the floor).
+  localize, update), beside the bare encoder calls the localizer makes (the floor): one
+  normalisation of the live image and the network on the 11 turned images.
 - ``hour``: a simulated one-hour flight, laps of a closed path (the procedural world's,
   built here with PCA codes unless ``--hour-map`` is given), IMU at 200 Hz (ADIS16448),
   the camera at ``--hour-camera-hz`` (1 Hz by default, to keep the run short; the graph
@@ -86,13 +86,18 @@ def bench_step(map_dir: Path, flight_dir: Path, threads: int) -> dict[str, objec
         if not isinstance(e, CameraFrame):
             continue
         fr = e
-        if fr.frame_index % 4 == 0 and fr.image_gray_u8 is not None:  # the bare encoder call
-            img = fr.image_gray_u8
+        if fr.frame_index % 4 == 0 and fr.image_gray_u8 is not None:  # the bare encoder calls
+            # as the localizer makes them: the live image normalised once, the normalised
+            # image turned (outside the timing), the network on the 11 images
+            enc = nav.localizer.encoder
             turns = np.array([a for a in ANGLES if a != 0.0])
-            batch = np.concatenate([img[None], rotate_images(img, turns)])
             t0 = time.perf_counter()
-            nav.localizer.encoder.encode(batch)
-            floor.append((time.perf_counter() - t0) * 1e3)
+            normed = enc.normalise(fr.image_gray_u8[None])
+            t1 = time.perf_counter()
+            batch = np.concatenate([normed, rotate_images(normed[0], turns)])
+            t2 = time.perf_counter()
+            enc.encode_normalised(batch)
+            floor.append((time.perf_counter() - t2 + t1 - t0) * 1e3)
     frames += nav.finish()
     steady = frames[20:]  # after the start-up
     out: dict[str, object] = {

@@ -133,13 +133,27 @@ def fit_whitening(codes: npt.ArrayLike, eps_rel: float = 1e-3) -> tuple[F32, F32
 
 
 class Encoder(Protocol):
-    """What the localizer needs of an encoder."""
+    """What the localizer needs of an encoder.
+
+    ``encode(v)`` is ``encode_normalised(normalise(v))``. The two halves are apart so that
+    the localizer normalises a live image once and turns the normalised image for its
+    heading search: the normalisation is rotation invariant away from the border, and it
+    costs more than the network.
+    """
 
     code_dim: int
     """Length D of a code."""
 
     def encode(self, images_u8: npt.ArrayLike) -> F32:
         """Codes of greyscale views (B, H, W) uint8 -> (B, D) float32, unit L2 norm."""
+        ...
+
+    def normalise(self, images_u8: npt.ArrayLike) -> F32:
+        """Views (B, H, W) uint8 as the encoder's input normalisation maps them, (B, H, W)."""
+        ...
+
+    def encode_normalised(self, images: npt.ArrayLike) -> F32:
+        """Codes of views already normalised (`normalise`), (B, H, W) -> (B, D)."""
         ...
 
 
@@ -183,7 +197,16 @@ class OnnxEncoder:
 
     def encode(self, images_u8: npt.ArrayLike) -> F32:
         """Codes of greyscale views (B, H, W) uint8 -> (B, D) float32, unit L2 norm."""
-        x = preprocess(images_u8, self.input_norm)
+        return self.encode_normalised(self.normalise(images_u8))
+
+    def normalise(self, images_u8: npt.ArrayLike) -> F32:
+        """Views (B, H, W) uint8 as the network's input (`preprocess`), (B, H, W) float32."""
+        return preprocess(images_u8, self.input_norm)[:, 0]
+
+    def encode_normalised(self, images: npt.ArrayLike) -> F32:
+        """Codes of views already normalised (`normalise`), (B, H, W) float32 -> (B, D)."""
+        x = np.asarray(images, np.float32)
+        x = x[None, None] if x.ndim == 2 else x[:, None]
         if x.shape[2:] != self.input_hw:
             raise ValueError(f"encoder expects {self.input_hw} images, got {x.shape[2:]}")
         out = [
@@ -214,18 +237,20 @@ class PcaEncoder:
         self.code_dim = int(self.components.shape[0])
 
     @staticmethod
-    def _small(images_u8: npt.ArrayLike, small_hw: tuple[int, int], norm: str = "unit") -> F32:
-        x = np.asarray(images_u8)
+    def _small(images: npt.ArrayLike, small_hw: tuple[int, int], norm: str | None = "unit") -> F32:
+        """Shrunk, standardised views, (B, h * w).
+
+        `norm` None: `images` are normalised already (float32); else uint8 views, each
+        normalised (`preprocess`) as it is shrunk.
+        """
+        x = np.asarray(images)
         if x.ndim == 2:
             x = x[None]
-        if norm != "unit":
-            x = preprocess(x, norm)[:, 0]
         h, w = small_hw
-        out = (
-            np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in x])
-            .astype(np.float32)
-            .reshape(len(x), -1)
-        )
+        out = np.empty((len(x), h * w), np.float32)
+        for k, im in enumerate(x):
+            v = im if norm is None else preprocess(im, norm)[0, 0]
+            out[k] = cv2.resize(v, (w, h), interpolation=cv2.INTER_AREA).reshape(-1)
         out -= out.mean(axis=1, keepdims=True)
         std = out.std(axis=1, keepdims=True)
         return np.divide(out, std, out=np.zeros_like(out), where=std > 1e-6)
@@ -246,7 +271,16 @@ class PcaEncoder:
 
     def encode(self, images_u8: npt.ArrayLike) -> F32:
         """Codes of greyscale views (B, H, W) uint8 -> (B, D) float32, unit L2 norm."""
-        x = self._small(images_u8, self.small_hw, self.norm)
+        return self.encode_normalised(self.normalise(images_u8))
+
+    def normalise(self, images_u8: npt.ArrayLike) -> F32:
+        """Views (B, H, W) uint8 under the input normalisation (`preprocess`), float32."""
+        x = np.asarray(images_u8)
+        return preprocess(x[None] if x.ndim == 2 else x, self.norm)[:, 0]
+
+    def encode_normalised(self, images: npt.ArrayLike) -> F32:
+        """Codes of views already normalised (`normalise`), (B, H, W) float32 -> (B, D)."""
+        x = self._small(np.asarray(images, np.float32), self.small_hw, None)
         return l2_normalise((x - self.mean) @ self.components.T)
 
     def save(self, path: Path | str) -> Path:

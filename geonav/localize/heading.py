@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -41,7 +42,6 @@ from geonav.localize.kernel import kernel_weights, threshold_weights
 logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
-U8 = npt.NDArray[np.uint8]
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,15 +65,16 @@ class HeadingFix:
 
 
 def rotate_images(
-    live_u8: npt.ArrayLike,
+    live: npt.ArrayLike,
     angles_deg: npt.ArrayLike,
     border: str = "reflect",
     scale: float = 1.0,
-) -> U8:
+) -> npt.NDArray[Any]:
     """The live image rotated about its centre by each angle, CCW on the screen.
 
     Args:
-        live_u8: Greyscale image.
+        live: Greyscale image, uint8, or float32 as an encoder normalised it
+            (`geonav.codes.encoder.Encoder.normalise`).
         angles_deg: Rotations, positive counter-clockwise as seen on the screen
             (`cv2.getRotationMatrix2D`) [deg].
         border: ``reflect`` (mirror the image into the uncovered corners) or ``constant`` (0).
@@ -81,11 +82,11 @@ def rotate_images(
             altitude h looks as one from h0 after magnifying it by h / h0.
 
     Shape:
-        live_u8: (H, W) uint8. angles_deg: (A,). Output: (A, H, W) uint8.
+        live: (H, W). angles_deg: (A,). Output: (A, H, W), of the input's dtype.
     """
-    img = np.asarray(live_u8)
-    if img.dtype != np.uint8 or img.ndim != 2:
-        raise ValueError(f"live image must be uint8 (H, W), got {img.dtype} {img.shape}")
+    img = np.asarray(live)
+    if img.dtype not in (np.uint8, np.float32) or img.ndim != 2:
+        raise ValueError(f"live image must be uint8 or float32 (H, W), got {img.dtype} {img.shape}")
     h, w = img.shape
     centre = ((w - 1) / 2.0, (h - 1) / 2.0)
     angles = np.asarray(angles_deg, dtype=np.float64).reshape(-1)
@@ -105,7 +106,7 @@ def rotate_images(
         pad = min(math.ceil(need) + 2, min(h, w) - 1)
         src = cv2.copyMakeBorder(img, pad, pad, pad, pad, cv2.BORDER_REFLECT_101)
     mode = cv2.BORDER_REFLECT_101 if border == "reflect" else HEADING_BORDERS[border]
-    out = np.empty((len(angles), h, w), np.uint8)
+    out = np.empty((len(angles), h, w), img.dtype)
     for k, a in enumerate(angles):
         if a == 0.0 and scale == 1.0:
             out[k] = img

@@ -6,10 +6,11 @@ codes of the map's window around the station (`geonav.localize.kernel`: weights,
 weighted mean, covariance, rejection) and finds the heading by rotating the live image
 (`geonav.localize.heading`); the result is a `LocalizerFix` with per-stage timings.
 
-Speed: the rotated live images do not depend on the best reference, so with
-`single_batch` they are encoded in one batch with the live image itself (the 0 deg
-rotation *is* the live image, so it is not encoded twice: 11 images for the paper's
--5..5 deg).
+Speed: the live image is normalised once (`Encoder.normalise`, the costly half of an
+encoder), and the normalised image is what turns for the heading search. The rotated
+images do not depend on the best reference, so with `single_batch` they are encoded in
+one batch with the live image itself (the 0 deg rotation *is* the live image, so it is
+not encoded twice: 11 images for the paper's -5..5 deg).
 """
 
 from __future__ import annotations
@@ -237,19 +238,22 @@ class Localizer:
         rot_codes: npt.NDArray[np.float32] | None = None
         if heading and cfg.single_batch:
             ta = time.perf_counter_ns()
-            rotated = rotate_images(live, self._angles_deg[self._nonzero], cfg.heading_border)
-            batch = np.concatenate([live[None], rotated])
+            normed = self.encoder.normalise(live[None])
             tb = time.perf_counter_ns()
-            codes = self.encoder.encode(batch)
+            rotated = rotate_images(normed[0], self._angles_deg[self._nonzero], cfg.heading_border)
+            batch = np.concatenate([normed, rotated])
             tc = time.perf_counter_ns()
-            tm["rotate"], tm["encode"] = _ms(ta, tb), _ms(tb, tc)
+            codes = self.encoder.encode_normalised(batch)
+            td = time.perf_counter_ns()
+            tm["rotate"], tm["encode"] = _ms(tb, tc), _ms(ta, tb) + _ms(tc, td)
             y = codes[0]
             rot_codes = np.empty((len(self._angles_deg), codes.shape[1]), np.float32)
             rot_codes[~self._nonzero] = y
             rot_codes[self._nonzero] = codes[1:]
         else:
             ta = time.perf_counter_ns()
-            y = self.encoder.encode(live[None])[0]
+            normed = self.encoder.normalise(live[None])
+            y = self.encoder.encode_normalised(normed)[0]
             tm["encode"] = _ms(ta, time.perf_counter_ns())
         ta = time.perf_counter_ns()
         if coarse is not None:  # the best reference of the wide search centres the window
@@ -279,9 +283,10 @@ class Localizer:
             beta = float(grid.world_xyyaw[start + kf.best, 2])
             if rot_codes is None:
                 ta = time.perf_counter_ns()
-                rotated = rotate_images(live, self._angles_deg[self._nonzero], cfg.heading_border)
+                angles = self._angles_deg[self._nonzero]
+                rotated = rotate_images(normed[0], angles, cfg.heading_border)
                 tb = time.perf_counter_ns()
-                enc = self.encoder.encode(rotated)
+                enc = self.encoder.encode_normalised(rotated)
                 tc = time.perf_counter_ns()
                 tm["rotate"], tm["heading_encode"] = _ms(ta, tb), _ms(tb, tc)
                 rot_codes = np.empty((len(self._angles_deg), enc.shape[1]), np.float32)

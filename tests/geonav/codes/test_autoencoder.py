@@ -136,6 +136,9 @@ def test_onnx_encoder_matches_torch(views: np.ndarray, tmp_path: Path, name: str
     diff = np.abs(onnx_enc.encode(images) - encode_torch(model, images))
     assert diff.max() <= 1e-4, diff.max()
     assert not list(tmp_path.glob("*.tmp"))
+    # The localizer's two halves give the same codes.
+    halves = onnx_enc.encode_normalised(onnx_enc.normalise(images))
+    assert np.abs(halves - onnx_enc.encode(images)).max() <= 1e-6
 
 
 def test_trained_model_exports_and_matches(views: np.ndarray, tmp_path: Path) -> None:

@@ -50,3 +50,14 @@ def test_pca_encoder_keeps_its_input_norm(tmp_path: Path) -> None:
     assert cos_grad.min() > 0.95 and cos_unit.max() < 0.0
     with pytest.raises(ValueError, match="norm"):
         PcaEncoder.fit(views, code_dim=4, norm="edges")
+
+
+def test_encoding_is_normalising_then_encoding_the_normalised() -> None:
+    # The localizer calls the two halves apart (normalise once, turn, encode); they must
+    # give the codes `encode` gives.
+    views = textured_views(12, seed=2)
+    for norm in INPUT_NORMS:
+        enc = PcaEncoder.fit(views, code_dim=8, small_hw=(20, 40), norm=norm)
+        normed = enc.normalise(views[:4])
+        assert normed.shape == (4, 160, 320) and normed.dtype == np.float32
+        assert np.abs(enc.encode_normalised(normed) - enc.encode(views[:4])).max() < 1e-4

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from geonav.codes.encoder import Encoder
+from geonav.codes.encoder import Encoder, PcaEncoder
 from geonav.localize.config import LocalizerConfig
 from geonav.localize.heading import HeadingFix, heading_from_codes, rotate_images
 from geonav.refmap.store import ReferenceMap
@@ -83,3 +83,28 @@ def test_heading_recovered_from_a_rotated_view(
         err = math.degrees(math.remainder(hf.yaw_rad - pose[2], math.tau))
         assert abs(err) < tol_deg, (d, err)
         assert hf.std_yaw_rad >= math.radians(1.0) / math.sqrt(12.0)
+
+
+@pytest.mark.parametrize("norm", ["lcn", "grad"])
+def test_heading_recovered_from_the_normalised_image_turned(
+    refmap: ReferenceMap, norm: str
+) -> None:
+    # What the localizer does: normalise the live image once, turn the normalised image.
+    # The renderer's rotated views are the truth; an encoder on edges or local contrast
+    # finds their heading as the plain one does from the turned grey image.
+    i = 15 * 9 + 4
+    enc = PcaEncoder.fit(
+        refmap.views(np.arange(0, len(refmap), 3)), code_dim=32, small_hw=(40, 80), norm=norm
+    )
+    beta = float(refmap.grid.world_xyyaw[i, 2])
+    best = enc.encode(refmap.view(i)[None])[0]
+    angles_deg = np.asarray(LocalizerConfig().heading_angles_deg, dtype=np.float64)
+    for d in OFFSETS_DEG[1:-1]:
+        pose = refmap.grid.world_xyyaw[i] + [0.0, 0.0, math.radians(d)]
+        live = enc.normalise(refmap.renderer.render(pose)[None])
+        turned = rotate_images(live[0], angles_deg)
+        assert turned.dtype == np.float32
+        codes = enc.encode_normalised(turned)
+        hf = heading_from_codes(codes, np.radians(angles_deg), best, beta, "parabola")
+        err = math.degrees(math.remainder(hf.yaw_rad - pose[2], math.tau))
+        assert abs(err) < 0.3, (d, err)

@@ -111,6 +111,11 @@ def test_off_map_and_nan_codes(refmap: ReferenceMap) -> None:
         def encode(self, images_u8: npt.ArrayLike) -> npt.NDArray[np.float32]:
             return np.full((len(np.asarray(images_u8)), 64), np.nan, np.float32)
 
+        def normalise(self, images_u8: npt.ArrayLike) -> npt.NDArray[np.float32]:
+            return np.asarray(images_u8, np.float32)
+
+        encode_normalised = encode
+
     fix = Localizer(refmap, encoder=NanEncoder()).localize(live, 5.0)
     assert fix.status is FixStatus.DEGENERATE_COV and not fix.has_heading
     with pytest.raises(ValueError, match="uint8"):
