@@ -88,7 +88,8 @@ def main() -> int:
         "--input-norm",
         choices=("unit", "lcn", "grad"),
         default=None,
-        help="the encoder's input preprocessing (default: the encoder's own)",
+        help="the encoder's input preprocessing (default: unit, raw pixels, for pca; the "
+        "preset's for ae)",
     )
     ap.add_argument("--lateral", type=float, default=LATERAL_M, help="map's +- lateral, m")
     ap.add_argument("--prior-sigma", type=float, default=PRIOR_SIGMA_M, help="GPS sigma, m")
@@ -104,7 +105,8 @@ def main() -> int:
     path = _path_csv(work / "path.csv", meta, ortho, args.hfov, args.lateral)
     map_dir = build_map(ortho, path, work / "map", ALTITUDE_M, GridConfig(0.5, args.lateral),
                         NadirCamera(320, 160, args.hfov), overwrite=True)  # fmt: skip
-    train_map(map_dir, encoder_kind=args.encoder, input_norm=args.input_norm)
+    norm = args.input_norm or ("unit" if args.encoder == "pca" else None)
+    train_map(map_dir, encoder_kind=args.encoder, input_norm=norm)
     run = localize_photos(map_dir, flight, work / "run", args.prior_sigma, overwrite=True)
     with (run / "photos.csv").open() as f:
         rows = {r["file"]: r for r in csv.DictReader(f)}
@@ -144,7 +146,7 @@ def main() -> int:
     result = {
         "data": "real: shared/data/brighton_beach (6 DJI FC300S photos, 0.5 m/px orthophoto)",
         "encoder": args.encoder,
-        "input_norm": args.input_norm,
+        "input_norm": norm,
         "reference_camera": {"size_px": [320, 160], "hfov_deg": args.hfov,
                              "footprint_m": [round(v, 1) for v in
                                              NadirCamera(320, 160, args.hfov).footprint_m(40.0)]},

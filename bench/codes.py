@@ -51,7 +51,7 @@ def best_match_rates(
     ref32 = _encode_refs(m, enc)  # the references at full precision, for the float32 figure
     out: dict[str, float] = {}
     for name in ("float32", "float16", "int8"):
-        ref = ref32 if name == "float32" else dequantise(*quantise(ref32, name))
+        ref = ref32 if name == "float32" else dequantise(quantise(ref32, name))
         r = best_match(ref, m.grid, y, poses, stations)
         out[f"within_0.5m_{name}"] = r.hit_rate
         out[f"median_error_m_{name}"] = r.median_error_m
@@ -85,7 +85,8 @@ def run_case(
             encoder_kind=kind,
             preset=preset,
             epochs=epochs,
-            input_norm=input_norm,
+            # PCA left to its own input is the raw-pixel baseline here, as it was measured
+            input_norm=input_norm or ("unit" if kind == "pca" else None),
             workdir=work / f"{name}_{kind}.train",
         )
         train_s = time.perf_counter() - t0

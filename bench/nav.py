@@ -125,7 +125,7 @@ def _hour_map(work: Path) -> Path:
 
     files = write_world(work / "world.tif", size_m=(600.0, 400.0), seed=0)
     m = build_map(files.ortho, files.path, work / "map")
-    train_map(m, encoder_kind="pca", calibration_views=150)
+    train_map(m, encoder_kind="pca", input_norm="unit", calibration_views=150)
     return m
 
 

@@ -1,21 +1,22 @@
 """The navigator on turku: one flight per lighting condition, online and offline, and faults.
 
-Uses the map and flights of bench/turku_localize.py in --work (run that first: it builds
-the map of the first 150 m of the real turku path, trains the `cpu` autoencoder and
-simulates one 40 s flight per condition). For each flight: `geonav nav --map` online
-(fixed-lag smoother) with the offline smoothing of the same pass, beside the localizer
-alone (WORK/ae_<condition>, windows on the truth). Then the faults on a slower, 78 s noon
-flight (simulated here): a 30 s camera blackout from 15 s, 20% wrong fixes (windows 40 m
-away), and a start 15 m off the path (claimed sigma 5 m). With --monte-carlo K, K more
-flights over the same stations, each with its own wander, altitude wobble and IMU noise
-(seeds 100, 101, ...; the conditions in turn), pooled for the consistency test: the six
-flights above share one trajectory (seed 7), and along one flight the NEES of frame k is
-mostly that of frame k - 1, so a flight's mean NEES is worth only its effective number of
-independent frames (`geonav.evaluate.effective_sample_size`). Writes WORK/nav/*/ and
-prints one JSON object; WORK/nav/report.md has the tables.
+Uses the map and flights of bench/turku_localize.py in --work (run that first: it builds the
+map of the first 150 m of the real turku path, trains the `cpu` autoencoder, or with
+--encoder pca PCA on edges, and simulates one 40 s flight per condition). For each flight:
+`geonav nav --map` online (fixed-lag smoother) with the offline smoothing of the same pass,
+beside the localizer alone (WORK/<encoder>_<condition>, windows on the truth). Then the
+faults on a slower, 78 s noon flight (simulated here): a 30 s camera blackout from 15 s, 20%
+wrong fixes (windows 40 m away), and a start 15 m off the path (claimed sigma 5 m). With
+--monte-carlo K, K more flights over the same stations, each with its own wander, altitude
+wobble and IMU noise (seeds 100, 101, ...; the conditions in turn), pooled for the
+consistency test: the six flights above share one trajectory (seed 7), and along one flight
+the NEES of frame k is mostly that of frame k - 1, so a flight's mean NEES is worth only its
+effective number of independent frames (`geonav.evaluate.effective_sample_size`). Writes
+WORK/nav/*/ and prints one JSON object; WORK/nav/report.md has the tables (WORK/nav_pca with
+--encoder pca).
 
     .venv/bin/python bench/turku_nav.py [--work bench_out/turku] [--conditions noon,...]
-        [--skip-faults] [--monte-carlo K]
+        [--encoder ae|pca] [--skip-faults] [--monte-carlo K]
 """
 
 from __future__ import annotations
@@ -73,6 +74,10 @@ def main() -> None:
     p.add_argument("--conditions", default=",".join(CONDITIONS))
     p.add_argument("--skip-faults", action="store_true")
     p.add_argument(
+        "--encoder", default="ae", choices=("ae", "pca"),
+        help="the map that bench/turku_localize.py --encoder made (default: %(default)s)",
+    )  # fmt: skip
+    p.add_argument(
         "--heading-angles", default="", metavar="DEG,...",
         help="heading rotations (default: geonav nav's, the paper's 11)",
     )  # fmt: skip
@@ -81,10 +86,10 @@ def main() -> None:
         help="fly K more flights of their own seeds and pool their NEES (default 0)",
     )  # fmt: skip
     a = p.parse_args()
-    map_dir = a.work / "map_ae"
+    map_dir = a.work / f"map_{a.encoder}"
     if not (map_dir / "manifest.json").is_file():
         raise SystemExit(f"{map_dir}: missing; run bench/turku_localize.py first")
-    nav = a.work / "nav"
+    nav = a.work / ("nav" if a.encoder == "ae" else f"nav_{a.encoder}")
     rows = []
     out: dict[str, object] = {"conditions": {}}
     from geonav.localize.config import LocalizerConfig
@@ -100,7 +105,7 @@ def main() -> None:
         nav_flight(map_dir, flight, on, offline_out=off, config=cfg, overwrite=True,
                    rrd=on / "replay.rrd" if cond == "noon" else None)  # fmt: skip
         mo, mf = _metrics(on), _metrics(off)
-        loc_run = a.work / f"ae_{cond}"
+        loc_run = a.work / f"{a.encoder}_{cond}"
         alone = _metrics(loc_run) if (loc_run / "metrics.json").is_file() else {}
         rows += [(on.name, mo), (off.name, mf)]
         out["conditions"][cond] = {  # type: ignore[index]

@@ -45,6 +45,12 @@ are not training views shifted by half a metre."""
 PCA_PIXELS = 40 * 80
 """The PCA baseline works on views shrunk to about this many pixels (40 x 80 for the
 default 320 x 160 camera), keeping the camera's aspect ratio."""
+PCA_INPUT_NORM = "grad"
+"""The PCA encoder's input unless told otherwise: edges (locally normalised gradient
+magnitude), which match across dates where raw grey values do not (docs/results.md
+sections 7 and 17)."""
+PCA_CODE_DIM = 256
+"""The PCA encoder's code length unless told otherwise."""
 
 
 def split_train_val(
@@ -160,7 +166,7 @@ def train_map(
     encoder_kind: str = "ae",
     preset: str = "cpu",
     epochs: int | None = None,
-    code_dtype: str = "float16",
+    code_dtype: str = "int8",
     workdir: Path | str | None = None,
     resume: bool = False,
     device: str | None = None,
@@ -177,11 +183,13 @@ def train_map(
 
     Args:
         map_dir: A map folder (`geonav map build`).
-        encoder_kind: ``ae`` (the paper's autoencoder) or ``pca`` (the baseline).
+        encoder_kind: ``ae`` (the paper's autoencoder) or ``pca`` (PCA of the views, on
+            edges unless `input_norm` says otherwise, `PCA_INPUT_NORM`: the best measured
+            across dates).
         preset: Autoencoder preset (`geonav.codes.config.PRESETS`), built for the map
             camera's view size (`autoencoder_config`).
         epochs: Override the preset's epochs.
-        code_dtype: ``float16`` or ``int8``.
+        code_dtype: ``int8`` (D bytes a view) or ``float16`` (2 D).
         workdir: Checkpoints go here (default: ``<MAP>.train`` beside the map).
         resume: Continue from the checkpoint in `workdir`.
         device: ``cpu``, ``cuda`` or None for automatic.
@@ -198,8 +206,10 @@ def train_map(
         calibration_views: Live views (held-out stations, six lighting conditions) that
             calibrate the localizer's covariance (`geonav.localize.calibration`); 0 skips it.
         input_norm: The encoder's input preprocessing (`geonav.codes.encoder.INPUT_NORMS`);
-            None: the preset's for ``ae``, ``unit`` for ``pca``.
-        code_dim: Length of the codes; None: the preset's for ``ae``, 256 for ``pca``.
+            None: the preset's for ``ae``, `PCA_INPUT_NORM` for ``pca`` (``unit`` is the
+            raw-pixel baseline).
+        code_dim: Length of the codes; None: the preset's for ``ae``, `PCA_CODE_DIM` for
+            ``pca``.
 
     Returns:
         The map folder.
@@ -335,9 +345,9 @@ def _train_map(
             train, _ = split_train_val(station, 0.1, seed=0, block_stations=VAL_BLOCK_STATIONS)
             pca = PcaEncoder.fit(
                 views[train][:: max(1, int(train.sum()) // 8000)],
-                code_dim=code_dim or 256,
+                code_dim=code_dim or PCA_CODE_DIM,
                 small_hw=pca_small_hw(refmap.camera),
-                norm=input_norm or "unit",
+                norm=input_norm or PCA_INPUT_NORM,
             )
             enc_file = pca.save(Path(tmp) / "encoder_pca.npz")
             encoder: Encoder = pca

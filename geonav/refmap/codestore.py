@@ -5,12 +5,13 @@ folder built by `geonav map build`, rewriting the folder atomically (a
 temporary sibling holding the old parts and the new ones, then a rename)::
 
     MAP/encoder.onnx | MAP/encoder_pca.npz   the encoder (its sha256 in the manifest)
-    MAP/codes.npy                            (N, D) float16, or int8
-    MAP/code_scale.npy                       (N,) float32, int8 only: code = q * scale / 127
+    MAP/codes.npy                            (N, D) float16, or int8: D bytes a view
 
-Codes are L2-normalised before quantisation, so float16 keeps about three
-significant digits of every inner product and int8 (with its per-vector
-scale) about two; `bench/encoder.py` measures what that does to the kernel.
+Codes are L2-normalised before quantisation, so an int8 code needs no scale: it is
+read back as q / |q|. float16 keeps about three significant digits of every inner
+product and int8 about two; `bench/encoder.py` measures what that does to the kernel.
+Maps written with a per-vector scale (``code_scale.npy``, code = q * scale / 127) are
+still read.
 """
 
 from __future__ import annotations
@@ -39,28 +40,37 @@ SCALE = "code_scale.npy"
 ENCODER_FILES = {"ae": "encoder.onnx", "pca": "encoder_pca.npz"}
 
 
-def quantise(codes: npt.ArrayLike, dtype: str) -> tuple[npt.NDArray[Any], F32 | None]:
-    """Codes (N, D) float -> stored array and per-vector scale (int8 only).
+def quantise(codes: npt.ArrayLike, dtype: str) -> npt.NDArray[Any]:
+    """Codes (N, D) float, L2-normalised -> the stored array.
 
-    int8 stores round(127 * c / max|c|) with scale = max|c| per vector.
+    int8 stores round(127 * c / max|c|) per vector and no scale: a unit code is its
+    quantised vector over that vector's norm (`dequantise`).
     """
     c = np.asarray(codes, dtype=np.float32)
     if dtype == "float16":
-        return c.astype(np.float16), None
+        return c.astype(np.float16)
     if dtype == "int8":
-        scale = np.abs(c).max(axis=1).astype(np.float32)
-        safe = np.where(scale > 0, scale, 1.0)[:, None]
-        q = np.clip(np.rint(c / safe * 127.0), -127, 127).astype(np.int8)
-        return q, scale
+        peak = np.abs(c).max(axis=1)
+        safe = np.where(peak > 0, peak, 1.0)[:, None]
+        return np.clip(np.rint(c / safe * 127.0), -127, 127).astype(np.int8)
     raise ValueError(f"dtype must be one of {CODE_DTYPES}, got {dtype!r}")
 
 
-def dequantise(stored: npt.ArrayLike, scale: npt.ArrayLike | None) -> F32:
-    """Inverse of `quantise`, float32 (N, D)."""
+def dequantise(stored: npt.ArrayLike, scale: npt.ArrayLike | None = None) -> F32:
+    """Inverse of `quantise`, float32 (N, D).
+
+    int8 rows are read over their norm (the codes are unit vectors), or times
+    ``scale / 127`` where a map stored a per-vector scale.
+    """
     s = np.asarray(stored)
-    if scale is None:
-        return s.astype(np.float32)
-    return s.astype(np.float32) * (np.asarray(scale, np.float32)[:, None] / np.float32(127.0))
+    x = s.astype(np.float32)
+    if scale is not None:
+        return x * (np.asarray(scale, np.float32)[:, None] / np.float32(127.0))
+    if s.dtype == np.int8:
+        norm = np.linalg.norm(x, axis=-1, keepdims=True)
+        out: F32 = (x / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+        return out
+    return x
 
 
 def write_codes(
@@ -92,7 +102,7 @@ def write_codes(
         raise ValueError(f"codes must be ({n}, D) for this map, got {c.shape}")
     if encoder_kind not in ENCODER_FILES:
         raise ValueError(f"encoder_kind must be one of {sorted(ENCODER_FILES)}")
-    stored, scale = quantise(c, dtype)
+    stored = quantise(c, dtype)
     parts: dict[str, str] = {
         k: v
         for k, v in manifest["parts"].items()
@@ -107,9 +117,6 @@ def write_codes(
         shutil.copyfile(encoder_file, tmp / enc_name)
         np.save(tmp / CODES, stored)
         parts[CODES] = sha256_file(tmp / CODES)
-        if scale is not None:
-            np.save(tmp / SCALE, scale)
-            parts[SCALE] = sha256_file(tmp / SCALE)
         enc_sha = sha256_file(tmp / enc_name)
         parts[enc_name] = enc_sha
         manifest["parts"] = parts
@@ -124,10 +131,8 @@ def write_codes(
         manifest["codes"] = {
             "file": CODES,
             "dtype": dtype,
-            "scale_file": SCALE if scale is not None else None,
-            "bytes_per_reference": int(
-                stored.itemsize * c.shape[1] + (4 if scale is not None else 0)
-            ),
+            "scale_file": None,
+            "bytes_per_reference": int(stored.itemsize * c.shape[1]),
         }
         (tmp / MANIFEST).unlink()
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")

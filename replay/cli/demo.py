@@ -18,6 +18,7 @@ def _cmd_demo(args: argparse.Namespace) -> None:
         size_m=args.size_m,
         seed=args.seed,
         progress=progress(args),
+        encoder=args.encoder,
         train_epochs=args.epochs,
         train_views=args.train_views,
         train_steps=args.train_steps,
@@ -35,10 +36,10 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         "demo",
         parents=[common],
         help="run the pipeline end to end on the procedural world",
-        description="Procedural world -> reference map -> autoencoder (cpu preset) -> "
-        "flights at noon and in the evening -> the localizer alone and navigation online "
-        "and offline -> report, headline table and Rerun recordings; prints where "
-        "everything is.",
+        description="Procedural world -> reference map -> its encoder (the cpu autoencoder, "
+        "or --encoder pca) -> flights at noon and in the evening, and at noon over "
+        "the world's other date -> the localizer alone and navigation online and offline -> "
+        "report, headline table and Rerun recordings; prints where everything is.",
     )
     algo = demo.add_argument_group("algorithm")
     algo.add_argument(
@@ -56,19 +57,27 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         help="length of the planned path the map covers, m (default: %(default)s)",
     )
     algo.add_argument(
-        "--epochs", type=int, default=2, help="autoencoder epochs (default: %(default)s)"
+        "--encoder",
+        choices=["ae", "pca"],
+        default="ae",
+        help="the map's encoder: the cpu autoencoder (geonav map train's default) or PCA on "
+        "edges (default: %(default)s)",
+    )
+    algo.add_argument(
+        "--epochs", type=int, default=2, help="with --encoder ae: epochs (default: %(default)s)"
     )
     algo.add_argument(
         "--train-views",
         type=int,
         default=6000,
-        help="views the autoencoder is fitted on (default: %(default)s)",
+        help="with --encoder ae: views it is fitted on (default: %(default)s)",
     )
     algo.add_argument(
         "--train-steps",
         type=int,
         default=25,
-        help="most autoencoder steps; the held-out score picks the best (default: %(default)s)",
+        help="with --encoder ae: most steps; the held-out score picks the best "
+        "(default: %(default)s)",
     )
     algo.add_argument(
         "--calibration-views",

@@ -82,7 +82,7 @@ def _cmd_map_train(args: argparse.Namespace) -> None:
     from geonav.map_train import train_map
 
     s = TRAIN.resolve(args)
-    if s.encoder == "ae" and s.preset not in preset_names():  # --preset is checked: the file
+    if s.preset not in preset_names():  # --preset is checked by argparse: the file
         raise ConfigError(
             args.config, "map.train.preset", f"expected one of {preset_names()}, got {s.preset!r}"
         )
@@ -244,8 +244,9 @@ def _add_train(msub: Any, common: argparse.ArgumentParser) -> None:
         parents=[common],
         help="fit the encoder on the map's views and store their codes",
         description="Train the paper's autoencoder (torch) on the map's own reference views, "
-        "or fit the PCA baseline; export the encoder (ONNX), encode every reference view "
-        "with it and store the codes in MAP (float16, or int8 with a per-vector scale), "
+        "or fit PCA on them (--encoder pca, on edges: the best measured on imagery years "
+        "older than the flight); export the encoder, encode every reference view "
+        "with it and store the codes in MAP (int8, or float16), "
         "and the settings in MAP/config.toml.",
     )
     inputs = train.add_argument_group("inputs")
@@ -257,7 +258,8 @@ def _add_train(msub: Any, common: argparse.ArgumentParser) -> None:
         "--encoder",
         key="encoder",
         choices=["ae", "pca"],
-        help="the autoencoder or the PCA baseline (default: %(default)s)",
+        help="ae (the paper's autoencoder, --preset) or pca (PCA of the views; with "
+        "--input-norm unit the raw-pixel baseline) (default: %(default)s)",
     )
     TRAIN.option(
         algo,
@@ -276,7 +278,7 @@ def _add_train(msub: Any, common: argparse.ArgumentParser) -> None:
         choices=["unit", "lcn", "grad"],
         help="input preprocessing: unit (v / 255), lcn (local contrast), grad (locally "
         "normalised gradient magnitude: edges, for maps years older than the flight) "
-        "(default: the preset's for ae, unit for pca)",
+        "(default: the preset's for ae, grad for pca)",
     )
     TRAIN.option(
         algo,

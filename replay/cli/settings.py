@@ -71,18 +71,19 @@ class MapTrainSettings:
     """`geonav map train` (``[map.train]``; `geonav.map_train.train_map`'s arguments)."""
 
     encoder: Literal["ae", "pca"] = "ae"
-    """The paper's autoencoder or the PCA baseline."""
+    """The paper's autoencoder, or PCA of the views (on edges unless input_norm says
+    otherwise: the best measured across dates)."""
     preset: str = "cpu"
     """Autoencoder preset, a name of `geonav.codes.autoencoder.PRESETS`."""
     epochs: int | None = None
     """Override the preset's epochs; left out: the preset's."""
     input_norm: str | None = None
     """Input preprocessing (`geonav.codes.encoder.INPUT_NORMS`); left out: the preset's for
-    ae, unit for pca."""
+    ae, grad for pca (unit: the raw-pixel baseline)."""
     code_dim: int | None = None
     """Code length; left out: the preset's for ae, 256 for pca."""
-    code_dtype: Literal["float16", "int8"] = "float16"
-    """How codes are stored."""
+    code_dtype: Literal["float16", "int8"] = "int8"
+    """How codes are stored: int8 (D bytes a view) or float16 (2 D)."""
     device: str | None = None
     """Torch device (cpu, cuda); left out: cuda if present."""
     threads: int = 2

@@ -1,14 +1,15 @@
 """`geonav demo`: the pipeline end to end on the embedded procedural world.
 
 world -> reference map (the first 330 m of its planned path) -> the `cpu` autoencoder
-trained on its views (a quick run: a subset of the views, at most 25 steps, model
-selection on held-out live views, covariance calibration) and the codes of every view ->
-a contact sheet of reference views, live views under the paper's six lighting conditions
-with sensor effects and from another date -> simulated flights along the map's path
-under noon and evening light (EuRoC layout) -> for each flight: the localizer alone
-(windows on the truth, as the paper), navigation online (fixed-lag smoother, with a Rerun
-recording) and offline (the same pass smoothed in batch) -> reports and the headline
-table (``DIR/headline.md``).
+trained on its views (a quick run: a subset of the views, at most 25 steps, model selection
+on held-out live views; or PCA on edges), covariance calibration and the codes of every view
+-> a contact sheet of reference views, live views under the paper's six lighting conditions
+with sensor effects and from another date -> simulated flights along the map's path (EuRoC
+layout) under noon and evening light, and at noon over the world's other date (its fields,
+trees and buildings changed, `geonav.world.synth`'s epoch 1) -> for each flight: the
+localizer alone (windows on the truth, as the paper), navigation online (fixed-lag smoother,
+with a Rerun recording) and offline (the same pass smoothed in batch) -> reports and the
+headline table (``DIR/headline.md``).
 """
 
 from __future__ import annotations
@@ -96,6 +97,8 @@ def run_demo(
     seed: int = 0,
     num_rows: int = 4,
     flight_conditions: tuple[str, ...] = ("noon", "evening"),
+    other_date: bool = True,
+    encoder: str = "ae",
     train_epochs: int = 2,
     train_views: int = 6000,
     train_steps: int = 25,
@@ -104,7 +107,13 @@ def run_demo(
     flight_m: tuple[float, float] = (15.0, 315.0),
     progress: bool = False,
 ) -> DemoResult:
-    """Run the demo pipeline into `out_dir` (created; existing demo outputs are replaced)."""
+    """Run the demo pipeline into `out_dir` (created; existing demo outputs are replaced).
+
+    `flight_conditions` are flown over the map's own world; `other_date` adds a noon flight
+    over its other date (``other_date`` in the headline). `encoder` is ``ae`` (the `cpu`
+    autoencoder, the default of `geonav map train`; `train_epochs`, `train_views` and
+    `train_steps` apply to it alone) or ``pca`` (PCA on edges).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     result = DemoResult(out)
@@ -122,16 +131,14 @@ def run_demo(
     result.files["map"] = map_dir
 
     t0 = time.perf_counter()
+    ae = {"preset": "cpu", "epochs": train_epochs, "max_train_views": train_views,
+          "max_steps": train_steps, "workdir": out / "map.train"}  # fmt: skip
     train_map(
         map_dir,
-        encoder_kind="ae",
-        preset="cpu",
-        epochs=train_epochs,
-        workdir=out / "map.train",
+        encoder_kind=encoder,
         progress=progress,
-        max_train_views=train_views,
-        max_steps=train_steps,
         calibration_views=calibration_views,
+        **(ae if encoder == "ae" else {}),  # type: ignore[arg-type]
     )
     result.seconds["map train"] = time.perf_counter() - t0
 
@@ -180,7 +187,10 @@ def run_demo(
     from replay.runs.report import evaluate_runs
 
     loc_runs = []
-    for condition in flight_conditions:
+    flights: list[tuple[str, str, Path | None]] = [(c, c, None) for c in flight_conditions]
+    if other_date:
+        flights.append(("other_date", "noon", other.ortho))
+    for name, condition, live_ortho in flights:
         t0 = time.perf_counter()
         length = result.path_length_m
         traj = TrajectoryConfig(
@@ -189,30 +199,35 @@ def run_demo(
         )
         cfg = SimConfig(trajectory=traj, condition=condition, seed=seed)
         flight = simulate_flight(
-            map_dir, out / "flights" / condition, cfg, overwrite=True, progress=progress
+            map_dir,
+            out / "flights" / name,
+            cfg,
+            overwrite=True,
+            progress=progress,
+            live_ortho=live_ortho,
         )
         gt = Flight.open(flight).read_ground_truth()
         if gt is not None:
             write_tum(
-                out / "flights" / f"{condition}_groundtruth.tum",
+                out / "flights" / f"{name}_groundtruth.tum",
                 gt.t_ns,
                 gt.world_t_body,
                 gt.world_quat_wxyz_body,
-                comment=f"ground truth of the simulated {condition} flight",
+                comment=f"ground truth of the simulated {name} flight",
             )
-        result.files[f"flight_{condition}"] = flight
-        result.seconds[f"sim {condition}"] = time.perf_counter() - t0
+        result.files[f"flight_{name}"] = flight
+        result.seconds[f"sim {name}"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         runs = out / "runs"
         loc = localize_flight(
-            map_dir, flight, runs / f"localize_{condition}", overwrite=True, progress=progress
+            map_dir, flight, runs / f"localize_{name}", overwrite=True, progress=progress
         )
         loc_runs.append(loc)
-        result.seconds[f"localize {condition}"] = time.perf_counter() - t0
+        result.seconds[f"localize {name}"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        online = runs / f"nav_{condition}_online"
-        offline = runs / f"nav_{condition}_offline"
+        online = runs / f"nav_{name}_online"
+        offline = runs / f"nav_{name}_offline"
         nav_flight(
             map_dir,
             flight,
@@ -223,10 +238,10 @@ def run_demo(
             overwrite=True,
             progress=progress,
         )
-        result.files[f"nav {condition}"] = online
-        result.files[f"rrd {condition}"] = online / "replay.rrd"
-        result.seconds[f"nav {condition}"] = time.perf_counter() - t0
-        result.rows.append(_row(condition, loc, online, offline))
+        result.files[f"nav {name}"] = online
+        result.files[f"rrd {name}"] = online / "replay.rrd"
+        result.seconds[f"nav {name}"] = time.perf_counter() - t0
+        result.rows.append(_row(name, loc, online, offline))
     t0 = time.perf_counter()
     evaluate_runs(loc_runs, out / "runs")
     result.files["report"] = out / "runs" / "report.md"

@@ -41,8 +41,9 @@ def test_autoencoder_map_is_selected_by_held_out_retrieval(tmp_path: Path) -> No
         assert enc["held_out_hit_rate"] == max(scores)
         codes = m.codes()
         assert codes.shape == (len(m), 32)
-        # The stored codes are what the exported encoder gives.
+        # The stored codes are what the exported encoder gives (to int8's half step).
+        assert m.manifest["codes"]["dtype"] == "int8"
         again = m.encoder().encode(m.views(np.arange(0, len(m), 97)))
-        assert np.abs(again - codes[::97]).max() < 2e-3
+        assert np.abs(again - codes[::97]).max() < 0.5 / 127 + 1e-3
     finally:
         m.close()

@@ -34,9 +34,13 @@ def test_quantisation_round_trip() -> None:
     c = rng.normal(size=(50, 64)).astype(np.float32)
     c /= np.linalg.norm(c, axis=1, keepdims=True)
     for dtype, tol in (("float16", 1e-3), ("int8", 1.0 / 127)):
-        stored, scale = quantise(c, dtype)
-        assert np.abs(dequantise(stored, scale) - c).max() <= tol * np.abs(c).max()
-    assert quantise(c, "int8")[0].dtype == np.int8 and quantise(c, "float16")[1] is None
+        stored = quantise(c, dtype)
+        assert np.abs(dequantise(stored) - c).max() <= tol * np.abs(c).max()
+    assert quantise(c, "int8").dtype == np.int8 and quantise(c, "int8").nbytes == c.size
+    # A map written with a per-vector scale (code = q * scale / 127) reads back the same.
+    q = quantise(c, "int8")
+    scale = np.abs(c).max(axis=1)
+    assert np.abs(dequantise(q, scale) - c).max() <= np.abs(c).max() / 127
     with pytest.raises(ValueError, match="dtype"):
         quantise(c, "int4")
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from geonav.geo.ortho import Orthophoto
+from replay.flight.reader import Flight
 from tests.conftest import geonav
 
 
@@ -239,7 +240,7 @@ def test_demo_writes_a_contact_sheet(tmp_path: Path) -> None:
     assert sheet is not None and sheet.shape[1] > 8 * 160  # 8 columns of half-size views
     assert "contact_sheet" in res.stdout and "per metre" in res.stdout
     manifest = json.loads((tmp_path / "demo" / "map" / "manifest.json").read_text())
-    assert manifest["encoder"]["kind"] == "ae" and manifest["codes"]["dtype"] == "float16"
+    assert manifest["encoder"]["kind"] == "ae" and manifest["codes"]["dtype"] == "int8"
     assert (tmp_path / "demo" / "flights" / "evening" / "mav0" / "cam0" / "data.csv").is_file()
     assert (tmp_path / "demo" / "flights" / "noon_groundtruth.tum").is_file()
     # The localizer alone, online and offline navigation, the recording and the headline.
@@ -249,5 +250,8 @@ def test_demo_writes_a_contact_sheet(tmp_path: Path) -> None:
     assert (runs / "nav_noon_online" / "replay.rrd").stat().st_size > 0
     assert (runs / "report.md").is_file()
     headline = (tmp_path / "demo" / "headline.md").read_text()
-    assert headline.count("\n") == 4 and "| noon |" in headline and "| evening |" in headline
+    assert headline.count("\n") == 5 and "| noon |" in headline and "| evening |" in headline
+    assert "| other_date |" in headline
+    other = Flight.open(tmp_path / "demo" / "flights" / "other_date").meta.source["live_ortho"]
+    assert Path(other).name == "world_epoch1.tif"  # flown over the world's other date
     assert "| evening |" in res.stdout

@@ -169,7 +169,7 @@ def test_pca_map_train_fits_the_map_camera(edge: tuple[Path, Path], tmp_path: Pa
         enc = m.encoder()
         views = m.views(np.arange(0, len(m), 37))
         assert views.shape[1:] == (128, 256)
-        assert np.abs(enc.encode(views) - codes[::37]).max() < 2e-3
+        assert np.abs(enc.encode(views) - codes[::37]).max() < 0.5 / 127 + 1e-3  # int8
         # The localizer takes live views at the map camera's size and finds them.
         from geonav.localize.localizer import Localizer
 
@@ -217,7 +217,8 @@ def test_autoencoder_map_train_exports_the_map_camera_size(
         assert m.manifest["encoder"]["config"]["input_hw"] == [128, 256]
         codes = m.codes()
         assert codes.shape == (len(m), 32) and np.isfinite(codes).all()
-        assert np.abs(enc.encode(m.views(np.arange(0, len(m), 53))) - codes[::53]).max() < 2e-3
+        again = enc.encode(m.views(np.arange(0, len(m), 53)))
+        assert np.abs(again - codes[::53]).max() < 0.5 / 127 + 1e-3  # int8
     finally:
         m.close()
 

@@ -64,7 +64,8 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     short = d / "path.csv"
     short.write_text("x,y\n" + "".join(f"{x!r},{y!r}\n" for x, y in crs_xy.tolist()))
     m = build_map(files.ortho, short, d / "map", grid_config=GridConfig(0.5, 5.0))
-    train_map(m, encoder_kind="pca", calibration_views=150)  # and the covariance scale
+    # the raw-pixel PCA of the figures measured on this world (docs/results.md section 9)
+    train_map(m, encoder_kind="pca", input_norm="unit", calibration_views=150)
     cfg = SimConfig(
         trajectory=TrajectoryConfig(
             cruise_speed_mps=2.0, start_station_m=6.0, end_station_m=length - 6.0
