@@ -32,6 +32,7 @@ from geonav.imaging.camera import NadirCamera
 from geonav.localize.calibration import CALIBRATION_VIEWS
 from geonav.localize.calibration_store import FixCalibration
 from geonav.localize.calibration_views import live_renderer
+from geonav.localize.kernel import turned_null_peaks
 from geonav.refmap.codestore import write_codes
 from geonav.refmap.retrieval import HeldOutRetrieval, station_ranges
 from geonav.refmap.store import ReferenceMap
@@ -51,6 +52,8 @@ magnitude), which match across dates where raw grey values do not (docs/results.
 sections 7 and 17)."""
 PCA_CODE_DIM = 256
 """The PCA encoder's code length unless told otherwise."""
+TURNED_NULL_VIEWS = 2000
+"""Views of the map's ground at random headings behind its turned null (`turned_null`)."""
 
 
 def split_train_val(
@@ -379,7 +382,32 @@ def _train_map(
         codes = encode_all(encoder, views, progress=progress)
         info["encode_s"] = time.perf_counter() - t0
         info["codes_per_s"] = len(views) / max(info["encode_s"], 1e-9)
+        turned = turned_null(refmap, encoder, codes)
+        info["turned_null_peaks"] = [round(float(v), 4) for v in turned]
         return write_codes(root, enc_file, encoder_kind, codes, dtype=code_dtype, info=info)
+
+
+def turned_null(
+    refmap: ReferenceMap,
+    encoder: Encoder,
+    codes: npt.NDArray[np.float32],
+    views: int = TURNED_NULL_VIEWS,
+    seed: int = 0,
+) -> npt.NDArray[np.float64]:
+    """The map's null from its own ground seen at random headings (`turned_null_peaks`).
+
+    `views` poses of the grid (seeded), each turned to a heading drawn uniformly, rendered
+    as the references are and encoded; the localizer's peak must beat their
+    `LocalizerConfig.null_quantile` too.
+    """
+    rng = np.random.default_rng([seed, 7])
+    j = rng.choice(len(refmap), min(views, len(refmap)), replace=False)
+    poses = refmap.grid.world_xyyaw[j].copy()
+    poses[:, 2] = rng.uniform(-math.pi, math.pi, len(j))
+    turned = encode_all(encoder, refmap.renderer.render_batch(poses))
+    far = refmap.camera.footprint_m(refmap.altitude_m)[1]
+    station = refmap.grid.station_m
+    return turned_null_peaks(codes, station, turned, station[j], far, seed=seed)
 
 
 def _train_ae(

@@ -256,6 +256,47 @@ def null_quantiles(
     return float(np.quantile(null, quantile)), float(np.median(null))
 
 
+def turned_null_peaks(
+    codes: npt.ArrayLike,
+    station_m: npt.ArrayLike,
+    turned_codes: npt.ArrayLike,
+    turned_station_m: npt.ArrayLike,
+    far_m: float,
+    n: int = NULL_VIEWS,
+    seed: int = 0,
+) -> npt.NDArray[np.float64]:
+    """The best weight each of up to `n` references gets from views of other ground, turned.
+
+    `turned_codes` are codes of views of the map's ground at random headings: the null of
+    `null_quantiles` looks along the path only, so it misses codes that match wherever a
+    view shows a line (a road, a field border) at the reference's angle. Per sampled
+    reference, the largest inner product with the turned views at least `far_m` away along
+    the path; empty when none is.
+
+    Args:
+        codes: Unit-norm reference codes (K, D).
+        station_m: Their stations along the path (K,) [m].
+        turned_codes: Unit-norm codes of the turned views (M, D).
+        turned_station_m: The stations the turned views were taken at (M,) [m].
+        far_m: How far along the path a view must be to show other ground [m].
+        n: Most references sampled.
+        seed: Seed of the sample.
+    """
+    y = np.asarray(codes, dtype=np.float32)
+    st = np.asarray(station_m, dtype=np.float64)
+    t = np.asarray(turned_codes, dtype=np.float32)
+    tst = np.asarray(turned_station_m, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(y), min(n, len(y)), replace=False)
+    peaks = []
+    for chunk in np.array_split(idx, max(1, len(idx) // 100)):
+        w = y[chunk] @ t.T
+        far = np.abs(st[chunk][:, None] - tst[None, :]) >= far_m
+        best = np.where(far, w, -np.inf).max(axis=1)
+        peaks.append(best[np.isfinite(best)])
+    return np.concatenate(peaks).astype(np.float64) if peaks else np.zeros(0)
+
+
 def null_peak_weight(
     codes: npt.ArrayLike,
     station_m: npt.ArrayLike,

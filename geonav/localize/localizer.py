@@ -77,7 +77,8 @@ class Localizer:
         null peak (`LocalizerConfig.null_quantile`) in `min_peak_weight`."""
         self.null_peak_weight = math.nan
         """The peak a fix must beat on this map (`LocalizerConfig.null_quantile` and
-        `null_margin`; NaN: not computed)."""
+        `null_margin`, or the same quantile of its turned null where the map has one,
+        whichever is higher; NaN: not computed)."""
         q = self.config.null_quantile
         if q is not None and refmap.has_codes:
             far = refmap.camera.footprint_m(refmap.altitude_m)[1]
@@ -88,6 +89,11 @@ class Localizer:
                 q,
                 margin=self.config.null_margin,
             )
+            turned = refmap.manifest.get("encoder", {}).get("turned_null_peaks")
+            if turned:  # the map's ground at every heading (geonav.map_train.turned_null)
+                self.null_peak_weight = max(
+                    self.null_peak_weight, float(np.quantile(np.asarray(turned), q))
+                )
             if self.null_peak_weight >= 1.0 - 1e-6:  # unit codes: no peak can beat it
                 logger.warning(
                     "%s: the map's views are too alike to tell apart (its null peak is "

@@ -14,6 +14,7 @@ from geonav.localize.kernel import (
     localize_weights,
     null_peak_weight,
     threshold_weights,
+    turned_null_peaks,
 )
 
 SPACING = 0.5
@@ -187,3 +188,24 @@ def test_the_null_margin_moves_the_bar_by_the_nulls_spread() -> None:
     q = null_peak_weight(codes, station, 30.0, 0.999)
     med = null_peak_weight(codes, station, 30.0, 0.5)
     assert null_peak_weight(codes, station, 30.0, 0.999, margin=1.0) == pytest.approx(2 * q - med)
+
+
+def test_the_turned_null_is_each_references_best_weight_from_turned_views_far_away() -> None:
+    rng = np.random.default_rng(4)
+    codes = rng.normal(size=(60, 8))
+    codes /= np.linalg.norm(codes, axis=1, keepdims=True)
+    station = np.arange(60) * 1.0
+    turned = rng.normal(size=(25, 8))
+    turned /= np.linalg.norm(turned, axis=1, keepdims=True)
+    t_station = rng.uniform(0.0, 59.0, 25)
+    peaks = turned_null_peaks(codes, station, turned, t_station, 20.0, n=60)
+    # every reference sampled (n >= K), each against the turned views 20 m or more away
+    brute = sorted(
+        max(float(codes[i] @ turned[k]) for k in range(25) if abs(t_station[k] - i) >= 20.0)
+        for i in range(60)
+        if np.any(np.abs(t_station - i) >= 20.0)
+    )
+    assert np.allclose(sorted(peaks), brute, atol=1e-5)
+    # a turned view of the reference's own ground (nearer than far_m) never counts
+    same = turned_null_peaks(codes, station, codes, station, 1e6, n=60)
+    assert len(same) == 0

@@ -17,8 +17,9 @@ import pytest
 from geonav.geo.ortho import Orthophoto
 from geonav.geo.path import PathPolyline
 from geonav.geo.waypoints import read_waypoints
+from geonav.localize.localizer import Localizer
 from geonav.refmap.grid import GridConfig
-from geonav.refmap.store import build_map
+from geonav.refmap.store import ReferenceMap, build_map
 from geonav.world.build import write_world
 from replay.runs.localize import localize_flight
 from replay.sim.flight import SimConfig, simulate_flight
@@ -69,6 +70,15 @@ def test_pca_fits_edges_in_256_bytes_and_beats_raw_pixels_across_dates(
     assert manifest["encoder"]["input_norm"] == "grad"
     assert manifest["encoder"]["code_dim"] == 256
     assert manifest["codes"]["dtype"] == "int8" and manifest["codes"]["bytes_per_reference"] == 256
+    # Its null includes the map's ground at every heading, and the localizer's bar beats it.
+    turned = manifest["encoder"]["turned_null_peaks"]
+    assert 100 <= len(turned) <= 400 and all(-1.0 <= v <= 1.0 for v in turned)
+    refmap = ReferenceMap.open(m)
+    try:
+        bar = Localizer(refmap).null_peak_weight
+    finally:
+        refmap.close()
+    assert bar >= float(np.quantile(turned, 0.999)) - 1e-9
     _, raw = _localize_other_date(
         two_dates, tmp_path / "raw", "--encoder", "pca", "--input-norm", "unit"
     )
