@@ -1,11 +1,11 @@
 """The localizer alone on turku, one simulated flight per lighting condition (paper Table I/II).
 
 Builds (or reuses, in --work) a reference map of the first 150 m of the real turku path,
-trains the `cpu` autoencoder on it (`--encoder pca`: `geonav map train`'s default, PCA on
-edges), simulates one flight per condition (stations 5..145 m,
-ADIS16448 IMU, sensor effects on), localizes every frame with the window centred on the
-true station, and evaluates all runs into one report (WORK/report.md). The NID baseline
-runs on every 10th frame of the noon flight. Prints one JSON object with the metrics.
+trains the `cpu` autoencoder on it (or, with `--encoder pca`, PCA on edges), simulates one
+flight per condition (stations 5..145 m, ADIS16448 IMU, sensor effects on), localizes every
+frame with the window centred on the true station, and evaluates all runs into one report
+(WORK/report.md). The NID baseline runs on every 10th frame of the noon flight. Prints one
+JSON object with the metrics.
 
     .venv/bin/python bench/turku_localize.py [--work bench_out/turku] [--conditions noon,...]
         [--encoder ae|pca]
