@@ -247,13 +247,28 @@ def null_quantiles(
         return math.nan, math.nan
     rng = np.random.default_rng(seed)
     idx = rng.choice(candidates, min(n, len(candidates)), replace=False)
-    peaks = []
-    for chunk in np.array_split(idx, max(1, len(idx) // 100)):
-        w = y[chunk] @ y.T
-        far = np.abs(st[chunk][:, None] - st[None, :]) >= far_m
-        peaks.append(np.where(far, w, -np.inf).max(axis=1))
-    null = np.concatenate(peaks)
+    null = _best_far_weights(y, st, idx, y, st, far_m)
     return float(np.quantile(null, quantile)), float(np.median(null))
+
+
+def _best_far_weights(
+    y: npt.NDArray[np.float32],
+    st: npt.NDArray[np.float64],
+    idx: npt.NDArray[np.intp],
+    others: npt.NDArray[np.float32],
+    others_st: npt.NDArray[np.float64],
+    far_m: float,
+) -> npt.NDArray[np.float64]:
+    """Per code y[idx], its largest inner product with `others` `far_m` or more away.
+
+    Distances are along the path; -inf where no other is that far.
+    """
+    peaks = [np.zeros(0)]
+    for chunk in np.array_split(idx, max(1, len(idx) // 100)):
+        w = y[chunk] @ others.T
+        far = np.abs(st[chunk][:, None] - others_st[None, :]) >= far_m
+        peaks.append(np.where(far, w, -np.inf).max(axis=1))
+    return np.concatenate(peaks).astype(np.float64)
 
 
 def turned_null_peaks(
@@ -288,13 +303,8 @@ def turned_null_peaks(
     tst = np.asarray(turned_station_m, dtype=np.float64)
     rng = np.random.default_rng(seed)
     idx = rng.choice(len(y), min(n, len(y)), replace=False)
-    peaks = []
-    for chunk in np.array_split(idx, max(1, len(idx) // 100)):
-        w = y[chunk] @ t.T
-        far = np.abs(st[chunk][:, None] - tst[None, :]) >= far_m
-        best = np.where(far, w, -np.inf).max(axis=1)
-        peaks.append(best[np.isfinite(best)])
-    return np.concatenate(peaks).astype(np.float64) if peaks else np.zeros(0)
+    best = _best_far_weights(y, st, idx, t, tst, far_m)
+    return best[np.isfinite(best)]
 
 
 def null_peak_weight(

@@ -97,7 +97,6 @@ def run_demo(
     seed: int = 0,
     num_rows: int = 4,
     flight_conditions: tuple[str, ...] = ("noon", "evening"),
-    other_date: bool = True,
     encoder: str = "ae",
     train_epochs: int = 2,
     train_views: int = 6000,
@@ -109,8 +108,8 @@ def run_demo(
 ) -> DemoResult:
     """Run the demo pipeline into `out_dir` (created; existing demo outputs are replaced).
 
-    `flight_conditions` are flown over the map's own world; `other_date` adds a noon flight
-    over its other date (``other_date`` in the headline). `encoder` is ``ae`` (the `cpu`
+    `flight_conditions` are flown over the map's own world, then a noon flight over its
+    other date (``other_date`` in the headline). `encoder` is ``ae`` (the `cpu`
     autoencoder, the default of `geonav map train`; `train_epochs`, `train_views` and
     `train_steps` apply to it alone) or ``pca`` (PCA on edges).
     """
@@ -131,14 +130,16 @@ def run_demo(
     result.files["map"] = map_dir
 
     t0 = time.perf_counter()
-    ae = {"preset": "cpu", "epochs": train_epochs, "max_train_views": train_views,
-          "max_steps": train_steps, "workdir": out / "map.train"}  # fmt: skip
-    train_map(
+    train_map(  # the autoencoder's settings; PCA has none
         map_dir,
         encoder_kind=encoder,
+        preset="cpu",
+        epochs=train_epochs,
+        workdir=out / "map.train",
         progress=progress,
+        max_train_views=train_views,
+        max_steps=train_steps,
         calibration_views=calibration_views,
-        **(ae if encoder == "ae" else {}),  # type: ignore[arg-type]
     )
     result.seconds["map train"] = time.perf_counter() - t0
 
@@ -188,8 +189,7 @@ def run_demo(
 
     loc_runs = []
     flights: list[tuple[str, str, Path | None]] = [(c, c, None) for c in flight_conditions]
-    if other_date:
-        flights.append(("other_date", "noon", other.ortho))
+    flights.append(("other_date", "noon", other.ortho))
     for name, condition, live_ortho in flights:
         t0 = time.perf_counter()
         length = result.path_length_m
