@@ -9,7 +9,7 @@ Real data: `../shared/data/brighton_beach/` (six DJI Phantom 3 nadir photos at 4
 2. `geonav map build` along the straight line from the first photo's GPS to the last's,
    6 m longer at the start, ended where the first view would leave the orthophoto,
    with a 320 x 160 reference camera of `--hfov` degrees at 40 m, +-2 m laterally;
-3. `geonav map train --encoder pca` (or `ae`), with its calibration;
+3. `geonav map train --encoder pca` (PCA on edges; or `ae`), with its calibration;
 4. `geonav localize --prior gnss --prior-sigma 2`.
 
 Printed as one JSON object: per photo its status, the offset of the localizer's best
@@ -18,7 +18,7 @@ up direction points at, clockwise from north), the kernel's peak and the map's
 threshold for it (`LocalizerConfig.null_quantile` and `null_margin`), whether the fix
 was accepted or not; and the accepted photos' summary.
 
-Run: `.venv/bin/python bench/brighton.py [--hfov 40] [--encoder pca] [--input-norm grad]
+Run: `.venv/bin/python bench/brighton.py [--hfov 40] [--encoder pca|ae] [--input-norm unit]
 [--keep DIR]`.
 """
 
@@ -88,8 +88,8 @@ def main() -> int:
         "--input-norm",
         choices=("unit", "lcn", "grad"),
         default=None,
-        help="the encoder's input preprocessing (default: unit, raw pixels, for pca; the "
-        "preset's for ae)",
+        help="the encoder's input preprocessing (default: the encoder's, edges for pca; "
+        "unit: raw pixels)",
     )
     ap.add_argument("--lateral", type=float, default=LATERAL_M, help="map's +- lateral, m")
     ap.add_argument("--prior-sigma", type=float, default=PRIOR_SIGMA_M, help="GPS sigma, m")
@@ -105,8 +105,8 @@ def main() -> int:
     path = _path_csv(work / "path.csv", meta, ortho, args.hfov, args.lateral)
     map_dir = build_map(ortho, path, work / "map", ALTITUDE_M, GridConfig(0.5, args.lateral),
                         NadirCamera(320, 160, args.hfov), overwrite=True)  # fmt: skip
-    norm = args.input_norm or ("unit" if args.encoder == "pca" else None)
-    train_map(map_dir, encoder_kind=args.encoder, input_norm=norm)
+    train_map(map_dir, encoder_kind=args.encoder, input_norm=args.input_norm)
+    norm = json.loads((map_dir / "manifest.json").read_text())["encoder"].get("input_norm")
     run = localize_photos(map_dir, flight, work / "run", args.prior_sigma, overwrite=True)
     with (run / "photos.csv").open() as f:
         rows = {r["file"]: r for r in csv.DictReader(f)}

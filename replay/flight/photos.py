@@ -67,7 +67,10 @@ _XMP_FIELDS = {
     "FlightRollDegree": "flight_roll_deg",
 }
 FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
-"""The 35 mm equivalent focal length is defined on this diagonal (CIPA DC-004)."""
+"""The 35 mm equivalent focal length gives the sensor's diagonal field of view on this one,
+the 36 x 24 mm frame's [mm]."""
+SENSOR_ASPECT = 4.0 / 3.0
+"""The sensor an image wider than 3:2 was cropped from (`sensor_diagonal_px`) [-]."""
 NAN = math.nan
 
 
@@ -219,17 +222,33 @@ def read_metadata_csv(path: Path) -> dict[str, PhotoMeta]:
     return out
 
 
+def sensor_diagonal_px(width_px: int, height_px: int) -> float:
+    """The diagonal of the sensor's frame, in this image's pixels [px].
+
+    A camera writes the 35 mm equivalent of its sensor, whatever the image's aspect. An
+    image of 4:3 or 3:2 is the whole sensor: its own diagonal. A wider one (16:9) is taken
+    as a 4:3 sensor (`SENSOR_ASPECT`: phones and drone cameras) cropped in height, the full
+    width kept: a 4000 x 2250 photo of DJI's FC300S (94 deg across the 4000 x 3000 frame's
+    diagonal, 20 mm equivalent) spans 81 deg across, not the 87 deg that the 16:9 image's
+    own diagonal would give.
+    """
+    long_px, short_px = max(width_px, height_px), min(width_px, height_px)
+    if long_px > 1.5 * short_px * (1.0 + 1e-3):
+        return long_px * math.hypot(1.0, 1.0 / SENSOR_ASPECT)
+    return math.hypot(width_px, height_px)
+
+
 def camera_from_exif(meta: PhotoMeta, width_px: int, height_px: int) -> CameraInfo:
     """A pinhole camera for an image of this size from its EXIF focal length.
 
-    The 35 mm equivalent (on the diagonal) first; else the focal length with the focal
-    plane resolution, scaled from the EXIF size to this one. No distortion: the photo is
-    taken as rectified, as drone cameras write them.
+    The 35 mm equivalent (on the sensor's diagonal, `sensor_diagonal_px`) first; else the
+    focal length with the focal plane resolution, scaled from the EXIF size to this one. No
+    distortion: the photo is taken as rectified, as drone cameras write them.
 
     Raises:
         InputError: Neither is there.
     """
-    diag_px = math.hypot(width_px, height_px)
+    diag_px = sensor_diagonal_px(width_px, height_px)
     if math.isfinite(meta.focal_35mm) and meta.focal_35mm > 0:
         f_px = meta.focal_35mm * diag_px / FULL_FRAME_DIAGONAL_MM
         how = f"35 mm equivalent {meta.focal_35mm:g} mm"

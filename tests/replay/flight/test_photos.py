@@ -90,14 +90,16 @@ def test_camera_from_the_35mm_equivalent_is_scale_free() -> None:
 
     m = PhotoMeta("a.jpg", focal_35mm=20.0, exif_width_px=4000, exif_height_px=2250)
     big, small = camera_from_exif(m, 4000, 2250), camera_from_exif(m, 1600, 900)
-    assert big.intrinsics[0] == pytest.approx(
-        20.0 * math.hypot(4000, 2250) / FULL_FRAME_DIAGONAL_MM
-    )
+    # The 16:9 photo is the full width of the 4:3 sensor: the frame's diagonal is 5,000 px.
+    assert big.intrinsics[0] == pytest.approx(20.0 * 5000 / FULL_FRAME_DIAGONAL_MM)
     assert small.intrinsics[0] == pytest.approx(0.4 * big.intrinsics[0])
-    # The maker's 94 deg diagonal field of view for this camera (DJI FC300S).
-    assert 2 * math.degrees(math.atan(math.hypot(800, 450) / small.intrinsics[0])) == (
-        pytest.approx(94.5, abs=0.5)
-    )
+    # The maker's 94 deg across the diagonal of the 4000 x 3000 frame (DJI FC300S).
+    assert 2 * math.degrees(math.atan(2500 / big.intrinsics[0])) == pytest.approx(94.0, abs=0.5)
+    # A 4:3 or 3:2 photo is the whole sensor: its own diagonal.
+    for w, h in ((4000, 3000), (3000, 4000), (5472, 3648)):
+        f = camera_from_exif(m, w, h).intrinsics[0]
+        assert f == pytest.approx(20.0 * math.hypot(w, h) / FULL_FRAME_DIAGONAL_MM)
+    assert camera_from_exif(m, 2250, 4000).intrinsics[0] == pytest.approx(big.intrinsics[0])
     with pytest.raises(InputError, match="--camera"):
         camera_from_exif(PhotoMeta("b.jpg", focal_mm=3.6), 1600, 900)
 
@@ -130,7 +132,7 @@ def test_import_writes_a_flight_without_imu_in_time_order(tmp_path: Path) -> Non
     assert np.array_equal(fl.frame(1).image_gray_u8, np.asarray(Image.open(src / "a.jpg")))
     f = fl.camera_info
     assert f is not None and f.intrinsics[0] == pytest.approx(
-        24.0 * math.hypot(160, 90) / FULL_FRAME_DIAGONAL_MM
+        24.0 * 160 * 1.25 / FULL_FRAME_DIAGONAL_MM
     )
 
 
