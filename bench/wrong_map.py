@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 from geonav.evaluate import truth_at
-from geonav.nav.navigator_config import StartPose
+from geonav.nav.navigator_config import NavigatorConfig, StartPose
 from geonav.refmap.store import ReferenceMap
 from geonav.world.build import write_world
 from replay.flight.reader import Flight
@@ -48,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--map", type=Path, required=True, help="a trained map (geonav map train)")
     ap.add_argument("--out", type=Path, default=Path("bench_out/wrong_map"), help="work folder")
     ap.add_argument("--seed", type=int, default=11, help="seed of the other world")
+    ap.add_argument("--no-vo", action="store_true", help="without the visual odometry")
     args = ap.parse_args(argv)
     m = ReferenceMap.open(args.map)
     try:
@@ -66,7 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     tr = truth_at(gt, gt.t_ns[:1])
     x, y = (float(v) for v in tr.world_xy[0])
     start = StartPose((x + 1.0, y - 1.0), 2.0, float(tr.yaw[0]) + 0.03, math.radians(3.0))
-    run = nav_flight(args.map, flight, args.out / "run", start=start, overwrite=True)
+    cfg = NavigatorConfig(vo=not args.no_vo)
+    run = nav_flight(args.map, flight, args.out / "run", config=cfg, start=start, overwrite=True)
     metrics = json.loads((run / "metrics.json").read_text())
     json.dump({k: metrics.get(k) for k in KEYS}, sys.stdout, indent=2)
     sys.stdout.write("\n")

@@ -31,6 +31,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -286,6 +287,9 @@ class Fuser:
         if with_fix:
             self.last_accepted_ns = kf.t_ns
         g = self.factors.keyframe(k, kf, pred.attitude(), with_fix, robust)
+        odometry = self.factors.odometry_factor(k, kf)
+        if odometry is not None:
+            g.add(odometry)
         alt = self.factors.stream_altitude(k, kf)
         online = gtsam.NonlinearFactorGraph(g)
         online.push_back(alt)
@@ -375,6 +379,7 @@ class Fuser:
         pim: gtsam.PreintegratedCombinedMeasurements | None = None,
         force: bool = False,
         reacquire: bool = True,
+        odometry: Any = None,
     ) -> list[Keyframe]:
         """Add the keyframe at `t_ns` with fix `row` (-1: none).
 
@@ -387,6 +392,8 @@ class Fuser:
                 for `FuseConfig.gate_reacquire_s` (the estimate drifted off). The
                 navigator allows it only for a fix a consensus of recent fixes agrees
                 with (`geonav.nav.integrity`).
+            odometry: The motion from the last keyframe
+                (`geonav.nav.visual_odometry.Odometry`), or None; taken once running.
 
         Returns:
             The keyframes solved by this call, in time order: this one once running; the
@@ -401,6 +408,7 @@ class Fuser:
         elif pim is None:
             pim = self.preintegrate(t_ns)
         kf = Keyframe(int(t_ns), int(row), pim if self.n_keyframes else None)
+        kf.odometry = odometry if self.started else None
         self._rows_done = max(self._rows_done, int(row) + 1)
         k = self.n_keyframes
         self.n_keyframes += 1

@@ -33,11 +33,14 @@ from factors.fix_error import error_chain, error_prior, fix_with_error
 from factors.imu import combined_imu_factor
 from factors.kernel_pose import KernelPoseFactor, heading_with_altitude
 from factors.noise_models import robust as robust_noise
+from factors.odometry import planar_odometry_factor
 from factors.tilted_fix import up_factor
 from geonav.nav.config import FuseConfig
 
 FloatArray = npt.NDArray[np.float64]
 
+LOOSE_ODOMETRY_YAW_RAD = 1.0
+"""Sigma of the change of heading in a visual odometry factor (not measured) [rad]."""
 FIX_WHITE_MIN = 0.02
 """Least white part of a fix's covariance beside its error states (keeps the fix factor
 regular when the states carry nearly all of it) [-]."""
@@ -71,6 +74,8 @@ class Keyframe:
     """Wall time of the update that solved it [ms]."""
     recovery: str = ""
     """What was done about a GTSAM failure while solving it (`SolverRecovery.action`)."""
+    odometry: Any = None
+    """Its motion from keyframe k - 1 (`geonav.nav.visual_odometry.Odometry`), or None."""
 
 
 class AltitudeBuffer:
@@ -223,6 +228,21 @@ class KeyframeFactors:
             if tilt is not None:
                 g.add(tilt)
         return g
+
+    def odometry_factor(self, k: int, kf: Keyframe) -> gtsam.NonlinearFactor | None:
+        """Keyframe k's visual odometry from k - 1 as a relative-pose factor; None: none.
+
+        Only the horizontal motion is measured: roll, pitch, heading and height get loose
+        sigmas (the IMU's and the altitude source's to fix), under the fix's robust loss.
+        """
+        m = kf.odometry
+        if m is None or k < 1:
+            return None
+        s2 = m.sigma_m**2
+        cov = np.diag([s2, s2, LOOSE_ODOMETRY_YAW_RAD**2])
+        loss, loss_k = self.cfg.fix_loss, self.cfg.fix_loss_k
+        d = (m.forward_m, m.left_m, m.dyaw_rad)
+        return planar_odometry_factor(X(k - 1), X(k), *d, cov, loss=loss, loss_k=loss_k)
 
     def tilt_factor(self, key: int, i: int, robust: bool = True) -> gtsam.NonlinearFactor | None:
         """Fix row i's measured tilt as an attitude factor on `key`; None: not measured."""

@@ -72,6 +72,7 @@ from geonav.nav.keyframe_factors import Keyframe
 from geonav.nav.nav_frame import NavFrame
 from geonav.nav.navigator_checks import NavigatorChecks
 from geonav.nav.navigator_config import NavigatorConfig, StartPose
+from geonav.nav.visual_odometry import Odometry, OdometryTrack
 from geonav.records import CameraFrame, SolverRecovery
 from geonav.refmap.store import ReferenceMap
 
@@ -127,6 +128,8 @@ class Navigator(NavigatorChecks):
         cfg = config or NavigatorConfig()
         self.frame_warp = frame_warp
         self.tilt_meter = tilt_meter(frame_warp, refmap) if cfg.tilt_from_image else None
+        gimbal = not tilts_with_body(frame_warp)
+        self.odometry = OdometryTrack(refmap.camera, cfg.vo_sigma_px) if cfg.vo and gimbal else None
         self._last_tilt_ns: int | None = None
         self.config = cfg
         self.refmap = refmap
@@ -333,6 +336,12 @@ class Navigator(NavigatorChecks):
                 image_u8, station, t_ns, search_half, yaw_offset, altitude_m=alt
             )
         tm["localize"] = _ms(ta)
+        odometry = None
+        if self.odometry is not None:
+            ta = time.perf_counter()
+            newest = self.fuser.last if self.fuser.started else None
+            odometry = self.odometry.step(t_ns, image_u8, pred, newest, self._map_altitude_m)
+            tm["vo"] = _ms(ta)
         scaled = None
         if nf.fix is not None and nf.fix.status is FixStatus.OK:
             scaled = self._take_as(nf, self._motion(t_ns, pred))
@@ -346,7 +355,7 @@ class Navigator(NavigatorChecks):
 
         # 4. factors and update
         ta = time.perf_counter()
-        out += self._push(nf, scaled, pred)
+        out += self._push(nf, scaled, pred, odometry)
         tm["update"] = _ms(ta)
         tm["total"] = _ms(t_start)
         nf.timings_ms = tm
@@ -419,6 +428,7 @@ class Navigator(NavigatorChecks):
         nf: NavFrame,
         scaled: Scaled | None,
         pred: Any | None,
+        odometry: Odometry | None = None,
     ) -> list[NavFrame]:
         fuser = self.fuser
         if fuser.n_keyframes == 0:  # searching: no start-up consensus yet
@@ -435,7 +445,7 @@ class Navigator(NavigatorChecks):
         self._waiting[nf.t_ns] = nf
         was_started = fuser.started
         pim = pred[2] if pred is not None else None
-        kfs = fuser.push(nf.t_ns, row, pim, reacquire=reacquire)
+        kfs = fuser.push(nf.t_ns, row, pim, reacquire=reacquire, odometry=odometry)
         self._last_pushed_ns = nf.t_ns
         if not was_started:
             return self._started(kfs) if fuser.started else []

@@ -139,9 +139,23 @@ class NavigatorConfig:
     in turns."""
     tilt_every_s: float = 0.5
     """At most one tilt measurement per this long [s]."""
+    vo: bool = True
+    """Measure each keyframe's horizontal motion from the previous frame's image
+    (`geonav.nav.visual_odometry`): the ground against itself, whatever the map's date.
+    A gimballed camera's only: levelled under the predicted attitude, a fixed camera's
+    frames move with its error, and the odometry then misleads the graph."""
+    vo_sigma_px: float = 0.05
+    """Standard deviation of a frame-to-frame shift, per axis [px] (beside a 1% scale
+    error, `geonav.nav.visual_odometry.VO_SCALE_SIGMA`)."""
 
     def __post_init__(self) -> None:
-        for name in ("search_sigmas", "max_search_half_m", "max_speed_mps", "tilt_every_s"):
+        for name in (
+            "search_sigmas",
+            "max_search_half_m",
+            "max_speed_mps",
+            "tilt_every_s",
+            "vo_sigma_px",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")

@@ -150,7 +150,7 @@ def nav_run_metrics(
         for f, ek in zip(have, e, strict=True):
             err[index[f.t_ns]] = ek
     out.update(timing_metrics([f.timings_ms.get("total", math.nan) for f in frames]))
-    for stage in ("predict", "localize", "vo", "update"):  # "vo": NaN, kept for the contract
+    for stage in ("predict", "localize", "vo", "update"):  # "vo": null without visual odometry
         ms = np.array([f.timings_ms.get(stage, math.nan) for f in frames], dtype=np.float64)
         ms = ms[np.isfinite(ms)]
         out[f"stage_ms_median_{stage}"] = float(np.median(ms)) if len(ms) else math.nan

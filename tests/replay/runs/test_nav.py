@@ -120,17 +120,17 @@ def test_nav_runs_record_what_the_truth_says_online_and_offline(
         on["localizer_rmse_horizontal_m"],
     )
     # The PCA fixes of this small world are biased for metres at a time (their errors
-    # stay correlated): fusion cannot average that away and does not beat them here
-    # (measured 2026-12-21: 0.341 m online, 0.359 m offline, against used fixes of
-    # 0.289 m), and its covariance is overconfident (NEES 3.4 online, 13.1 offline, 2
-    # dof). Smoothing a bias that the fixes share does not remove it, so offline is not
-    # better here (it was, 0.353 against 0.407 m, before the gate expected the error
-    # state: the online track improved). The bounds below guard those figures; they do
-    # not claim consistency.
-    assert on["rmse_horizontal_m"] < 0.40 and off["rmse_horizontal_m"] < 0.40
-    assert on["rmse_horizontal_m"] < 1.4 * on["localizer_rmse_horizontal_m"]
-    assert off["rmse_horizontal_m"] < 1.1 * on["rmse_horizontal_m"]
-    assert on["nees_mean"] < 5.0 and off["nees_mean"] < 20.0
+    # stay correlated), and its covariance is overconfident. Measured 2026-12-24 with
+    # the visual odometry: 0.269 m online (NEES 6.5), 0.304 m offline (NEES 15.3),
+    # against used fixes of 0.289 m; without it 0.342 m (NEES 3.4) and 0.358 m (NEES
+    # 13.1). The odometry holds the track rigid between fixes, so the fixes' shared
+    # bias, which the map's fix model does not know, weighs on a tighter covariance.
+    # Smoothing a bias that the fixes share does not remove it, so offline is not better
+    # here. The bounds below guard those figures; they do not claim consistency.
+    assert on["rmse_horizontal_m"] < 0.32 and off["rmse_horizontal_m"] < 0.36
+    assert on["rmse_horizontal_m"] < on["localizer_rmse_horizontal_m"]
+    assert off["rmse_horizontal_m"] < 1.2 * on["rmse_horizontal_m"]
+    assert on["nees_mean"] < 8.0 and off["nees_mean"] < 20.0
     assert on["localizer_success_rate"] > 0.8
     # NEES as reported is the NEES of the frames' own covariances.
     fr = read_nav_frames(online / "frames.jsonl")
@@ -418,8 +418,11 @@ def test_over_the_wrong_map_it_coasts_on_the_imu_and_says_so(
     )
     wrong = simulate_flight(m, tmp_path / "flight", cfg, live_ortho=other.ortho)
     xy, yaw = _true_start(wrong)
-    rng = np.random.default_rng(3)
-    start = StartPose((float(xy[0] + rng.normal(0, 2)), float(xy[1] + rng.normal(0, 2))), 2.0,
+    # The start 2 m off (one sigma of its 2-D chi-square: NEES 1), so that the NEES below
+    # measures what the navigator adds to it, not the luck of one draw: the visual
+    # odometry keeps the start's error as it was (a draw 6.5 m off at that sigma, NEES
+    # 10.7, stays so), where the IMU alone soon drifts past it.
+    start = StartPose((float(xy[0] + 1.414), float(xy[1] - 1.414)), 2.0,
                       yaw + math.radians(2.0), math.radians(3.0))  # fmt: skip
     run = nav_flight(m, wrong, tmp_path / "run", start=start)
     met = json.loads((run / "metrics.json").read_text())
@@ -578,10 +581,12 @@ def test_a_fixed_mount_flight_warps_back_with_its_true_attitude_and_navigates(
     assert min(true_corr) > 0.85  # measured: 0.93-0.96 (the ref render has sensor effects)
     assert max(np.array(level_corr)[tilted]) < min(np.array(true_corr)[tilted]) - 0.1
     runs = {}
+    # Against the map's own camera without the visual odometry, which a fixed camera does
+    # not have (`NavigatorConfig.vo`): with it the gimbal errs 0.170 m, not 0.280 m.
+    no_vo = NavigatorConfig(vo=False)
     for name, flight in (("ref", ref.root), ("fixed", tmp_path / "live")):
-        runs[name] = json.loads(
-            (nav_flight(m, flight, tmp_path / f"run_{name}") / "metrics.json").read_text()
-        )
+        run_dir = nav_flight(m, flight, tmp_path / f"run_{name}", config=no_vo)
+        runs[name] = json.loads((run_dir / "metrics.json").read_text())
     got, own = runs["fixed"], runs["ref"]
     logger.info(
         "fixed 640 x 360 camera: %.3f m (NEES %.2f) against the map's own %.3f m",
