@@ -118,7 +118,7 @@ class FrameOdometry:
     def __init__(self, camera: NadirCamera) -> None:
         self.camera = camera
         h, w = camera.height_px, camera.width_px
-        self._window: npt.NDArray[np.float32] = cv2.createHanningWindow((w, h), cv2.CV_32F)
+        self._window = np.asarray(cv2.createHanningWindow((w, h), cv2.CV_32F), np.float32)
         self._centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
         self._max_shift_px = VO_MAX_SHIFT * min(w, h)
         self._cache: tuple[U8Array, npt.NDArray[np.float32]] | None = None
