@@ -165,7 +165,13 @@ def main() -> int:
         help="navigate again, with the current navigator, the maps and flights a run with "
         "--keep left in OUT (the localizer-alone figures stay that run's)",
     )
+    ap.add_argument("--no-vo", action="store_true", help="navigate without the visual odometry")
     args = ap.parse_args()
+    if args.no_vo:
+        from geonav.nav.navigator_config import NavigatorConfig
+        from replay.runs import cross_date_nav
+
+        cross_date_nav.BASE_NAVIGATOR = NavigatorConfig(vo=False)
     names = [s.strip() for s in args.sets.split(",") if s.strip()]
     unknown = [s for s in names if s not in SETS]
     if unknown:

@@ -151,6 +151,11 @@ def nav_row(
     return row
 
 
+BASE_NAVIGATOR: Any = None
+"""The navigator's settings (`NavigatorConfig`) every place is flown under; None: the
+defaults (a bench sets it to compare settings on the same maps and flights)."""
+
+
 def navigate_flight(
     map_dir: Path,
     flight: Path,
@@ -173,7 +178,8 @@ def navigate_flight(
     from geonav.nav.navigator import NavigatorConfig
     from replay.runs.nav import nav_flight
 
-    cfg = NavigatorConfig() if model is None else cross_date_settings(NavigatorConfig(), model)
+    base = BASE_NAVIGATOR if BASE_NAVIGATOR is not None else NavigatorConfig()
+    cfg = base if model is None else cross_date_settings(base, model)
     run = nav_flight(map_dir, flight, out, config=cfg, start=start, overwrite=True)
     m = json.loads((run / "metrics.json").read_text())
     row = nav_row(m, None if model is None else model.cov_scale, localizer_rmse_m)

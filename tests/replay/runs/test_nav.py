@@ -439,6 +439,9 @@ def test_over_the_wrong_map_it_coasts_on_the_imu_and_says_so(
     _, hi = met["nees_band_95_effective"]
     assert met["nees_mean"] < hi, met["nees_mean"]
     assert met["coverage_3sigma"] > 0.9
+    # The visual odometry holds the track near the start's 2 m error (measured 2.47 m RMS,
+    # NEES 1.21); on the IMU alone it drifts to 30.8 m.
+    assert met["rmse_horizontal_m"] < 5.0
     # What `geonav eval --pairs` fits the null margin across dates on: in units of the
     # map's null, the other world's views score below its 99.9% quantile, the map's own
     # above it by more than its spread (measured: at most -0.18; 1.22 for 95% of them).
