@@ -142,8 +142,9 @@ class NavigatorConfig:
     vo: bool = True
     """Measure each keyframe's horizontal motion from the previous frame's image
     (`geonav.nav.visual_odometry`): the ground against itself, whatever the map's date.
-    A gimballed camera's only: levelled under the predicted attitude, a fixed camera's
-    frames move with its error, and the odometry then misleads the graph."""
+    A gimballed camera's only: with a camera fixed to the body, whose frames are levelled
+    under the predicted attitude, it was measured to mislead the graph (docs/results.md
+    section 19)."""
     vo_sigma_px: float = 0.05
     """Standard deviation of a frame-to-frame shift, per axis [px] (beside a 1% scale
     error, `geonav.nav.visual_odometry.VO_SCALE_SIGMA`)."""
