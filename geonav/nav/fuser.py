@@ -287,9 +287,6 @@ class Fuser:
         if with_fix:
             self.last_accepted_ns = kf.t_ns
         g = self.factors.keyframe(k, kf, pred.attitude(), with_fix, robust)
-        odometry = self.factors.odometry_factor(k, kf)
-        if odometry is not None:
-            g.add(odometry)
         alt = self.factors.stream_altitude(k, kf)
         online = gtsam.NonlinearFactorGraph(g)
         online.push_back(alt)

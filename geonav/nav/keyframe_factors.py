@@ -202,10 +202,13 @@ class KeyframeFactors:
     def keyframe(
         self, k: int, kf: Keyframe, ref: gtsam.Rot3, with_fix: bool, robust: bool = True
     ) -> gtsam.NonlinearFactorGraph:
-        """Keyframe k's IMU factor from k - 1 and, with `with_fix`, its fix's factors."""
+        """Keyframe k's IMU factor and odometry from k - 1; with `with_fix`, its fix's factors."""
         g = gtsam.NonlinearFactorGraph()
         if kf.pim is not None:
             g.add(combined_imu_factor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), kf.pim))
+        odometry = self.odometry_factor(k, kf)
+        if odometry is not None:
+            g.add(odometry)
         if kf.fix >= 0 and with_fix:
             fix = self.fix_factor(kf.fix, robust)
             parts = fix.built_in(X(k), ref)
