@@ -31,7 +31,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from typing import Any
+from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
@@ -61,6 +61,9 @@ from geonav.nav.solver_restart import (
 from geonav.nav.startup import AlignmentError, feed, given_alignment, try_start
 from geonav.nav.startup_search import StartupSearch
 from geonav.records import Alignment, SolverRecovery
+
+if TYPE_CHECKING:  # cv2: not on the fuser's path
+    from geonav.nav.visual_odometry import Odometry
 
 logger = logging.getLogger(__name__)
 
@@ -376,7 +379,7 @@ class Fuser:
         pim: gtsam.PreintegratedCombinedMeasurements | None = None,
         force: bool = False,
         reacquire: bool = True,
-        odometry: Any = None,
+        odometry: Odometry | None = None,
     ) -> list[Keyframe]:
         """Add the keyframe at `t_ns` with fix `row` (-1: none).
 
@@ -389,8 +392,7 @@ class Fuser:
                 for `FuseConfig.gate_reacquire_s` (the estimate drifted off). The
                 navigator allows it only for a fix a consensus of recent fixes agrees
                 with (`geonav.nav.integrity`).
-            odometry: The motion from the last keyframe
-                (`geonav.nav.visual_odometry.Odometry`), or None; taken once running.
+            odometry: The motion since the last keyframe (visual odometry), once running.
 
         Returns:
             The keyframes solved by this call, in time order: this one once running; the

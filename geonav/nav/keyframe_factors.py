@@ -16,7 +16,7 @@ import bisect
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gtsam
 import numpy as np
@@ -36,6 +36,9 @@ from factors.noise_models import robust as robust_noise
 from factors.odometry import planar_odometry_factor
 from factors.tilted_fix import up_factor
 from geonav.nav.config import FuseConfig
+
+if TYPE_CHECKING:  # cv2: not on the fuser's path
+    from geonav.nav.visual_odometry import Odometry
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -74,8 +77,8 @@ class Keyframe:
     """Wall time of the update that solved it [ms]."""
     recovery: str = ""
     """What was done about a GTSAM failure while solving it (`SolverRecovery.action`)."""
-    odometry: Any = None
-    """Its motion from keyframe k - 1 (`geonav.nav.visual_odometry.Odometry`), or None."""
+    odometry: Odometry | None = None
+    """Its motion from keyframe k - 1 (visual odometry), or None."""
 
 
 class AltitudeBuffer:

@@ -64,7 +64,7 @@ def test_the_motion_between_two_views_is_the_bodys_in_its_level_axes(renderer: R
 def test_ground_that_cannot_be_matched_gives_no_motion(renderer: Renderer) -> None:
     vo = FrameOdometry(CAM)
     a = renderer.render((0.0, 0.0, 0.0), 40.0)
-    far = renderer.render((30.0, -30.0, 1.0), 40.0)  # no shared ground within a quarter view
+    far = renderer.render((30.0, -30.0, 1.0), 40.0)  # 42 m and 57 deg away: no match
     assert vo.measure(a, far, 40.0) is None
     flat = np.full_like(a, 128)
     assert vo.measure(a, flat, 40.0) is None
