@@ -213,5 +213,11 @@ def cross_date_model(root: Path | str) -> CrossDateModel:
         raise InputError(f"{path}: calibration.cross_date.null_margin must be a number") from None
     if math.isfinite(margin) and margin < 0:
         raise InputError(f"{path}: calibration.cross_date.null_margin must be >= 0")
+    try:
+        bias = num("bias_sigma_m")
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: calibration.cross_date.bias_sigma_m must be a number") from None
+    if math.isfinite(bias) and bias < 0:
+        raise InputError(f"{path}: calibration.cross_date.bias_sigma_m must be >= 0")
     places = tuple(str(p) for p in d.get("places") or ())
-    return CrossDateModel(scale, beta, rate, places, margin)
+    return CrossDateModel(scale, beta, rate, places, margin, bias)

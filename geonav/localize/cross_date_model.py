@@ -16,6 +16,10 @@ flights across dates over *other* places (`geonav eval --pairs`, leave one place
   calibration fits its rendered sequences (`fit_error_model`), beta chosen among the
   models that fit the correlations so that estimates from windows of
   `CROSS_DATE_WINDOWS` consecutive fixes are consistent;
+- the map's registration error against the flight's world (`bias_sigma_m`) by
+  `fit_map_bias`: the spread of the places' mean fix errors, one offset per flight
+  that no averaging along it removes (the graph carries it beside its estimate:
+  `geonav.nav.navigator_config.NavigatorConfig.map_bias_sigma_m`);
 - the localizer's null margin (`LocalizerConfig.null_margin`) from flights of the
   other places over a *wrong* map (the next place's imagery under their path): the
   `NULL_MARGIN_QUANTILE` of their best weights over the whole map, each in units of that
@@ -76,10 +80,15 @@ class CrossDateModel:
     """The localizer's `null_margin` across dates: the `NULL_MARGIN_QUANTILE` of the
     scores (`null_score`) of views of other places' imagery under those places' maps
     [-]; NaN: not fitted (the localizer's default)."""
+    bias_sigma_m: float = math.nan
+    """The map's registration error against the world, per horizontal axis
+    (`fit_map_bias`) [m]; NaN: not fitted (none carried)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.cov_scale) and self.cov_scale > 0):
             raise ValueError(f"cov_scale must be > 0, got {self.cov_scale!r}")
+        if math.isfinite(self.bias_sigma_m) and self.bias_sigma_m < 0:
+            raise ValueError(f"bias_sigma_m must be >= 0, got {self.bias_sigma_m!r}")
 
     @property
     def correlated(self) -> bool:
@@ -95,10 +104,12 @@ class CrossDateModel:
             "decorrelation_per_m": self.decorrelation_per_m,
             "places": list(self.places),
             "null_margin": self.null_margin,
+            "bias_sigma_m": self.bias_sigma_m,
             "method": (
                 "leave one place out: the other places' pooled NEES of accepted fixes = 2; "
-                "beta and a from their fix errors' correlations along the flight; the null "
-                "margin from their flights over the wrong map"
+                "beta and a from their fix errors' correlations along the flight; the map "
+                "bias from the spread of their mean errors; the null margin from their "
+                "flights over the wrong map"
             ),
         }
 
@@ -161,6 +172,26 @@ def fit_cross_date_model(
         return math.nan, math.nan
     beta, a, _ = fit_error_model(rhos, steps, [0.0] * len(steps), runs, windows=windows)
     return beta, a
+
+
+def fit_map_bias(runs: list[Run], min_fixes: int = 10) -> float:
+    """The map's registration error per horizontal axis from flights of other places [m].
+
+    Each flight's mean accepted fix error is one draw of its map's offset (plus what of
+    its correlated error its length did not average away, which the navigator cannot
+    average away over such a flight either): sigma^2 = mean over flights of |mean|^2 / 2.
+    NaN without a flight of at least `min_fixes` accepted fixes.
+    """
+    means = []
+    for err, _ in runs:
+        e = np.asarray(err, dtype=np.float64)
+        good = np.all(np.isfinite(e), axis=1)
+        if int(good.sum()) >= min_fixes:
+            means.append(e[good].mean(axis=0))
+    if not means:
+        return math.nan
+    m = np.asarray(means)
+    return math.sqrt(float(np.mean(np.sum(m * m, axis=1))) / 2.0)
 
 
 def null_score(peak_weight: npt.ArrayLike, null_q: float, null_median: float) -> FloatArray:

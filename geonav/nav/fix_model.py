@@ -177,14 +177,16 @@ class FixModel:
 def cross_date_settings(cfg: NavigatorConfig, model: CrossDateModel) -> NavigatorConfig:
     """The navigator's settings with a cross-date fix error model in place of the map's.
 
-    Its covariance scale, its null margin where it was fitted, and, where they were, its
-    coloured fraction and
-    decorrelation (c = a: the flights it was fitted on are straight), no view state, and
-    the error state's correlation allowed up to `CROSS_DATE_RHO_MAX`.
+    Its covariance scale; its null margin and map bias where they were fitted; where they
+    were, its coloured fraction and decorrelation (c = a: the flights it was fitted on are
+    straight), no view state, and the error state's correlation allowed up to
+    `CROSS_DATE_RHO_MAX`.
     """
     cfg = replace(cfg, cov_scale=model.cov_scale)
     if math.isfinite(model.null_margin):
         cfg = replace(cfg, localizer=replace(cfg.localizer, null_margin=model.null_margin))
+    if math.isfinite(model.bias_sigma_m):
+        cfg = replace(cfg, map_bias_sigma_m=model.bias_sigma_m)
     if not model.correlated:
         return cfg
     a = model.decorrelation_per_m

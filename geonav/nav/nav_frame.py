@@ -100,13 +100,18 @@ class NavFrame:
         """True when the frame has a fused pose."""
         return self.world_T_body is not None
 
-    def set_state(self, kf: Keyframe) -> None:
-        """Copy a solved keyframe's state and covariance."""
+    def set_state(self, kf: Keyframe, map_bias_sigma_m: float = 0.0) -> None:
+        """Copy a solved keyframe's state and covariance.
+
+        `map_bias_sigma_m` is the map's registration error against the world per
+        horizontal axis (`NavigatorConfig.map_bias_sigma_m`), added to the covariance.
+        """
         assert kf.state is not None and kf.bias is not None and kf.cov_pose is not None  # noqa: S101
         pose = kf.state.pose()
         self.world_T_body = pose.matrix()
         self.velocity_world_mps = np.asarray(kf.state.velocity(), dtype=np.float64)
         self.cov_enu_m2 = position_cov_enu(pose, kf.cov_pose)
+        self.cov_enu_m2[0:2, 0:2] += map_bias_sigma_m**2 * np.eye(2)
         self.yaw_sigma_rad = math.sqrt(max(0.0, float(xyyaw_cov_enu(pose, kf.cov_pose)[2, 2])))
         self.bias_accel_mps2 = np.asarray(kf.bias.accelerometer(), dtype=np.float64)
         self.bias_gyro_radps = np.asarray(kf.bias.gyroscope(), dtype=np.float64)

@@ -384,7 +384,7 @@ class Navigator(NavigatorChecks):
             nf = self._waiting.pop(kf.t_ns, None)
             if nf is None:
                 continue
-            nf.set_state(kf)
+            nf.set_state(kf, self.config.map_bias_sigma_m)
             nf.recovery = kf.recovery
             if kf.fix >= 0:
                 nf.fix_used = kf.accepted

@@ -21,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from factors.kernel_pose import chi2_quantile
+from factors.noise_models import position_cov_enu
 from geonav.geo.path import PathPolyline
 from geonav.localize.fixes import FixStatus, LocalizerFix
 from geonav.nav.fix_model import Scaled
@@ -286,11 +287,11 @@ class NavigatorChecks:
         done = self._store(kfs)
         by_t = {f.t_ns: f for f in done}
         for kf, xy in zip(taken, solved, strict=True):
-            g = by_t.get(kf.t_ns)
-            if g is None or g.cov_enu_m2 is None:
+            if kf.t_ns not in by_t or kf.state is None or kf.cov_pose is None:
                 continue
             fxy, cov = self._startup[kf.t_ns]
-            self.innovations.add(Innovation(kf.t_ns, fxy - xy, cov, g.cov_enu_m2[:2, :2]))
+            track = position_cov_enu(kf.state.pose(), kf.cov_pose)[:2, :2]  # the map's frame
+            self.innovations.add(Innovation(kf.t_ns, fxy - xy, cov, track))
         if taken:
             self._last_used_ns = taken[-1].t_ns
         self._startup.clear()

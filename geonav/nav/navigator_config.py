@@ -148,6 +148,13 @@ class NavigatorConfig:
     vo_sigma_px: float = 0.05
     """Standard deviation of a frame-to-frame shift, per axis [px] (beside a 1% scale
     error, `geonav.nav.visual_odometry.VO_SCALE_SIGMA`)."""
+    map_bias_sigma_m: float = 0.0
+    """The map's registration error against the world, per horizontal axis [m]: one
+    offset for the whole flight (an orthophoto's georeferencing, the shift between two
+    dates' imagery). The graph estimates the body in the map's frame, where the fixes
+    are unbiased; nothing else it holds observes that offset, so its variance is added
+    to the reported position covariance (`NavFrame.cov_enu_m2`). 0 for a map flown on its
+    own date; a cross-date model sets it (`CrossDateModel.bias_sigma_m`)."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -160,6 +167,8 @@ class NavigatorConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
+        if not (math.isfinite(self.map_bias_sigma_m) and self.map_bias_sigma_m >= 0):
+            raise ValueError(f"map_bias_sigma_m must be >= 0, got {self.map_bias_sigma_m}")
         if self.widen_after_frames < 1:
             raise ValueError(f"widen_after_frames must be >= 1, got {self.widen_after_frames}")
         for name in ("cov_scale", "yaw_var_scale"):

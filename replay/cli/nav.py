@@ -251,9 +251,10 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         key="calibration",
         choices=("same-date", "cross-date"),
         help="fix error model: the map's own (relit views of its orthophoto), or the "
-        "cross-date one `geonav eval --pairs` stored with it (its covariance scale and the "
-        "correlation of fix errors along the flight, fitted on other places), for imagery "
-        "years older than the flight (default: %(default)s)",
+        "cross-date one `geonav eval --pairs` stored with it (its covariance scale, the "
+        "correlation of fix errors along the flight and the map's registration error, "
+        "fitted on other places), for imagery years older than the flight (default: "
+        "%(default)s)",
     )
     NAV.option(
         algo,

@@ -394,6 +394,7 @@ def fit_models(
             r["cross_date_coloured_fraction"] = model.coloured_fraction
             r["cross_date_decorrelation_per_m"] = model.decorrelation_per_m
             r["cross_date_null_margin"] = model.null_margin
+            r["cross_date_bias_sigma_m"] = model.bias_sigma_m
         store_cross_date_model(out / n / f"map_{enc}", model)
     return models
 

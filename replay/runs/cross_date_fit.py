@@ -6,7 +6,7 @@ across the track (`geonav.localize.cross_date_model.Run`), and `leave_one_out_mo
 for each place, a `CrossDateModel` on the *other* places: the covariance scale that makes
 their pooled NEES 2, the correlation of their errors along the flight, and, from their
 flights over the wrong map (`wrong_map_scores`) and over their own (`true_map_scores`),
-the localizer's null margin.
+the localizer's null margin, and from their mean errors the maps' registration error.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from geonav.localize.cross_date_model import (
     CrossDateModel,
     Run,
     fit_cross_date_model,
+    fit_map_bias,
     fit_null_margin,
     null_score,
 )
@@ -180,5 +181,7 @@ def leave_one_out_models(
         if wrong_scores is not None:
             true = None if true_scores is None else [true_scores[j] for j in others]
             margin = fit_null_margin([wrong_scores[j] for j in others], true_scores=true)
-        out.append(CrossDateModel(scale, beta, rate, tuple(names[j] for j in others), margin))
+        bias = fit_map_bias([runs[j][0] for j in others])
+        places = tuple(names[j] for j in others)
+        out.append(CrossDateModel(scale, beta, rate, places, margin, bias))
     return out

@@ -186,6 +186,7 @@ def navigate_flight(
     if model is not None:
         row["coloured_fraction"] = model.coloured_fraction
         row["decorrelation_per_m"] = model.decorrelation_per_m
+        row["bias_sigma_m"] = model.bias_sigma_m
     if start is not None:
         row["start_world_xy"] = list(start.world_xy)
         row["start_sigma_m"] = start.sigma_m

@@ -353,7 +353,7 @@ def _smooth(nav: Navigator, frames: list[NavFrame]) -> float:
     for nf in frames:
         kf = smoothed.get(nf.t_ns)
         if kf is not None:
-            nf.set_state(kf)
+            nf.set_state(kf, nav.config.map_bias_sigma_m)
     return time.perf_counter() - t0
 
 

@@ -57,7 +57,7 @@ def test_calibration_round_trips_through_the_manifest(tmp_path: Path) -> None:
 
 def test_recalibration_keeps_the_cross_date_model(tmp_path: Path) -> None:
     (tmp_path / MANIFEST).write_text(json.dumps({"format_version": 1}))
-    model = CrossDateModel(0.5, 0.9, 0.05, ("elsewhere",), null_margin=2.5)
+    model = CrossDateModel(0.5, 0.9, 0.05, ("elsewhere",), null_margin=2.5, bias_sigma_m=0.4)
     store_cross_date_model(tmp_path, model)
     assert _read_back(tmp_path) is None  # a cross-date model alone is no calibration
     store_calibration(tmp_path, CAL)
@@ -82,6 +82,9 @@ def test_a_cross_date_scale_alone_keeps_the_same_date_correlation(tmp_path: Path
     assert margin.localizer.null_margin == 3.0 and margin.fix_coloured_fraction is None
     assert fitted.fix_coloured_fraction == 0.9 and fitted.fix_decorrelation_per_m == (0.05, 0.05)
     assert fitted.fix_view_fraction == 0.0 and fitted.fix_rho_max == CROSS_DATE_RHO_MAX
+    assert fitted.map_bias_sigma_m == 0.0  # not fitted: none carried
+    biased = cross_date_settings(NavigatorConfig(), CrossDateModel(0.25, bias_sigma_m=0.4))
+    assert biased.map_bias_sigma_m == 0.4
 
 
 def test_a_missing_or_bad_cross_date_model_names_the_manifest(tmp_path: Path) -> None:

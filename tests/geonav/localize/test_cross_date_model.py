@@ -10,6 +10,7 @@ import pytest
 from geonav.localize.cross_date_model import (
     CrossDateModel,
     fit_cross_date_model,
+    fit_map_bias,
     fit_null_margin,
     lag_correlations,
     null_score,
@@ -59,6 +60,25 @@ def test_too_few_fixes_fit_nothing_and_a_bad_scale_is_refused() -> None:
     assert all(math.isnan(v) for v in fit_cross_date_model([few], [0.5], 1.0))
     with pytest.raises(ValueError, match="cov_scale"):
         CrossDateModel(0.0)
+
+
+def test_the_map_bias_is_the_spread_of_the_places_mean_errors() -> None:
+    # 40 places, each offset by its own N(0, 0.5^2) per axis, with white errors of 1 m:
+    # the fitted sigma is 0.5 m (plus the mean of 500 white errors, 1 / sqrt(500) m).
+    rng = np.random.default_rng(3)
+    runs = []
+    for _ in range(40):
+        err = rng.normal(0.0, 0.5, 2) + rng.normal(0.0, 1.0, (500, 2))
+        err[::5] = np.nan  # frames without an accepted fix do not count
+        runs.append((err, np.ones((500, 2))))
+    expected = math.sqrt(0.5**2 + 1.0 / 400)
+    assert fit_map_bias(runs) == pytest.approx(expected, rel=0.25)
+    unbiased = [(rng.normal(0.0, 1.0, (500, 2)), np.ones((500, 2))) for _ in range(10)]
+    assert fit_map_bias(unbiased) < 0.1
+    few = [(np.full((5, 2), 3.0), np.ones((5, 2)))]
+    assert math.isnan(fit_map_bias(few))
+    with pytest.raises(ValueError, match="bias_sigma_m"):
+        CrossDateModel(1.0, bias_sigma_m=-0.1)
 
 
 def test_null_scores_and_the_margin_they_fit() -> None:

@@ -19,9 +19,11 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import pytest
+import rasterio
+from rasterio.transform import Affine
 
 from geonav.evaluate import truth_at
-from geonav.geo.ortho import Orthophoto
+from geonav.geo.ortho import Orthophoto, height_layer_path
 from geonav.geo.path import PathPolyline
 from geonav.geo.waypoints import read_waypoints
 from geonav.imaging.live_camera import ReferenceWarp
@@ -448,6 +450,60 @@ def test_over_the_wrong_map_it_coasts_on_the_imu_and_says_so(
     other_scores = wrong_map_scores(m, wrong, every=4)
     own_scores = wrong_map_scores(m, world[1], every=8)
     assert np.max(other_scores) < 0.0 and np.quantile(own_scores, 0.05) > 1.0
+
+
+def _shifted_copy(ortho: Path, out: Path, dx_m: float, dy_m: float) -> Path:
+    """The orthophoto (and its height layer) with its georeference moved by (dx, dy)."""
+    for src_path in (ortho, height_layer_path(ortho)):
+        dst = out if src_path == ortho else height_layer_path(out)
+        with rasterio.open(src_path) as src:
+            profile = src.profile
+            t = src.transform
+            profile["transform"] = Affine(t.a, t.b, t.c + dx_m, t.d, t.e, t.f + dy_m)
+            with rasterio.open(dst, "w", **profile) as out_ds:
+                out_ds.write(src.read())
+    return out
+
+
+def test_a_map_registered_off_the_world_reports_its_offset_in_the_covariance(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    # The ground 0.6 m east and 0.6 m south of where the map has it (an orthophoto's
+    # georeferencing error): every fix errs by that offset, which no averaging along the
+    # flight removes. In the map's frame the fused track claims centimetres; with the
+    # map's registration error declared (0.6 m per axis, `map_bias_sigma_m`) the reported
+    # covariance holds the offset, and the estimate is the same.
+    m, _ = world
+    ground = _shifted_copy(m.parent / "w.tif", tmp_path / "shifted.tif", 0.6, -0.6)
+    cfg = SimConfig(
+        trajectory=TrajectoryConfig(cruise_speed_mps=2.0, start_station_m=6.0, end_station_m=40.0),
+        imu_preset="adis16448",
+        condition="noon",
+        seed=4,
+    )
+    flight = simulate_flight(m, tmp_path / "flight", cfg, live_ortho=ground)
+    bias = NavigatorConfig(map_bias_sigma_m=0.6)
+    runs = [nav_flight(m, flight, tmp_path / name, config=c)
+            for name, c in (("map", NavigatorConfig()), ("world", bias))]  # fmt: skip
+    plain, declared = (read_nav_frames(r / "frames.jsonl") for r in runs)
+    gt = Flight.open(flight).read_ground_truth()
+    assert gt is not None
+    nees = []
+    for frames in (plain, declared):
+        have = [f for f in frames if f.status == "tracking"]
+        assert len(have) > 50
+        tr = truth_at(gt, np.array([f.t_ns for f in have]))
+        err = np.array([f.world_T_body[:2, 3] for f in have]) - tr.world_xy  # type: ignore[index]
+        # The fixes' offset: the ground's shift, with the sign of the map's view of it.
+        assert np.allclose(np.median(err, axis=0), [-0.6, 0.6], atol=0.25)
+        covs = [f.cov_enu_m2[:2, :2] for f in have]  # type: ignore[index]
+        nees.append(float(np.mean([e @ np.linalg.solve(c, e) for e, c in zip(err, covs)])))
+    for a, b in zip(plain, declared, strict=True):
+        if a.has_pose:
+            assert np.allclose(a.world_T_body, b.world_T_body, atol=1e-9)  # type: ignore[arg-type]
+            assert np.allclose(b.cov_enu_m2[:2, :2] - a.cov_enu_m2[:2, :2], 0.36 * np.eye(2))  # type: ignore[index]
+    assert nees[0] > 20.0  # sure of itself, and wrong
+    assert nees[1] < 3.0, nees  # a 1-sigma draw per axis: about 2
 
 
 def test_a_run_of_scattered_fixes_before_the_start_is_no_start_up(
