@@ -85,7 +85,8 @@ def test_a_coarse_search_finds_a_view_far_from_the_prediction(refmap: ReferenceM
     near = loc.localize(live, station_m=8.0)
     assert near.search_window is None
     assert not (near.accepted and np.linalg.norm(near.world_xy - c) < SPACING)
-    # ... a +-16 m coarse search does, and centres the fine window on the best reference.
+    # ... a +-16 m coarse search does, and centres the fine window on its fix, as a
+    # prediction at the fix would: the same fix as the plain window there.
     fix = loc.localize(live, station_m=8.0, search_half_m=16.0)
     assert fix.status is FixStatus.OK and np.linalg.norm(fix.world_xy - c) < SPACING
     assert fix.search_window == (refmap.window(8.0, 16.0).start, refmap.window(8.0, 16.0).stop)
@@ -93,6 +94,10 @@ def test_a_coarse_search_finds_a_view_far_from_the_prediction(refmap: ReferenceM
     st = refmap.grid.station_m[lo:hi]
     assert st.min() <= s_true <= st.max() and st.max() - st.min() <= 8.0 + 1e-9
     assert len(loc.last_weights) == hi - lo
+    s_fix = float(path.project(fix.world_xy)[0][0])
+    assert abs(0.5 * (st.min() + st.max()) - s_fix) <= SPACING
+    there = loc.localize(live, station_m=s_fix)
+    assert there.window == fix.window and np.allclose(there.world_xy, fix.world_xy)
     # The record keeps the search window through JSON.
     assert LocalizerFix.from_json(fix.to_json()).search_window == fix.search_window
 

@@ -497,7 +497,8 @@ def test_a_map_registered_off_the_world_reports_its_offset_in_the_covariance(
         # The fixes' offset: the ground's shift, with the sign of the map's view of it.
         assert np.allclose(np.median(err, axis=0), [-0.6, 0.6], atol=0.25)
         covs = [f.cov_enu_m2[:2, :2] for f in have]  # type: ignore[index]
-        nees.append(float(np.mean([e @ np.linalg.solve(c, e) for e, c in zip(err, covs)])))
+        d2 = [e @ np.linalg.solve(c, e) for e, c in zip(err, covs, strict=True)]
+        nees.append(float(np.mean(d2)))
     for a, b in zip(plain, declared, strict=True):
         if a.has_pose:
             assert np.allclose(a.world_T_body, b.world_T_body, atol=1e-9)  # type: ignore[arg-type]
