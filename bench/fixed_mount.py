@@ -5,12 +5,13 @@ IMU and lighting) is rendered twice: through the map's own camera, gimballed, an
 the 1280 x 720 radial-tangential camera of `bench/tilt.py` fixed to the body (a lever arm,
 roll and pitch as the airframe flies them). Both are navigated online (`geonav nav`);
 with `--without-tilt` the fixed flight is also navigated without the tilt from its image
-(`NavigatorConfig.tilt_from_image`). Prints one JSON object: per seed and camera the
+(`NavigatorConfig.tilt_from_image`), with `--without-vo` without the visual odometry
+(`NavigatorConfig.vo`). Prints one JSON object: per seed and camera the
 online horizontal RMSE, NEES, frames with a pose, the tilt measurements taken and the
 per-frame time; and the fixed camera's RMSE over the gimbal's, per seed and pooled.
 
     .venv/bin/python bench/fixed_mount.py --map bench_out/turku/map_ae [--seeds 7,8,9]
-        [--start-m 5 --end-m 145] [--without-tilt] [--work DIR]
+        [--start-m 5 --end-m 145] [--without-tilt] [--without-vo] [--work DIR]
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ def main() -> None:
     p.add_argument("--start-m", type=float, default=5.0)
     p.add_argument("--end-m", type=float, default=145.0)
     p.add_argument("--without-tilt", action="store_true")
+    p.add_argument("--without-vo", action="store_true")
     p.add_argument("--work", type=Path, default=None, help="keep flights and runs here")
     a = p.parse_args()
     if not (a.map / "manifest.json").is_file():
@@ -76,6 +78,8 @@ def main() -> None:
             variants = [("", NavigatorConfig())]
             if cam is not None and a.without_tilt:
                 variants.append(("_without_tilt", NavigatorConfig(tilt_from_image=False)))
+            if cam is not None and a.without_vo:
+                variants.append(("_without_vo", NavigatorConfig(vo=False)))
             for suffix, nav_cfg in variants:
                 run = nav_flight(a.map, flight, work / f"run_{seed}_{name}{suffix}",
                                  config=nav_cfg, overwrite=True)  # fmt: skip

@@ -128,8 +128,8 @@ class Navigator(NavigatorChecks):
         cfg = config or NavigatorConfig()
         self.frame_warp = frame_warp
         self.tilt_meter = tilt_meter(frame_warp, refmap) if cfg.tilt_from_image else None
-        gimbal = not tilts_with_body(frame_warp)
-        self.odometry = OdometryTrack(refmap.camera, cfg.vo_sigma_px) if cfg.vo and gimbal else None
+        fixed = frame_warp if tilts_with_body(frame_warp) else None
+        self.odometry = OdometryTrack(refmap.camera, cfg.vo_sigma_px, fixed) if cfg.vo else None
         self._last_tilt_ns: int | None = None
         self.config = cfg
         self.refmap = refmap
@@ -339,8 +339,8 @@ class Navigator(NavigatorChecks):
         odometry = None
         if self.odometry is not None:
             ta = time.perf_counter()
-            newest = self.fuser.last if self.fuser.started else None
-            odometry = self.odometry.step(t_ns, image_u8, pred, newest, self._map_altitude_m)
+            last, alt_m = self.fuser.last if self.fuser.started else None, self._map_altitude_m
+            odometry = self.odometry.step(t_ns, image_u8, pred, last, alt_m, raw_u8)
             tm["vo"] = _ms(ta)
         scaled = None
         if nf.fix is not None and nf.fix.status is FixStatus.OK:

@@ -142,9 +142,8 @@ class NavigatorConfig:
     vo: bool = True
     """Measure each keyframe's horizontal motion from the previous frame's image
     (`geonav.nav.visual_odometry`): the ground against itself, whatever the map's date.
-    A gimballed camera's only: with a camera fixed to the body, whose frames are levelled
-    under the predicted attitude, it was measured to mislead the graph (docs/results.md
-    section 19)."""
+    A camera fixed to the body has its previous frame levelled again under its keyframe's
+    solved attitude (`OdometryTrack`'s `warp`)."""
     vo_sigma_px: float = 0.05
     """Standard deviation of a frame-to-frame shift, per axis [px] (beside a 1% scale
     error, `geonav.nav.visual_odometry.VO_SCALE_SIGMA`)."""

@@ -181,17 +181,30 @@ class OdometryTrack:
     Args:
         camera: The map's reference camera (the frames' camera).
         sigma_px: Standard deviation of a measured shift, per axis [px].
+        warp: For a camera fixed to the body, its warp into the map's camera
+            (`geonav.nav.frame_warp.FrameWarp`); None for a gimbal's frames. Each frame
+            is levelled under its prediction's attitude, and the solver then corrects
+            that attitude: the earlier frame is levelled again under its keyframe's
+            solved attitude, from which the later frame's prediction was propagated, so
+            that the correction (0.1 deg is 7 cm at 40 m) is not read as motion.
     """
 
-    def __init__(self, camera: NadirCamera, sigma_px: float) -> None:
+    def __init__(self, camera: NadirCamera, sigma_px: float, warp: Any | None = None) -> None:
         if not (math.isfinite(sigma_px) and sigma_px > 0):
             raise ValueError(f"sigma_px must be > 0, got {sigma_px!r}")
         self.odometry = FrameOdometry(camera)
         self.sigma_px = float(sigma_px)
+        self.warp = warp
         self._prev: tuple[int, U8Array] | None = None
 
     def step(
-        self, t_ns: int, image_u8: U8Array | None, pred: Any, last: Any, map_altitude_m: float
+        self,
+        t_ns: int,
+        image_u8: U8Array | None,
+        pred: Any,
+        last: Any,
+        map_altitude_m: float,
+        raw_u8: U8Array | None = None,
     ) -> Odometry | None:
         """The motion from the last keyframe to this frame; None where there is none.
 
@@ -203,16 +216,25 @@ class OdometryTrack:
                 only from the previous frame's keyframe.
             map_altitude_m: The map's altitude, where the prediction has none
                 (`geonav.nav.frame_warp.levelling`) [m].
+            raw_u8: With a `warp`, this frame as the camera took it (required).
         """
         prev = self._prev
-        self._prev = None if image_u8 is None else (int(t_ns), image_u8)
+        kept = image_u8 if self.warp is None else raw_u8
+        self._prev = None if image_u8 is None or kept is None else (int(t_ns), kept)
         if prev is None or image_u8 is None or pred is None or last is None:
             return None
         if last.state is None or prev[0] != last.t_ns:
             return None
         z, (yaw, _, _) = levelling(pred, map_altitude_m)
+        earlier = prev[1]
+        if self.warp is not None:
+            r = last.state.pose().rotation()
+            try:
+                earlier = self.warp(earlier, z, float(r.pitch()), float(r.roll()))
+            except ValueError:  # its view under the solved attitude leaves the map camera's
+                return None
         dyaw = math.remainder(yaw - float(last.state.pose().rotation().yaw()), math.tau)
-        m = self.odometry.measure(prev[1], image_u8, z, dyaw)
+        m = self.odometry.measure(earlier, image_u8, z, dyaw)
         if m is None:
             return None
         px_m = self.sigma_px * z / self.odometry.camera.fx_px

@@ -182,7 +182,7 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         help="navigate a flight: localizer + IMU + odometry in a factor graph (GTSAM)",
         description="With --map: every camera frame is localized in the window the graph "
         "predicts (wider while the prediction is uncertain) and fused with the IMU "
-        "(CombinedImuFactor), altitude and, for a gimballed camera, the visual odometry "
+        "(CombinedImuFactor), altitude and the visual odometry "
         "between consecutive frames ([nav.navigator] vo = false in --config turns it off); "
         "online = fixed-lag "
         "smoother, causal, what an onboard computer runs; offline = batch smoothing of the "

@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 from types import SimpleNamespace
 
+import cv2
 import gtsam
 import numpy as np
 import pytest
@@ -95,3 +96,30 @@ def test_the_track_measures_only_from_the_previous_frames_keyframe(renderer: Ren
     assert track.step(300, None, pred, kf, 40.0) is None
     kf.t_ns = 300
     assert track.step(400, c, pred, kf, 40.0) is None
+
+
+def test_a_fixed_cameras_earlier_frame_is_levelled_again_under_the_solved_attitude(
+    renderer: Renderer,
+) -> None:
+    # A stand-in warp: levelling under pitch p moves the image by 1000 p px down. The body
+    # does not move; the earlier frame was levelled under pitch 0, and the solver then
+    # put that keyframe's pitch at 2 mrad, from which the later frame's prediction comes.
+    # Compared as they were levelled, the frames differ by the correction: 2 px, 0.5 m at
+    # 40 m. Levelled again under the solved attitude, they show no motion.
+    def warp(image: np.ndarray, z: float, pitch: float, roll: float) -> np.ndarray:
+        shift = np.float32([[1, 0, 0], [0, 1, 1000.0 * pitch]])
+        return cv2.warpAffine(image, shift, image.shape[::-1], borderMode=cv2.BORDER_REFLECT)
+
+    raw = renderer.render((3.0, -2.0, 0.4), 40.0)
+    solved = gtsam.Pose3(gtsam.Rot3.Ypr(0.0, 0.002, 0.0), np.array([0.0, 0.0, 40.0]))
+    pred = (gtsam.NavState(solved, np.zeros(3)),)
+    kf = SimpleNamespace(t_ns=0, state=gtsam.NavState(solved, np.zeros(3)))
+    earlier, later = warp(raw, 40.0, 0.0, 0.0), warp(raw, 40.0, 0.002, 0.0)
+    as_levelled = OdometryTrack(CAM, sigma_px=0.05)
+    assert as_levelled.step(0, earlier, pred, None, 40.0) is None
+    spurious = as_levelled.step(100, later, pred, kf, 40.0)
+    assert spurious is not None and math.hypot(spurious.forward_m, spurious.left_m) > 0.4
+    fixed = OdometryTrack(CAM, sigma_px=0.05, warp=warp)
+    assert fixed.step(0, earlier, pred, None, 40.0, raw) is None
+    m = fixed.step(100, later, pred, kf, 40.0, raw)
+    assert m is not None and math.hypot(m.forward_m, m.left_m) < 0.01

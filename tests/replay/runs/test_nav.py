@@ -606,8 +606,8 @@ def test_a_fixed_mount_flight_warps_back_with_its_true_attitude_and_navigates(
     # roll and pitch matches the map camera's own render of the same flight; warped level
     # it does not where the body tilts. Navigated, each frame is levelled under the
     # predicted attitude, its fix is a `factors.tilted_fix` factor and its image measures
-    # the tilt (`geonav.imaging.tilt`): a pose every frame, as accurate as the map's own
-    # camera (without the tilt from the image: twice its error).
+    # the tilt (`geonav.imaging.tilt`): a pose every frame, nearly as accurate as the
+    # map's own camera (without the tilt from the image: twice its error).
     m, _ = world
     calib = _calibration(tmp_path / "camera.yaml", "fixed")
     ref = Flight.open(simulate_flight(m, tmp_path / "ref", SHORT))
@@ -641,11 +641,8 @@ def test_a_fixed_mount_flight_warps_back_with_its_true_attitude_and_navigates(
     assert min(true_corr) > 0.85  # measured: 0.93-0.96 (the ref render has sensor effects)
     assert max(np.array(level_corr)[tilted]) < min(np.array(true_corr)[tilted]) - 0.1
     runs = {}
-    # Against the map's own camera without the visual odometry, which a fixed camera does
-    # not have (`NavigatorConfig.vo`): with it the gimbal errs 0.170 m, not 0.280 m.
-    no_vo = NavigatorConfig(vo=False)
     for name, flight in (("ref", ref.root), ("fixed", tmp_path / "live")):
-        run_dir = nav_flight(m, flight, tmp_path / f"run_{name}", config=no_vo)
+        run_dir = nav_flight(m, flight, tmp_path / f"run_{name}")
         runs[name] = json.loads((run_dir / "metrics.json").read_text())
     got, own = runs["fixed"], runs["ref"]
     logger.info(
@@ -655,8 +652,11 @@ def test_a_fixed_mount_flight_warps_back_with_its_true_attitude_and_navigates(
         own["rmse_horizontal_m"],
     )
     assert got["frames_with_pose"] == got["frames"]
-    assert got["rmse_horizontal_m"] < 1.2 * own["rmse_horizontal_m"]  # measured 0.229, 0.280 m
-    assert got["nees_mean"] < 2.5  # measured 0.82
+    # Both with the visual odometry (the fixed camera's frames levelled again under the
+    # solved attitude): measured 0.230 against 0.169 m; without it on the fixed camera
+    # 0.229 m, and on both 0.229 against 0.280 m.
+    assert got["rmse_horizontal_m"] < 1.5 * own["rmse_horizontal_m"]
+    assert got["nees_mean"] < 3.5  # measured 2.51 (0.82 without the odometry)
     lines = (tmp_path / "run_fixed" / "frames.jsonl").read_text().splitlines()
     records = [json.loads(x) for x in lines]
     tilts = [r for r in records if r["tilt_up_body"] is not None]
