@@ -339,8 +339,8 @@ class Navigator(NavigatorChecks):
         odometry = None
         if self.odometry is not None:
             ta = time.perf_counter()
-            last, alt_m = self.fuser.last if self.fuser.started else None, self._map_altitude_m
-            odometry = self.odometry.step(t_ns, image_u8, pred, last, alt_m, raw_u8)
+            kf, alt_m = self.fuser.last if self.fuser.started else None, self._map_altitude_m
+            odometry = self.odometry.step(t_ns, image_u8, pred, kf, alt_m, raw_u8)
             tm["vo"] = _ms(ta)
         scaled = None
         if nf.fix is not None and nf.fix.status is FixStatus.OK:
