@@ -197,27 +197,19 @@ def cross_date_model(root: Path | str) -> CrossDateModel:
 
     def num(key: str) -> float:
         v = d.get(key)
-        return math.nan if v is None else float(v)
+        try:
+            return math.nan if v is None else float(v)
+        except (TypeError, ValueError):
+            raise InputError(f"{path}: calibration.cross_date.{key} must be a number") from None
 
-    try:
-        beta, rate = num("coloured_fraction"), num("decorrelation_per_m")
-    except (TypeError, ValueError):
-        raise InputError(f"{path}: calibration.cross_date: beta and a must be numbers") from None
+    beta, rate = num("coloured_fraction"), num("decorrelation_per_m")
     if math.isfinite(beta) and not 0.0 < beta < 1.0:
         raise InputError(f"{path}: calibration.cross_date.coloured_fraction must be in (0, 1)")
     if math.isfinite(rate) and rate <= 0:
         raise InputError(f"{path}: calibration.cross_date.decorrelation_per_m must be > 0")
-    try:
-        margin = num("null_margin")
-    except (TypeError, ValueError):
-        raise InputError(f"{path}: calibration.cross_date.null_margin must be a number") from None
-    if math.isfinite(margin) and margin < 0:
-        raise InputError(f"{path}: calibration.cross_date.null_margin must be >= 0")
-    try:
-        bias = num("bias_sigma_m")
-    except (TypeError, ValueError):
-        raise InputError(f"{path}: calibration.cross_date.bias_sigma_m must be a number") from None
-    if math.isfinite(bias) and bias < 0:
-        raise InputError(f"{path}: calibration.cross_date.bias_sigma_m must be >= 0")
+    margin, bias = num("null_margin"), num("bias_sigma_m")
+    for key, v in (("null_margin", margin), ("bias_sigma_m", bias)):
+        if math.isfinite(v) and v < 0:
+            raise InputError(f"{path}: calibration.cross_date.{key} must be >= 0")
     places = tuple(str(p) for p in d.get("places") or ())
     return CrossDateModel(scale, beta, rate, places, margin, bias)

@@ -391,10 +391,8 @@ def fit_models(
         r["cross_date_cov_scale"] = s
         r["nees_cross_date_calibration"] = r["nees_raw"] / s if s > 0 else math.nan
         if model is not None:
-            r["cross_date_coloured_fraction"] = model.coloured_fraction
-            r["cross_date_decorrelation_per_m"] = model.decorrelation_per_m
-            r["cross_date_null_margin"] = model.null_margin
-            r["cross_date_bias_sigma_m"] = model.bias_sigma_m
+            for k in ("coloured_fraction", "decorrelation_per_m", "null_margin", "bias_sigma_m"):
+                r[f"cross_date_{k}"] = getattr(model, k)
         store_cross_date_model(out / n / f"map_{enc}", model)
     return models
 

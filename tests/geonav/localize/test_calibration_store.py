@@ -102,3 +102,22 @@ def test_a_missing_or_bad_cross_date_model_names_the_manifest(tmp_path: Path) ->
     (tmp_path / MANIFEST).write_text(json.dumps(bad))
     with pytest.raises(InputError, match=r"manifest.json: .*coloured_fraction must be in"):
         cross_date_model(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("entry", "message"),
+    [
+        ({"bias_sigma_m": "far"}, "bias_sigma_m must be a number"),
+        ({"bias_sigma_m": -0.5}, "bias_sigma_m must be >= 0"),
+        ({"null_margin": -1.0}, "null_margin must be >= 0"),
+        ({"coloured_fraction": [0.5]}, "coloured_fraction must be a number"),
+    ],
+)
+def test_a_bad_cross_date_entry_is_one_error_naming_the_file_and_key(
+    tmp_path: Path, entry: dict[str, Any], message: str
+) -> None:
+    manifest = {"calibration": {"cross_date": {"cov_scale": 0.25, **entry}}}
+    (tmp_path / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(InputError, match=message) as exc:
+        cross_date_model(tmp_path)
+    assert str(tmp_path / MANIFEST) in str(exc.value)
