@@ -135,10 +135,9 @@ class Localizer:
         encoding of the live image: the best reference within +-search_half_m of the
         station (a coarse search, for an uncertain prediction), the usual
         +-`LocalizerConfig.window_half_m` window around that reference's station, then
-        the same window around the station of the fix it gives (the fix, as a prediction
-        at the fix would have it: the kernel's thresholded mean leans toward whichever
-        side its window keeps, and the best reference's window, clipped at the path's
-        ends or off the truth by the best reference's error, is not centred on it).
+        the same window around the station of the fix it gave. The kernel's thresholded
+        mean leans toward whichever side its window keeps, so the fix is taken where a
+        prediction at it would take it.
 
         Args:
             live_u8: The live image, uint8 (H, W) at the map camera's size.
@@ -277,27 +276,28 @@ class Localizer:
             base["window"] = (start, stop)
             base["search_window"] = (c0, c1)
         grid = self.refmap.grid
-        Y = self.refmap.codes(slice(start, stop))
-        tb = time.perf_counter_ns()
-        w = kernel_weights(Y, y)
-        kf = localize_weights(
-            w, grid.world_xyyaw[start:stop], cfg, ref_station_m=grid.station_m[start:stop]
-        )
-        if coarse is not None and self.path is not None and np.all(np.isfinite(kf.world_xy)):
-            # The window centred on the fix itself, as a prediction's would be (the
-            # kernel's thresholded mean leans to whichever side a window keeps).
-            station_fix, _ = self.path.project(kf.world_xy)
-            s0, s1, _ = self.refmap.window(float(station_fix[0]), cfg.window_half_m).indices(
-                len(self.refmap)
+
+        def kernel(lo: int, hi: int) -> tuple[npt.NDArray[np.float32], FloatArray, Any]:
+            codes = self.refmap.codes(slice(lo, hi))
+            wk = kernel_weights(codes, y)
+            return (
+                codes,
+                wk,
+                localize_weights(
+                    wk, grid.world_xyyaw[lo:hi], cfg, ref_station_m=grid.station_m[lo:hi]
+                ),
             )
+
+        tb = time.perf_counter_ns()
+        Y, w, kf = kernel(start, stop)
+        if coarse is not None and self.path is not None and np.all(np.isfinite(kf.world_xy)):
+            # Once more around the fix itself, as a prediction there would have it.
+            station_fix = float(self.path.project(kf.world_xy)[0][0])
+            s0, s1, _ = self.refmap.window(station_fix, cfg.window_half_m).indices(len(self.refmap))
             if (s0, s1) != (start, stop) and s1 > s0:
                 start, stop = s0, s1
                 base["window"] = (start, stop)
-                Y = self.refmap.codes(slice(start, stop))
-                w = kernel_weights(Y, y)
-                kf = localize_weights(
-                    w, grid.world_xyyaw[start:stop], cfg, ref_station_m=grid.station_m[start:stop]
-                )
+                Y, w, kf = kernel(start, stop)
         self.last_weights = w
         tc = time.perf_counter_ns()
         tm["codes"], tm["kernel"] = _ms(ta, tb), _ms(tb, tc)

@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from geonav.imaging.camera import NadirCamera
-from geonav.nav.frame_warp import levelling
+from geonav.nav.frame_warp import FrameWarp, levelling
 
 U8Array = npt.NDArray[np.uint8]
 
@@ -182,14 +182,14 @@ class OdometryTrack:
         camera: The map's reference camera (the frames' camera).
         sigma_px: Standard deviation of a measured shift, per axis [px].
         warp: For a camera fixed to the body, its warp into the map's camera
-            (`geonav.nav.frame_warp.FrameWarp`); None for a gimbal's frames. Each frame
+            (`FrameWarp`); None for a gimbal's frames. Each frame
             is levelled under its prediction's attitude, and the solver then corrects
             that attitude: the earlier frame is levelled again under its keyframe's
             solved attitude, from which the later frame's prediction was propagated, so
             that the correction (0.1 deg is 7 cm at 40 m) is not read as motion.
     """
 
-    def __init__(self, camera: NadirCamera, sigma_px: float, warp: Any | None = None) -> None:
+    def __init__(self, camera: NadirCamera, sigma_px: float, warp: FrameWarp | None = None) -> None:
         if not (math.isfinite(sigma_px) and sigma_px > 0):
             raise ValueError(f"sigma_px must be > 0, got {sigma_px!r}")
         self.odometry = FrameOdometry(camera)
