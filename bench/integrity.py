@@ -62,6 +62,8 @@ NAV_FIGURES = (
     "rmse_m",
     "localizer_rmse_m",
     "fused_le_localizer",
+    "rmse_at_fixes_m",
+    "localizer_rmse_at_fixes_m",
     "nees_mean",
     "nees_band95",
     "nees_band95_effective",
@@ -70,13 +72,15 @@ NAV_FIGURES = (
     "frames_searching",
     "frames_lost",
     "places_fused_le_localizer",
+    "places_fused_le_localizer_at_fixes",
     "places_compared",
 )
 """The pooled figures printed of each navigation."""
 
 
 PLACE_FIGURES = (
-    *(k for k in NAV_FIGURES[:11] if k not in ("nees_band95", "nees_band95_effective")),
+    *(k for k in NAV_FIGURES[:13] if k not in ("nees_band95", "nees_band95_effective")),
+    "fused_le_localizer_at_fixes",
     "status_frames",
     "status_time_s",
 )

@@ -61,6 +61,15 @@ class LocalizerConfig:
     heading_estimator: str = "paper"
     """``paper``: thresholded weighted mean of the angles (eq. 6); ``parabola``: vertex of
     the parabola through the best angle and its two neighbours (sub-step interpolation)."""
+    heading_passes: int = 3
+    """Passes of the position and heading stages: after the first, the position stage
+    takes the code of the live image turned by the rotation nearest the heading found,
+    and the heading is searched again against that pass's best reference; until the
+    rotation repeats or this many passes were made. A live image turned off the
+    references' heading matches a reference displaced along the turn, and the heading
+    searched against that one leans back toward the turn the image was given, so with
+    one pass (the paper's order) a fix's heading and position follow an error of the
+    predicted heading the image was de-rotated by [-]."""
     heading_border: str = "reflect"
     """How the rotated image's uncovered corners are filled: ``reflect`` or ``constant`` (0)."""
     single_batch: bool = True
@@ -103,6 +112,8 @@ class LocalizerConfig:
                 f"heading_estimator must be one of {HEADING_ESTIMATORS}, "
                 f"got {self.heading_estimator!r}"
             )
+        if self.heading_passes < 1:
+            raise ValueError(f"heading_passes must be >= 1, got {self.heading_passes=}")
         if self.top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {self.top_k=}")
 

@@ -4,7 +4,8 @@
 the image to the references' heading and scale, encodes it, compares the code with the
 codes of the map's window around the station (`geonav.localize.kernel`: weights, threshold,
 weighted mean, covariance, rejection) and finds the heading by rotating the live image
-(`geonav.localize.heading`); the result is a `LocalizerFix` with per-stage timings.
+(`geonav.localize.heading`); then both stages again from the rotation nearest that heading
+(`LocalizerConfig.heading_passes`). The result is a `LocalizerFix` with per-stage timings.
 
 Speed: the live image is normalised once (`Encoder.normalise`, the costly half of an
 encoder), and the normalised image is what turns for the heading search. The rotated
@@ -277,9 +278,11 @@ class Localizer:
             base["search_window"] = (c0, c1)
         grid = self.refmap.grid
 
-        def kernel(lo: int, hi: int) -> tuple[npt.NDArray[np.float32], FloatArray, Any]:
+        def kernel(
+            lo: int, hi: int, code: npt.NDArray[np.float32]
+        ) -> tuple[npt.NDArray[np.float32], FloatArray, Any]:
             codes = self.refmap.codes(slice(lo, hi))
-            wk = kernel_weights(codes, y)
+            wk = kernel_weights(codes, code)
             return (
                 codes,
                 wk,
@@ -289,7 +292,7 @@ class Localizer:
             )
 
         tb = time.perf_counter_ns()
-        Y, w, kf = kernel(start, stop)
+        Y, w, kf = kernel(start, stop, y)
         if coarse is not None and self.path is not None and np.all(np.isfinite(kf.world_xy)):
             # Once more around the fix itself, as a prediction there would have it.
             station_fix = float(self.path.project(kf.world_xy)[0][0])
@@ -297,8 +300,7 @@ class Localizer:
             if (s0, s1) != (start, stop) and s1 > s0:
                 start, stop = s0, s1
                 base["window"] = (start, stop)
-                Y, w, kf = kernel(start, stop)
-        self.last_weights = w
+                Y, w, kf = kernel(start, stop, y)
         tc = time.perf_counter_ns()
         tm["codes"], tm["kernel"] = _ms(ta, tb), _ms(tb, tc)
 
@@ -321,7 +323,24 @@ class Localizer:
             hf = heading_from_codes(
                 rot_codes, self._angles_rad, Y[kf.best], beta + offset, cfg.heading_estimator
             )
+            turned: int | None = None  # the rotation whose code the position stage took
+            for _ in range(cfg.heading_passes - 1):
+                if not math.isfinite(hf.theta_rad):
+                    break
+                k = int(np.argmin(np.abs(self._angles_rad - hf.theta_rad)))
+                if k == turned or (turned is None and not self._nonzero[k]):
+                    break
+                turned = k
+                Y2, w2, kf2 = kernel(start, stop, rot_codes[k])
+                if kf2.best < 0 or kf2.status is FixStatus.DEGENERATE_COV:
+                    break
+                Y, w, kf = Y2, w2, kf2
+                beta = float(grid.world_xyyaw[start + kf.best, 2])
+                hf = heading_from_codes(
+                    rot_codes, self._angles_rad, Y[kf.best], beta + offset, cfg.heading_estimator
+                )
             tm["heading"] = _ms(ta, time.perf_counter_ns())
+        self.last_weights = w
 
         ta = time.perf_counter_ns()
         tangent = self._tangent(kf.world_xy, kf.tangent_yaw_rad)

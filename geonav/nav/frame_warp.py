@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -45,11 +46,19 @@ def tilt_meter(warp: FrameWarp | None, refmap: Any) -> Any | None:
 def measure_tilt(
     meter: Any, image_u8: U8Array, nf: Any, pred: Any | None, map_altitude_m: float
 ) -> None:
-    """Set `nf.tilt_up_body` and `nf.tilt_sigma_rad` from the live `image_u8` at nf's fix."""
+    """Set `nf.tilt_up_body` and `nf.tilt_sigma_rad` from the live `image_u8` at nf's fix.
+
+    The orthophoto is rendered at the predicted heading; before the start-up (`pred`
+    None) at the fix's own (the measured up does not depend on it, the render's
+    orientation does).
+    """
     if nf.fix is None or nf.levelled_ypr_rad is None:
         return
     z, _ = levelling(pred, map_altitude_m)
-    m = meter.measure(image_u8, nf.fix.world_xy, z, nf.levelled_ypr_rad)
+    ypr = nf.levelled_ypr_rad
+    if pred is None and math.isfinite(nf.fix.yaw_rad):
+        ypr = (float(nf.fix.yaw_rad), ypr[1], ypr[2])
+    m = meter.measure(image_u8, nf.fix.world_xy, z, ypr)
     if m is not None:
         nf.tilt_up_body, nf.tilt_sigma_rad = m.body_up, m.sigma_rad
 

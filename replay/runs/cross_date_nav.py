@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
 from geonav.errors import InputError
 from geonav.evaluate import chi2_band_95
@@ -151,6 +152,41 @@ def nav_row(
     return row
 
 
+def fused_at_fixes(run: Path, flight: Path, localizer_run: Path) -> tuple[float, float, int]:
+    """(fused RMSE, the localizer's RMSE, frames) over the frames where both have a position.
+
+    The frames are those of `localizer_run` (the localizer alone on `flight`, windows on
+    the truth) whose fix was accepted and which the navigation `run` gave a pose:
+    horizontal errors against the flight's ground truth [m]; NaNs and 0 where there are
+    none. The fused track's RMSE over all its frames also counts the frames where the
+    localizer alone has no fix, which its own RMSE does not.
+    """
+    from geonav.evaluate import truth_at
+    from geonav.localize.fixes import read_fixes_jsonl
+    from replay.flight.reader import Flight, FlightLogError
+    from replay.runs.report import read_nav_frames
+
+    try:
+        fixes = {f.t_ns: f for f in read_fixes_jsonl(localizer_run / "frames.jsonl") if f.accepted}
+        gt = Flight.open(flight, tolerant=True).read_ground_truth()
+    except (OSError, ValueError, FlightLogError) as exc:
+        raise InputError(f"{localizer_run}: not comparable with {flight} ({exc})") from None
+    both = [f for f in read_nav_frames(run / "frames.jsonl") if f.has_pose and f.t_ns in fixes]
+    if gt is None or not both:
+        return math.nan, math.nan, 0
+    truth = truth_at(gt, np.array([f.t_ns for f in both], dtype=np.int64))
+    ok = truth.valid
+    fused = np.array([f.world_T_body[:2, 3] for f in both])  # type: ignore[index]
+    alone = np.array([fixes[f.t_ns].world_xy for f in both], dtype=np.float64)
+    if not ok.any():
+        return math.nan, math.nan, 0
+
+    def rmse(xy: npt.NDArray[np.float64]) -> float:
+        return float(np.sqrt(np.mean(np.sum((xy[ok] - truth.world_xy[ok]) ** 2, axis=1))))
+
+    return rmse(fused), rmse(alone), int(ok.sum())
+
+
 BASE_NAVIGATOR: Any = None
 """The navigator's settings (`NavigatorConfig`) every place is flown under; None: the
 defaults (a bench sets it to compare settings on the same maps and flights)."""
@@ -163,6 +199,7 @@ def navigate_flight(
     model: CrossDateModel | None,
     start: StartPose | None = None,
     localizer_rmse_m: float = math.nan,
+    localizer_run: Path | None = None,
 ) -> dict[str, Any]:
     """The navigator online on one flight; its figures (`nav_row`), and the start it was given.
 
@@ -173,6 +210,10 @@ def navigate_flight(
         model: The cross-date fix error model; None: the map's own calibration.
         start: A claimed start pose; None: the navigator searches the whole map.
         localizer_rmse_m: The RMSE of the localizer alone on the same flight [m].
+        localizer_run: That localizer's run folder: the row also gets the fused and the
+            localizer's RMSE over the frames where both have a position
+            (`fused_at_fixes`: ``rmse_at_fixes_m``, ``localizer_rmse_at_fixes_m``,
+            ``frames_at_fixes``, ``fused_le_localizer_at_fixes``).
     """
     from geonav.nav.fix_model import cross_date_settings
     from geonav.nav.navigator import NavigatorConfig
@@ -183,6 +224,11 @@ def navigate_flight(
     run = nav_flight(map_dir, flight, out, config=cfg, start=start, overwrite=True)
     m = json.loads((run / "metrics.json").read_text())
     row = nav_row(m, None if model is None else model.cov_scale, localizer_rmse_m)
+    if localizer_run is not None:
+        fused, alone, k = fused_at_fixes(run, flight, localizer_run)
+        row["rmse_at_fixes_m"], row["localizer_rmse_at_fixes_m"] = fused, alone
+        row["frames_at_fixes"] = k
+        row["fused_le_localizer_at_fixes"] = bool(fused <= alone) if k else None
     if model is not None:
         row["coloured_fraction"] = model.coloured_fraction
         row["decorrelation_per_m"] = model.decorrelation_per_m
@@ -205,7 +251,9 @@ def pooled_navigation(rows: list[dict[str, Any]]) -> dict[str, Any]:
     (over which each place's own are taken); the NEES band is `chi2_band_95` with 2 degrees
     of freedom over the pooled frames with a pose, and over the pooled effective sample size
     (N^2 / sum_i N_i^2 / n_eff_i, N_i the frames with a pose, n_eff_i each place's effective
-    sample size), where every place has one. Counts are summed; an integrity key no place
+    sample size), where every place has one. The RMSEs over the frames where the localizer
+    alone has a fix too (``*_at_fixes``) are weighted by those frames. Counts are summed; an
+    integrity key no place
     has is None.
     """
     n = sum(r["frames"] for r in rows)
@@ -256,6 +304,14 @@ def pooled_navigation(rows: list[dict[str, Any]]) -> dict[str, Any]:
     compared = [r["fused_le_localizer"] for r in rows if r.get("fused_le_localizer") is not None]
     out["places_compared"] = len(compared)
     out["places_fused_le_localizer"] = sum(bool(c) for c in compared)
+    at = [r for r in rows if r.get("frames_at_fixes")]
+    k = sum(r["frames_at_fixes"] for r in at)
+    for key in ("rmse_at_fixes_m", "localizer_rmse_at_fixes_m"):
+        sq = sum(r["frames_at_fixes"] * r[key] ** 2 for r in at)
+        out[key] = math.sqrt(sq / k) if k else None
+    out["places_fused_le_localizer_at_fixes"] = (
+        sum(bool(r["fused_le_localizer_at_fixes"]) for r in at) if at else None
+    )
     return out
 
 
@@ -366,8 +422,15 @@ def navigate_places(
         for key, side, run, nav_model, with_start, localizer in runs:
             flight = work / f"flight_{side}"
             start_at = start_pose(flight, offset) if with_start else None
+            alone = work / f"localize_{enc}_{side}"
             res[key] = navigate_flight(
-                map_dir, flight, work / f"nav_{enc}_{run}", nav_model, start_at, localizer
+                map_dir,
+                flight,
+                work / f"nav_{enc}_{run}",
+                nav_model,
+                start_at,
+                localizer,
+                alone if side != "wrong_map" and alone.is_dir() else None,
             )
             if start_at is not None:
                 res[key]["start_offset_m"] = list(offset)

@@ -69,10 +69,38 @@ def test_a_view_between_references_is_found_within_one_grid_step(refmap: Referen
     seq = Localizer(refmap, config=LocalizerConfig(single_batch=False)).localize(live, 13.0)
     assert np.allclose(seq.world_xy, fix.world_xy) and seq.yaw_rad == pytest.approx(fix.yaw_rad)
     assert seq.timings_ms["heading_encode"] > 0 and fix.timings_ms["heading_encode"] == 0
-    # Heading off: no yaw, no heading weights.
+    # Heading off: no yaw, no heading weights, and the position of the image as given,
+    # as the first pass of a heading search takes it.
     off = Localizer(refmap, config=LocalizerConfig(heading=False)).localize(live, 13.0)
     assert not off.has_heading and off.heading_weights.size == 0
-    assert np.allclose(off.world_xy, fix.world_xy)
+    one = Localizer(refmap, config=LocalizerConfig(heading_passes=1)).localize(live, 13.0)
+    assert np.allclose(off.world_xy, one.world_xy)
+    assert np.linalg.norm(one.world_xy - pose[:2]) < SPACING
+
+
+def test_a_fix_does_not_follow_the_error_of_its_de_rotation(refmap: ReferenceMap) -> None:
+    # The same view de-rotated by a predicted heading that errs by -3..3 deg: the fix's
+    # position is taken from the image turned by the heading found, so it stays put.
+    path = PathPolyline.from_world_xy(refmap.manifest["path"]["world_xy"])
+    spread = {}
+    for passes in (1, LocalizerConfig().heading_passes):
+        loc = Localizer(refmap, config=LocalizerConfig(heading_passes=passes))
+        per_view = []
+        for s_true, lat, dyaw_deg in ((9.25, 0.3, 0.0), (12.75, -0.4, 0.5), (17.25, 0.6, -0.5)):
+            c, t = path.point_at([s_true])[0], float(path.tangent_yaw_at([s_true])[0])
+            yaw = t + math.radians(dyaw_deg)
+            live = refmap.renderer.render(
+                np.array([c[0] - math.sin(t) * lat, c[1] + math.cos(t) * lat, yaw])
+            )
+            xy = np.array(
+                [
+                    loc.localize(live, s_true, yaw_offset_rad=math.radians(dyaw_deg + e)).world_xy
+                    for e in (-3.0, -2.0, 0.0, 2.0, 3.0)
+                ]
+            )
+            per_view.append(np.sqrt(np.mean(np.sum((xy - xy.mean(axis=0)) ** 2, axis=1))))
+        spread[passes] = float(np.mean(per_view))
+    assert spread[3] < 0.6 * spread[1], spread
 
 
 def test_a_coarse_search_finds_a_view_far_from_the_prediction(refmap: ReferenceMap) -> None:

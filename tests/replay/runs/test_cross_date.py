@@ -209,7 +209,17 @@ def test_cross_date_eval_end_to_end(tmp_path: Path) -> None:
         assert nav_a["frames_with_pose"] == nav_a["frames"] and nav_a["rmse_m"] < 0.5
         assert nav_b["rmse_m"] < 1.0
         assert (out / name / "nav_pca_B" / "trajectory.tum").is_file()
-    assert res["overall"]["pca"]["nav_cross_date"]["frames"] == 2 * rows["north"]["frames"]
+        # On the frames where the localizer alone has a fix (here every frame has a pose):
+        # its RMSE there is its run's own.
+        assert nav_b["frames_at_fixes"] == rows[name]["accepted"]
+        assert nav_b["localizer_rmse_at_fixes_m"] == pytest.approx(rows[name]["rmse_m"])
+        assert nav_b["rmse_at_fixes_m"] == pytest.approx(nav_b["rmse_m"], rel=0.2)
+        assert nav_b["fused_le_localizer_at_fixes"] == (
+            nav_b["rmse_at_fixes_m"] <= nav_b["localizer_rmse_at_fixes_m"]
+        )
+    pooled_b = res["overall"]["pca"]["nav_cross_date"]
+    assert pooled_b["frames"] == 2 * rows["north"]["frames"]
+    assert pooled_b["localizer_rmse_at_fixes_m"] == pytest.approx(pooled["rmse_m"])
     assert "Navigation online" in md
     # Given a start +-10 m (drawn so far off the truth), the same flight over B: as good.
     for name, offset in zip(("north", "south"), start_offsets_m(0, 2), strict=True):

@@ -653,14 +653,16 @@ def test_a_fixed_mount_flight_warps_back_with_its_true_attitude_and_navigates(
     )
     assert got["frames_with_pose"] == got["frames"]
     # Both with the visual odometry (the fixed camera's frames levelled again under the
-    # solved attitude): measured 0.230 against 0.169 m; without it on the fixed camera
-    # 0.229 m, and on both 0.229 against 0.280 m.
-    assert got["rmse_horizontal_m"] < 1.5 * own["rmse_horizontal_m"]
-    assert got["nees_mean"] < 3.5  # measured 2.51 (0.82 without the odometry)
+    # solved attitude), the start-up's fixes with their tilt: measured 0.208 against
+    # 0.170 m (0.230 m with neither that nor the localizer's heading passes).
+    assert got["rmse_horizontal_m"] < 1.4 * own["rmse_horizontal_m"]
+    assert got["nees_mean"] < 3.5  # measured 2.04 (2.51 with neither)
     lines = (tmp_path / "run_fixed" / "frames.jsonl").read_text().splitlines()
     records = [json.loads(x) for x in lines]
     tilts = [r for r in records if r["tilt_up_body"] is not None]
     assert len(tilts) > 0.5 * len(records) / 5  # at most one per 0.5 s of 10 Hz frames
+    # The first frame's too, before there is a prediction (rendered at its fix's heading).
+    assert records[0]["status"] == "searching" and records[0]["tilt_up_body"] is not None
     for r in tilts[::5]:  # against the truth's up
         q = gt.world_quat_wxyz_body[np.searchsorted(gt.t_ns, r["t_ns"])]
         up = gtsam.Rot3.Quaternion(*q).matrix().T @ np.array([0.0, 0.0, 1.0])
