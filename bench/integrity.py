@@ -10,7 +10,8 @@ the truth), over the wrong map (the next place's B flown along this place's path
 the flight over A. Printed is one JSON object with, per set, the pooled figures of each
 navigation (fused RMSE and mean NEES weighted by the frames with a pose, the NEES's 95%
 band, 3-sigma coverage, fixes used beyond 5 sigma, frames searching and lost, places where
-the fused RMSE is not above the localizer's) and the same per place; it is also written to
+the fused RMSE is not above the localizer's, over all frames and over the frames where the
+localizer alone has a fix) and the same per place; it is also written to
 ``OUT/integrity.json`` beside each set's ``report.md`` and ``cross_date.json``.
 
 Run `.venv/bin/python bench/integrity.py [--sets levir,sztaki] [--places N]
