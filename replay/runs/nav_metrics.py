@@ -47,6 +47,14 @@ def _recovery_frames(err_m: npt.NDArray[np.float64], start: int) -> int | None:
     return None
 
 
+def _dark_consistency(nees: npt.NDArray[np.float64]) -> dict[str, float]:
+    """NEES mean and 3-sigma coverage of the frames without images (the IMU alone)."""
+    z = nees[np.isfinite(nees)]
+    if not len(z):
+        return {"nees_mean": math.nan, "coverage_3sigma": math.nan}
+    return {"nees_mean": float(np.mean(z)), "coverage_3sigma": float(np.mean(z <= COVERAGE_D2))}
+
+
 def status_metrics(frames: list[NavFrame]) -> dict[str, Any]:
     """``status_frames`` and ``status_time_s`` of frames in time order.
 
@@ -87,7 +95,8 @@ def nav_run_metrics(
     (every fix is used, hovering or not; the key stays for the metrics contract). Also: NEES band
     (for independent frames, and for the NEES series' effective sample size), yaw and z
     NEES (one degree of freedom each), the fault-recovery counts (frames until the fused
-    error is back under 1 m for 10 frames in a row, and until the first used fix), wrong
+    error is back under 1 m for 10 frames in a row, and until the first used fix; a
+    blackout's worst error, and the NEES and 3-sigma coverage of its frames), wrong
     and biased fixes injected / used. The navigator's statuses (`status_metrics`);
     ``coverage_3sigma``: the fraction of the frames with a pose (and truth) whose
     horizontal error lies inside the 3-sigma ellipse of their covariance, beside
@@ -117,6 +126,7 @@ def nav_run_metrics(
     out["biased_fixes_injected"] = len(biased)
     out["biased_fixes_used"] = sum(frames[k].fix_used for k in biased)
     err = np.full(n, np.nan)
+    nees = np.full(n, np.nan)  # horizontal, per frame
     if have:
         t = np.array([f.t_ns for f in have], dtype=np.int64)
         truth = truth_at(gt, t)
@@ -147,8 +157,9 @@ def nav_run_metrics(
         out["nees_z_mean"] = float(np.mean(dz2[ok] / var_z[ok])) if ok.any() else math.nan
         index = {f.t_ns: k for k, f in enumerate(frames)}
         e = np.hypot(*(T[:, :2, 3] - truth.world_xy).T)
-        for f, ek in zip(have, e, strict=True):
+        for f, ek, zk, ok_k in zip(have, e, z, truth.valid, strict=True):
             err[index[f.t_ns]] = ek
+            nees[index[f.t_ns]] = zk if ok_k else np.nan
     out.update(timing_metrics([f.timings_ms.get("total", math.nan) for f in frames]))
     for stage in ("predict", "localize", "vo", "update"):  # "vo": null without visual odometry
         ms = np.array([f.timings_ms.get(stage, math.nan) for f in frames], dtype=np.float64)
@@ -177,6 +188,7 @@ def nav_run_metrics(
             "frames": len(black),
             "start_frame": black[0],
             "max_error_m": float(np.nanmax(err[black[0] : end])) if end > black[0] else math.nan,
+            **_dark_consistency(nees[black]),
             "frames_to_first_fix": int(after[0] - end) if len(after) else None,
             "frames_to_recover": _recovery_frames(err, end),
         }

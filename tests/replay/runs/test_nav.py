@@ -303,6 +303,16 @@ def test_a_30_s_blackout_is_bridged_and_recovered(world: tuple[Path, Path], tmp_
     # The IMU alone drifts in the dark, and the covariance says so (3-sigma ellipse).
     sig = np.array([math.sqrt(max(np.linalg.eigvalsh(f.cov_enu_m2[:2, :2]))) for f in frames])  # type: ignore[index]
     assert np.mean(e[dark] <= 3 * sig[dark]) > 0.9
+    # metrics.json's NEES of the dark frames, against the frames' own errors.
+    gt = Flight.open(flight).read_ground_truth()
+    assert gt is not None
+    black = [f for f in frames if f.image == "blackout"]
+    xy = np.array([f.world_T_body[:2, 3] for f in black])  # type: ignore[index]
+    d = xy - truth_at(gt, np.array([f.t_ns for f in black])).world_xy
+    covs = [f.cov_enu_m2[:2, :2] for f in black]  # type: ignore[index]
+    z = np.array([float(v @ np.linalg.solve(c, v)) for v, c in zip(d, covs, strict=True)])
+    assert b["nees_mean"] == pytest.approx(np.mean(z))
+    assert b["coverage_3sigma"] == pytest.approx(np.mean(z <= 9.0))  # inside 3 sigma
     # The search widened with the prediction's sigma after the blackout.
     after = [f for f in frames[int(np.flatnonzero(dark)[-1]) + 1 :]][:5]
     assert after[0].search == "coarse" and after[0].search_half_m > 4.0

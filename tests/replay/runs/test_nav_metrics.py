@@ -132,6 +132,16 @@ def test_biased_fixes_injected_and_used_are_counted() -> None:
     assert "biased_fixes" not in m0["faults"]
 
 
+def test_a_blackout_reports_the_nees_and_coverage_of_its_dark_frames() -> None:
+    frames = _frames()
+    for f in frames[2:5]:  # errors of 2 and 4 sigma, and one on the 3-sigma ellipse
+        f.image = "blackout"
+    b = nav_run_metrics(frames, _truth(), COV_SCALE, Faults(), "online")["faults"]["blackout"]
+    assert b["frames"] == 3 and b["max_error_m"] == pytest.approx(8.0)
+    assert b["nees_mean"] == pytest.approx((4.0 + 16.0 + 9.0) / 3)
+    assert b["coverage_3sigma"] == pytest.approx(2 / 3)
+
+
 def test_report_says_how_the_time_was_spent_and_how_consistent_it_was() -> None:
     m = nav_run_metrics(_frames(), _truth(), COV_SCALE, Faults(), "online")
     text = nav_report_markdown([("run", m)])
