@@ -80,7 +80,7 @@ NAV_FIGURES = (
 
 
 PLACE_FIGURES = (
-    *(k for k in NAV_FIGURES[:13] if k not in ("nees_band95", "nees_band95_effective")),
+    *(k for k in NAV_FIGURES[: NAV_FIGURES.index("frames_searching")] if "band" not in k),
     "fused_le_localizer_at_fixes",
     "status_frames",
     "status_time_s",

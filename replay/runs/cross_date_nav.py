@@ -252,9 +252,8 @@ def pooled_navigation(rows: list[dict[str, Any]]) -> dict[str, Any]:
     of freedom over the pooled frames with a pose, and over the pooled effective sample size
     (N^2 / sum_i N_i^2 / n_eff_i, N_i the frames with a pose, n_eff_i each place's effective
     sample size), where every place has one. The RMSEs over the frames where the localizer
-    alone has a fix too (``*_at_fixes``) are weighted by those frames. Counts are summed; an
-    integrity key no place
-    has is None.
+    alone has a fix too (``*_at_fixes``) are weighted by those frames. Counts are summed;
+    an integrity key no place has is None.
     """
     n = sum(r["frames"] for r in rows)
     n_pose = sum(r["frames_with_pose"] for r in rows)
