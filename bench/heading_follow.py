@@ -49,7 +49,8 @@ def _place(work: Path, enc: str, passes: list[int], n_frames: int) -> dict[str, 
     try:
         for p in passes:
             loc = Localizer(refmap, config=LocalizerConfig(**(given | {"heading_passes": p})))
-            assert loc.path is not None  # noqa: S101
+            if loc.path is None:
+                raise SystemExit(f"{work / f'map_{enc}'}: the map stores no path")
             yaw_err = np.full((len(pick), len(OFFSETS_DEG)), np.nan)
             pos_err = np.full_like(yaw_err, np.nan)
             for i, f in enumerate(pick):
