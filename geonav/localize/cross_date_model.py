@@ -106,10 +106,10 @@ class CrossDateModel:
             "null_margin": self.null_margin,
             "bias_sigma_m": self.bias_sigma_m,
             "method": (
-                "leave one place out: the other places' pooled NEES of accepted fixes = 2; "
-                "beta and a from their fix errors' correlations along the flight; the map "
-                "bias from the spread of their mean errors; the null margin from their "
-                "flights over the wrong map"
+                "on the places listed, none of them this map's: their pooled NEES of "
+                "accepted fixes = 2; beta and a from their fix errors' correlations along "
+                "the flight; the map bias from the spread of their mean errors; the null "
+                "margin, where fitted, from their flights over the wrong map"
             ),
         }
 

@@ -193,3 +193,14 @@ def heading(text: str) -> float | None:
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"expected finite degrees, got {text!r}")
     return value
+
+
+def add_gsd_option(group: argparse._ArgumentGroup) -> None:
+    """``--gsd``: the pixel size of pair images without a world file (``--pairs``)."""
+    group.add_argument(
+        "--gsd",
+        type=positive("pixel size in metres"),
+        default=0.5,
+        help="with --pairs: pixel size of images without a world file, m (default: "
+        "%(default)s, LEVIR-CD's)",
+    )

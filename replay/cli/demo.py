@@ -37,9 +37,11 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         parents=[common],
         help="run the pipeline end to end on the procedural world",
         description="Procedural world -> reference map -> its encoder (the cpu autoencoder, "
-        "or --encoder pca) -> flights at noon and in the evening, and at noon over "
-        "the world's other date -> the localizer alone and navigation online and offline -> "
-        "report, headline table and Rerun recordings; prints where everything is.",
+        "or --encoder pca) -> its cross-date fix error model, fitted on two procedural "
+        "worlds of other seeds -> flights at noon and in the evening, and at noon over "
+        "the world's other date (navigated under that model) -> the localizer alone and "
+        "navigation online and offline -> report, headline table and Rerun recordings; "
+        "prints where everything is.",
     )
     algo = demo.add_argument_group("algorithm")
     algo.add_argument(

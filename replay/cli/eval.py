@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from replay.cli.args import positive, positive_int, progress
+from replay.cli.args import add_gsd_option, positive, positive_int, progress
 
 
 def _cmd_eval(args: argparse.Namespace) -> None:
@@ -106,13 +106,7 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         help="evaluate across dates on the image pairs DIR/A/NAME, DIR/B/NAME (or "
         "DIR/PLACE/im1.png, im2.png, the older date first)",
     )
-    inputs.add_argument(
-        "--gsd",
-        type=positive("pixel size in metres"),
-        default=0.5,
-        help="with --pairs: pixel size of images without a world file, m (default: "
-        "%(default)s, LEVIR-CD's)",
-    )
+    add_gsd_option(inputs)
     flight = ev.add_argument_group("flight geometry (with --pairs)")
     flight.add_argument(
         "--altitude",

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from replay.cli.args import (
     Parser,
+    add_gsd_option,
     count,
     field_of_view,
     heading,
@@ -114,6 +115,9 @@ def _cmd_map_train(args: argparse.Namespace) -> None:
 def _cmd_map_calibrate(args: argparse.Namespace) -> None:
     from geonav.map_train import calibrate_map
 
+    if args.pairs is not None:
+        _cross_date(args)
+        return
     s = CALIBRATE.resolve(args)
     cal = calibrate_map(
         args.map, views=s.views, altitude_spread_m=s.altitude_spread_m, threads=s.threads
@@ -132,6 +136,30 @@ def _cmd_map_calibrate(args: argparse.Namespace) -> None:
         f"{math.degrees(cal.yaw_per_altitude_rad_per_m):.2f} deg/m); error model: "
         f"beta {cal.coloured_fraction:.2f}, decorrelation {cal.decorrelation_along_per_m:.2f} "
         f"/m along, {cal.decorrelation_cross_per_m:.1f} /m across, view part {view}"
+    )
+
+
+def _cross_date(args: argparse.Namespace) -> None:
+    from geonav.localize.calibration_store import stored_calibration
+    from geonav.refmap.store import ReferenceMap
+    from replay.runs.cross_date_calibrate import calibrate_cross_date, pair_places
+
+    work = args.work or Path(args.map).with_name(Path(args.map).name + ".cross_date")
+    places = pair_places(args.pairs, work, args.map, gsd_m=args.gsd)
+    model, rows = calibrate_cross_date(args.map, places, work, progress=progress(args))
+    refmap = ReferenceMap.open(args.map)
+    try:
+        same = stored_calibration(refmap)
+    finally:
+        refmap.close()
+    against = f" (same date: {same.cov_scale:.4g})" if same is not None else ""
+    for name, r in rows.items():
+        print(f"  {name}: {r['accepted']}/{r['frames']} fixes accepted, RMSE {r['rmse_m']:.2f} m")
+    print(
+        f"{args.map}: cross-date model from {len(model.places)} places, covariance scale "
+        f"{model.cov_scale:.4g}{against}, beta {model.coloured_fraction:.2f}, decorrelation "
+        f"{model.decorrelation_per_m:.3f} /m, registration sigma {model.bias_sigma_m:.2f} m; "
+        "geonav nav --calibration cross-date uses it"
     )
 
 
@@ -331,10 +359,33 @@ def _add_calibrate(msub: Any, common: argparse.ArgumentParser) -> None:
         "how consecutive fixes' errors correlate (from sequences of views as a flight sees "
         "them, and from pairs of views a few centimetres apart, as at rest). geonav map "
         "train runs this at the "
-        "end; run it again after changing the map's codes or to calibrate with more views.",
+        "end; run it again after changing the map's codes or to calibrate with more views. "
+        "With --pairs, fit instead the map's cross-date fix error model on other places "
+        "imaged on two dates: a map of each place from its older image (this map's camera, "
+        "altitude and grid, its encoder fitted as this map's was), a simulated flight over "
+        "its newer one, the localizer on every frame; the covariance scale, the "
+        "correlation of the fix errors along the flight and the maps' registration error "
+        "go into MAP's manifest for geonav nav --calibration cross-date.",
     )
     inputs = cal.add_argument_group("inputs")
     inputs.add_argument("map", type=Path, help="map folder with codes (geonav map train)")
+    inputs.add_argument(
+        "--pairs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="fit the cross-date model on the image pairs DIR/A/NAME, DIR/B/NAME (or "
+        "DIR/PLACE/im1.png, im2.png, the older date first): other places than the map's",
+    )
+    add_gsd_option(inputs)
+    inputs.add_argument(
+        "--work",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="with --pairs: where the places' maps, flights and runs go (default: "
+        "MAP.cross_date beside the map)",
+    )
     algo = cal.add_argument_group("algorithm")
     CALIBRATE.add_config_option(algo)
     CALIBRATE.option(

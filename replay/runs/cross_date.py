@@ -80,12 +80,12 @@ from replay.runs.cross_date_nav import (
     start_offsets_m,
 )
 from replay.runs.image_pairs import (
-    coregister,
     find_pairs,
     foreign_ortho,
     local_ortho,
     pair_path,
     read_gray,
+    registered_orthos,
 )
 
 logger = logging.getLogger(__name__)
@@ -99,7 +99,8 @@ REPORT = "report.md"
 RESULTS = "cross_date.json"
 
 
-def _localize(map_dir: Path, flight: Path, out: Path) -> dict[str, Any]:
+def localize_metrics(map_dir: Path, flight: Path, out: Path) -> dict[str, Any]:
+    """The localizer alone on a flight (windows on the truth) into `out`; its metrics."""
     from replay.runs.localize import localize_flight
     from replay.runs.report import evaluate_run
 
@@ -107,7 +108,8 @@ def _localize(map_dir: Path, flight: Path, out: Path) -> dict[str, Any]:
     return evaluate_run(run, flight, plots=False)
 
 
-def _summary(m: dict[str, Any], cov_scale: float) -> dict[str, Any]:
+def localizer_summary(m: dict[str, Any], cov_scale: float) -> dict[str, Any]:
+    """A localizer run's figures, its NEES raw and under a covariance scale."""
     nees_raw = float(m.get("localizer_nees_mean", math.nan))
     return {
         "frames": int(m["frames"]),
@@ -240,15 +242,9 @@ def evaluate_pairs(
     t_start = time.perf_counter()
     for k, pair in enumerate(tqdm(pairs, desc="pairs", unit="pair", disable=not progress)):
         work = out / pair.name
-        img_a, img_b = read_gray(pair.a), read_gray(pair.b)
-        if img_a.shape != img_b.shape:
-            raise InputError(
-                f"{pair.b}: {img_b.shape[::-1]} px, but {pair.a} is {img_a.shape[::-1]}"
-            )
-        shift = coregister(img_a, img_b)
-        a, size_m = local_ortho(pair.a, work / f"A{pair.a.suffix.lower()}", gsd_m)
+        a, b, size_m, shift = registered_orthos(pair, work, gsd_m)
         b_raw, size_b = local_ortho(pair.b, work / f"B_shipped{pair.b.suffix.lower()}", gsd_m)
-        b, _ = local_ortho(pair.b, work / f"B{pair.b.suffix.lower()}", gsd_m, shift[:2])
+        img_a = read_gray(pair.a)
         if not np.allclose(size_m, size_b, rtol=0.02):
             raise InputError(f"{pair.b}: covers {size_b} m, but {pair.a} covers {size_m} m")
         live: list[tuple[str, Path | None]] = [("B", b), ("B_shipped", b_raw), ("A", None)]
@@ -317,8 +313,8 @@ def evaluate_pairs(
                 ("A", "same_date"),
             )
             for side, key in sides:
-                metrics = _localize(map_dir, flights[side], work / f"localize_{enc}_{side}")
-                res[key] = _summary(metrics, scale)
+                metrics = localize_metrics(map_dir, flights[side], work / f"localize_{enc}_{side}")
+                res[key] = localizer_summary(metrics, scale)
             place[enc] = res
         places[pair.name] = place
         logger.info("%s: %s", pair.name, {e: place[e]["cross_date"]["rmse_m"] for e in encoders})

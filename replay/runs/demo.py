@@ -3,13 +3,16 @@
 world -> reference map (the first 330 m of its planned path) -> the `cpu` autoencoder
 trained on its views (a quick run: a subset of the views, at most 25 steps, model selection
 on held-out live views; or PCA on edges), covariance calibration and the codes of every view
--> a contact sheet of reference views, live views under the paper's six lighting conditions
-with sensor effects and from another date -> simulated flights along the map's path (EuRoC
+-> the map's cross-date fix error model, fitted on two procedural worlds of other seeds
+(their epoch 1 flown over their epoch 0, `replay.runs.cross_date_calibrate`) -> a contact
+sheet of reference views, live views under the paper's six lighting conditions with sensor
+effects and from another date -> simulated flights along the map's path (EuRoC
 layout) under noon and evening light, and at noon over the world's other date (its fields,
 trees and buildings changed, `geonav.world.synth`'s epoch 1) -> for each flight: the
 localizer alone (windows on the truth, as the paper), navigation online (fixed-lag smoother,
-with a Rerun recording) and offline (the same pass smoothed in batch) -> reports and the
-headline table (``DIR/headline.md``).
+with a Rerun recording) and offline (the same pass smoothed in batch), the flight over the
+other date under the cross-date model (``geonav nav --calibration cross-date``), the others
+under the map's own -> reports and the headline table (``DIR/headline.md``).
 """
 
 from __future__ import annotations
@@ -23,17 +26,22 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from geonav.errors import InputError
 from geonav.files import write_png
 from geonav.geo.ortho import Orthophoto
 from geonav.imaging.lighting import CONDITIONS, condition_lighting
 from geonav.imaging.render import Renderer
 from geonav.imaging.sensor import apply_sensor, sensor_preset
 from geonav.localize.calibration import CALIBRATION_VIEWS
+from geonav.localize.cross_date_model import CrossDateModel
 from geonav.map_train import train_map
+from geonav.nav.fix_model import cross_date_settings
+from geonav.nav.navigator_config import NavigatorConfig
 from geonav.refmap.store import ReferenceMap, build_map
 from geonav.world.build import write_world
 from replay.flight.reader import Flight
 from replay.flight.tum import write_tum
+from replay.runs.cross_date_calibrate import Place, calibrate_cross_date
 from replay.sim.flight import SimConfig, simulate_flight
 from replay.sim.trajectory import TrajectoryConfig
 
@@ -102,6 +110,7 @@ def run_demo(
     train_views: int = 6000,
     train_steps: int = 25,
     calibration_views: int = CALIBRATION_VIEWS,
+    cross_date_seeds: tuple[int, ...] | None = None,
     path_m: float = 330.0,
     flight_m: tuple[float, float] = (15.0, 315.0),
     progress: bool = False,
@@ -124,7 +133,7 @@ def run_demo(
     result.files.update(orthophoto=world.ortho, other_date=other.ortho, path=world.path)
 
     t0 = time.perf_counter()
-    map_path = _first_metres(world.ortho, world.path, path_m, out / "world" / "map_path.csv")
+    map_path = first_metres(world.ortho, world.path, path_m, out / "world" / "map_path.csv")
     map_dir = build_map(world.ortho, map_path, out / "map", overwrite=True, progress=progress)
     result.seconds["map build"] = time.perf_counter() - t0
     result.files["map"] = map_dir
@@ -142,6 +151,25 @@ def run_demo(
         calibration_views=calibration_views,
     )
     result.seconds["map train"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    seeds = (seed + 1, seed + 2) if cross_date_seeds is None else cross_date_seeds
+    if seed in seeds:
+        raise InputError(f"cross-date seeds {seeds}: the map's own world (seed {seed}) is one")
+    place_m = (min(size_m[0], 400.0), min(size_m[1], 300.0))
+    places = procedural_places(out / "cross_date", seeds, place_m, min(path_m, 120.0))
+    # the places' autoencoders as quick as the map's, on half as many views
+    quick = (
+        {"max_steps": train_steps, "max_train_views": train_views // 2} if encoder == "ae" else {}
+    )
+    model: CrossDateModel | None = None
+    try:
+        model, _ = calibrate_cross_date(
+            map_dir, places, out / "cross_date", condition="noon", seed=seed + 1, training=quick
+        )
+    except InputError as exc:  # e.g. a map too small for any fix on the places
+        logger.warning("no cross-date model: %s; the other date flies on the map's own", exc)
+    result.seconds["cross-date"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     refmap = ReferenceMap.open(map_dir)
@@ -188,6 +216,8 @@ def run_demo(
     from replay.runs.report import evaluate_runs
 
     loc_runs = []
+    same_date = NavigatorConfig()
+    cross_date = same_date if model is None else cross_date_settings(same_date, model)
     flights: list[tuple[str, str, Path | None]] = [(c, c, None) for c in flight_conditions]
     flights.append(("other_date", "noon", other.ortho))
     for name, condition, live_ortho in flights:
@@ -233,6 +263,7 @@ def run_demo(
             flight,
             online,
             mode="online",
+            config=same_date if live_ortho is None else cross_date,
             rrd=online / "replay.rrd",
             offline_out=offline,
             overwrite=True,
@@ -245,14 +276,23 @@ def run_demo(
     t0 = time.perf_counter()
     evaluate_runs(loc_runs, out / "runs")
     result.files["report"] = out / "runs" / "report.md"
-    result.headline = headline_table(result.rows)
+    result.headline = (
+        headline_table(result.rows)
+        + "\n\nother_date: "
+        + (
+            "no cross-date model could be fitted; under the map's own calibration, as the others."
+            if model is None
+            else f"under the cross-date fix error model fitted on {', '.join(model.places)} "
+            f"(covariance scale {model.cov_scale:.3g}); the others under the map's own calibration."
+        )
+    )
     (out / "headline.md").write_text(result.headline + "\n")
     result.files["headline"] = out / "headline.md"
     result.seconds["eval"] = time.perf_counter() - t0
     return result
 
 
-def _first_metres(ortho: Path, path: Path, length_m: float, out: Path) -> Path:
+def first_metres(ortho: Path, path: Path, length_m: float, out: Path) -> Path:
     """The first `length_m` of a planned path, as a CSV in the orthophoto's CRS."""
     from geonav.geo.path import PathPolyline
     from geonav.geo.waypoints import read_waypoints
@@ -301,3 +341,23 @@ def headline_table(rows: list[dict[str, object]]) -> str:
             f"{_num(pose, 1)} | {_num(on.get('per_frame_ms_median'), 1)} |"
         )
     return "\n".join(lines)
+
+
+def procedural_places(
+    work: Path | str,
+    seeds: tuple[int, ...],
+    size_m: tuple[float, float] = (400.0, 300.0),
+    path_m: float = 120.0,
+) -> list[Place]:
+    """Procedural worlds of other seeds on their two dates (epochs 0 and 1), for a map.
+
+    Each world's first `path_m` of its planned path is the place's path.
+    """
+    out = []
+    for seed in seeds:
+        here = Path(work) / f"world_{seed}"
+        a = write_world(here / "epoch0.tif", size_m=size_m, seed=seed)
+        b = write_world(here / "epoch1.tif", size_m=size_m, seed=seed, epoch=1)
+        path = first_metres(a.ortho, a.path, path_m, here / "path.csv")
+        out.append(Place(f"world_{seed}", a.ortho, b.ortho, path))
+    return out

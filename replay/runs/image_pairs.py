@@ -180,6 +180,26 @@ def local_ortho(
     return dst, (w * math.hypot(ax, dy_dc), h * math.hypot(bx, ey))
 
 
+def registered_orthos(
+    pair: ImagePair, work: Path, gsd_m: float
+) -> tuple[Path, Path, tuple[float, float], tuple[float, float, float]]:
+    """A pair's A and its B co-registered onto it, copied into `work` beside world files.
+
+    Returns (A's copy, B's co-registered copy, the images' size (width, height) [m], the
+    shift of B onto A as `coregister` gives it).
+
+    Raises:
+        InputError: The two images differ in size.
+    """
+    img_a, img_b = read_gray(pair.a), read_gray(pair.b)
+    if img_a.shape != img_b.shape:
+        raise InputError(f"{pair.b}: {img_b.shape[::-1]} px, but {pair.a} is {img_a.shape[::-1]}")
+    shift = coregister(img_a, img_b)
+    a, size_m = local_ortho(pair.a, work / f"A{pair.a.suffix.lower()}", gsd_m)
+    b, _ = local_ortho(pair.b, work / f"B{pair.b.suffix.lower()}", gsd_m, shift[:2])
+    return a, b, size_m, shift
+
+
 def foreign_ortho(src: Path, like: Path, dst: Path) -> Path:
     """Copy image `src` (another place's) to `dst`, beside the world file of image `like`.
 

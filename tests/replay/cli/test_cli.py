@@ -250,8 +250,11 @@ def test_demo_writes_a_contact_sheet(tmp_path: Path) -> None:
     assert (runs / "nav_noon_online" / "replay.rrd").stat().st_size > 0
     assert (runs / "report.md").is_file()
     headline = (tmp_path / "demo" / "headline.md").read_text()
-    assert headline.count("\n") == 5 and "| noon |" in headline and "| evening |" in headline
+    assert headline.count("\n| ") == 3 and "| noon |" in headline and "| evening |" in headline
     assert "| other_date |" in headline
+    # Two steps of training give no fix on the other worlds: no cross-date model, said so.
+    assert "other_date: no cross-date model" in headline and "no cross-date model" in res.stderr
+    assert "cross_date" not in manifest.get("calibration", {})
     other = Flight.open(tmp_path / "demo" / "flights" / "other_date").meta.source["live_ortho"]
     assert Path(other).name == "world_epoch1.tif"  # flown over the world's other date
     assert "| evening |" in res.stdout
