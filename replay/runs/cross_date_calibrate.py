@@ -46,6 +46,11 @@ from geonav.localize.cross_date_model import (
 
 logger = logging.getLogger(__name__)
 
+FEW_PLACES = 5
+"""Under this many places with accepted fixes the model is fitted with a warning: on three
+of LEVIR-CD's places its registration error came out 0.13 m under that of another draw
+of their flights (docs/results.md section 23)."""
+
 
 @dataclass(frozen=True)
 class Place:
@@ -240,6 +245,13 @@ def calibrate_cross_date(
         altitude_m,
         grid.spacing_m,
     )
+    if len(model.places) < FEW_PLACES:
+        logger.warning(
+            "%s: a cross-date model from %d places, one flight each: its registration error "
+            "rests on as many mean errors and may be well off (docs/results.md section 23)",
+            map_dir,
+            len(model.places),
+        )
     store_cross_date_model(map_dir, model)
     return model, rows
 

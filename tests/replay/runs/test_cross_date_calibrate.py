@@ -67,7 +67,7 @@ def test_a_map_calibrated_across_dates_on_other_places(tmp_path: Path) -> None:
     work = tmp_path / "work"
     r = _geonav("map", "calibrate", str(root), "--pairs", str(pairs), "--work", str(work))
     assert r.returncode == 0, r.stderr
-    assert "cross-date model from 2 places" in r.stdout
+    assert "cross-date model from 2 places" in r.stdout and "from 2 places" in r.stderr
     model = cross_date_model(root)
     assert model.places == ("north", "south") and model.correlated
     assert math.isnan(model.null_margin)  # not fitted here: the map's own stands
