@@ -201,6 +201,7 @@ def add_gsd_option(group: argparse._ArgumentGroup) -> None:
         "--gsd",
         type=positive("pixel size in metres"),
         default=0.5,
+        metavar="M",
         help="with --pairs: pixel size of images without a world file, m (default: "
         "%(default)s, LEVIR-CD's)",
     )
