@@ -187,7 +187,7 @@ def calibrate_cross_date(
         altitude_m, grid, camera = refmap.altitude_m, refmap.grid.config, refmap.camera
     finally:
         refmap.close()
-    half = LocalizerConfig().for_map(altitude_m, grid.spacing_m).window_half_m
+    half_m = LocalizerConfig().for_map(altitude_m, grid.spacing_m).window_half_m
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
     rows: dict[str, dict[str, Any]] = {}
@@ -203,19 +203,20 @@ def calibrate_cross_date(
             camera=camera,
             overwrite=True,
         )
-        train_map(place_map, workdir=here / "map.train", calibration_views=0, **recipe)
         m = ReferenceMap.open(place_map)
         try:
-            length = float(m.manifest["path"]["length_m"])
+            length_m = float(m.manifest["path"]["length_m"])
         finally:
             m.close()
-        if length - 2 * (half + 0.5) < 1.0:
+        if length_m - 2 * (half_m + 0.5) < 1.0:
             raise InputError(
-                f"{place.path}: the path over {place.name} is {length:.1f} m, too short for "
-                f"the map's +-{half:g} m windows"
+                f"{place.path}: the path over {place.name} is {length_m:.1f} m, too short for "
+                f"the map's +-{half_m:g} m windows"
             )
+        train_map(place_map, workdir=here / "map.train", calibration_views=0, **recipe)
+        ends_m = (half_m + 0.5, length_m - half_m - 0.5)
         traj = TrajectoryConfig(
-            altitude_m=altitude_m, start_station_m=half + 0.5, end_station_m=length - half - 0.5
+            altitude_m=altitude_m, start_station_m=ends_m[0], end_station_m=ends_m[1]
         )
         flight = simulate_flight(
             place_map,

@@ -76,8 +76,8 @@ def test_a_map_calibrated_across_dates_on_other_places(tmp_path: Path) -> None:
     for name in ("north", "south"):
         gt = Flight.open(work / name / "flight").read_ground_truth()
         assert gt is not None
-        fixes = [f for f in read_fixes_jsonl(work / name / "localize" / "frames.jsonl")]
-        fixes = [f for f in fixes if f.accepted]
+        frames = work / name / "localize" / "frames.jsonl"
+        fixes = [f for f in read_fixes_jsonl(frames) if f.accepted]
         truth = truth_at(gt, np.array([f.t_ns for f in fixes])).world_xy
         assert len(fixes) > 100
         for f, t in zip(fixes, truth, strict=True):
