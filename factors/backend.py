@@ -11,7 +11,9 @@ each keeps). Which one:
   to the smoother rounded down to `FixedLagConfig.marginalize_every_s`, so old variables
   leave in batches: marginalizing every update re-eliminates the whole window each time
   (measured: 1-8 ms, growing with the lag), batching keeps an update at ~0.3 ms. A key
-  stays in the window between lag_s and lag_s + marginalize_every_s.
+  stays in the window between lag_s and lag_s + marginalize_every_s. With the navigator's
+  factors a batch costs tens of milliseconds whatever its size, so the batches are 5 s
+  apart: one slow step in 50 frames at 10 Hz.
 - `Isam2Backend`: full-history iSAM2 (online, every past state stays adjustable).
 - `BatchBackend`: offline smoothing; `add` accumulates, `update` runs Levenberg-Marquardt
   over everything.

@@ -58,9 +58,11 @@ class FixedLagConfig:
 
     lag_s: float = 10.0
     """Variables older than this (behind the newest timestamp) are marginalized [s]."""
-    marginalize_every_s: float = 1.0
+    marginalize_every_s: float = 5.0
     """Timestamps are rounded down to this step, so old variables leave in batches [s];
-    0 marginalizes at every update."""
+    0 marginalizes at every update. A batch costs about as much however many keyframes
+    it holds (the affected part of the window is relinearized and eliminated again),
+    so rarer batches make rarer slow steps."""
     isam: IsamConfig = field(default_factory=IsamConfig)
     """The smoother's iSAM2 settings."""
 

@@ -88,8 +88,27 @@ def _biased_keys(v: list[float]) -> dict[str, Any]:
 # -- the command --------------------------------------------------------------------------------
 
 
+LIVE_ONLY = ("rate", "frame_delay_ms", "mavlink_in", "frames", "mavlink_out", "json_out",
+             "end_after_silence")  # fmt: skip
+
+
+def _given(*options: tuple[str, bool]) -> list[str]:
+    """The names of the options given."""
+    return [name for name, given in options if given]
+
+
+def _faulted(s: NavSettings) -> bool:
+    return bool(s.faults != type(s.faults)())
+
+
 def _cmd_nav(args: argparse.Namespace) -> None:
     s = NAV.resolve(args)
+    if not args.live:
+        given = [f"--{k.replace('_', '-')}" for k in LIVE_ONLY if getattr(args, k) is not None]
+        if given:
+            raise InputError(f"{', '.join(given)} needs --live")
+    elif args.fixes is not None:
+        raise InputError("--live needs --map, not --fixes")
     out = _nav_fixes(args, s) if args.fixes is not None else _nav_map(args, s)
     NAV.write(Path(out) / CONFIG_TOML, s)
     print(out)
@@ -98,19 +117,12 @@ def _cmd_nav(args: argparse.Namespace) -> None:
 def _nav_fixes(args: argparse.Namespace, s: NavSettings) -> Path:
     from replay.runs.nav_fixes import nav_fixes
 
-    needs_map = [
-        name
-        for name, given in (
-            ("--rrd", args.rrd is not None),
-            ("--start", s.start_xy is not None),
-            ("--start-offset", s.start_offset_m is not None),
-            (
-                "--blackout/--wrong-fixes/--biased-fixes/--seed ([nav.faults])",
-                s.faults != type(s.faults)(),
-            ),
-        )
-        if given
-    ]
+    needs_map = _given(
+        ("--rrd", args.rrd is not None),
+        ("--start", s.start_xy is not None),
+        ("--start-offset", s.start_offset_m is not None),
+        ("--blackout/--wrong-fixes/--biased-fixes/--seed ([nav.faults])", _faulted(s)),
+    )
     if needs_map:
         raise InputError(f"{', '.join(needs_map)} needs --map, not --fixes")
     return nav_fixes(
@@ -150,6 +162,8 @@ def _nav_map(args: argparse.Namespace, s: NavSettings) -> Path:
             yaw,
             math.radians(s.start_yaw_sigma_deg),
         )
+    if args.live:
+        return _nav_live(args, s, cfg, start)
     rrd = args.rrd
     if rrd == "":
         rrd = args.out / "replay.rrd"
@@ -168,6 +182,46 @@ def _nav_map(args: argparse.Namespace, s: NavSettings) -> Path:
         tolerant=s.tolerant,
         overwrite=args.overwrite,
         progress=progress(args),
+    )
+
+
+def _nav_live(args: argparse.Namespace, s: NavSettings, cfg: Any, start: Any) -> Path:
+    from replay.runs.live import nav_live
+
+    not_live = _given(
+        ("--mode offline", s.mode != "online"),
+        ("--start-offset", s.start_offset_m is not None),
+        ("--blackout/--wrong-fixes/--biased-fixes ([nav.faults])", _faulted(s)),
+    )
+    if not_live:
+        raise InputError(f"--live runs online, without {', '.join(not_live)}")
+    if (args.mavlink_in is None) != (args.frames is None):
+        raise InputError("--mavlink-in and --frames go together")
+    if args.mavlink_in is not None and args.rate is not None:
+        raise InputError("--rate plays a logged flight; a --mavlink-in source runs at its own")
+    rrd = args.rrd
+    if rrd == "":
+        rrd = args.out / "replay.rrd"
+    return nav_live(
+        args.map,
+        args.flight,
+        args.out,
+        rate=1.0 if args.rate is None else args.rate,
+        frame_delay_ms=0.0 if args.frame_delay_ms is None else args.frame_delay_ms,
+        mavlink_in=args.mavlink_in,
+        frames=args.frames,
+        altitude_offset_m=args.altitude_offset,
+        end_after_silence_s=args.end_after_silence,
+        mavlink_out=args.mavlink_out,
+        mavlink_message=args.mavlink_message,
+        json_out=args.json_out,
+        out_rate_hz=args.out_rate,
+        rrd=rrd,
+        config=cfg,
+        start=start,
+        threads=s.threads,
+        max_frames=s.max_frames,
+        overwrite=args.overwrite,
     )
 
 
@@ -315,6 +369,81 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         help="seed of the wrong-fix choice and the biased runs' directions (default: %(default)s)",
     )
 
+    live = nav.add_argument_group(
+        "live",
+        "--live: navigate streams as they arrive, in wall-clock time, and send the state "
+        "to an autopilot at a steady rate (the IMU's prediction from the newest solved "
+        "frame); RUN also gets outputs.jsonl, every state sent",
+    )
+    live.add_argument("--live", action="store_true", help="run on live streams (needs --map)")
+    live.add_argument(
+        "--rate",
+        type=positive("rate"),
+        metavar="X",
+        help="source: FLIGHT played at X times real time (default 1)",
+    )
+    live.add_argument(
+        "--frame-delay-ms",
+        type=float,
+        metavar="MS",
+        help="a played flight's camera frames arrive MS after their exposure (default 0)",
+    )
+    live.add_argument(
+        "--mavlink-in",
+        metavar="CONN",
+        help="source: IMU (HIGHRES_IMU or SCALED_IMU, body FRD) and barometer "
+        "(HIGHRES_IMU's pressure_alt or SCALED_PRESSURE) from a pymavlink connection string "
+        "(udpin:0.0.0.0:14550, tcp:HOST:PORT, /dev/ttyACM0,921600); FLIGHT then gives only "
+        "the sensors' calibration (mav0/*/sensor.yaml)",
+    )
+    live.add_argument(
+        "--frames",
+        metavar="SOURCE",
+        help="with --mavlink-in: camera frames from a folder being written (<t_ns>.png, "
+        "the IMU's clock or UNIX time, mapped by SYSTEM_TIME), a video file or an "
+        "OpenCV-readable stream (stamped on arrival)",
+    )
+    live.add_argument(
+        "--altitude-offset",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="with --mavlink-in: the barometer's altitude minus the map's world z "
+        "(default: %(default)s)",
+    )
+    live.add_argument(
+        "--end-after-silence",
+        type=positive("number of seconds"),
+        metavar="S",
+        help="with --mavlink-in: end the run once the link has been silent S seconds "
+        "(default: wait; Ctrl-C or SIGTERM ends a live run, keeping what it has)",
+    )
+    live.add_argument(
+        "--mavlink-out",
+        metavar="CONN",
+        help="send the state to an autopilot over this pymavlink connection string "
+        "(udpout:127.0.0.1:14550, tcp:HOST:PORT, a serial device)",
+    )
+    live.add_argument(
+        "--mavlink-message",
+        choices=("gps_input", "odometry"),
+        default="gps_input",
+        help="GPS_INPUT (WGS84 for the autopilot's MAVLink GPS driver) or ODOMETRY (PX4's "
+        "external vision, local NED) (default: %(default)s)",
+    )
+    live.add_argument(
+        "--out-rate",
+        type=positive("rate in Hz"),
+        default=10.0,
+        metavar="HZ",
+        help="states sent per second of sensor time (default: %(default)s)",
+    )
+    live.add_argument(
+        "--json-out",
+        metavar="HOST:PORT",
+        help="also send each state as a JSON object over UDP",
+    )
+
     output = nav.add_argument_group("output")
     output.add_argument("--out", type=Path, required=True, help="run folder to write")
     output.add_argument(
@@ -324,7 +453,8 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         default=None,
         metavar="FILE",
         help="write a Rerun recording (FILE, or RUN/replay.rrd without one; open it with "
-        "geonav replay RUN)",
+        "geonav replay RUN); with --live also a viewer's address "
+        "(rerun+http://HOST:9876/proxy) to watch the run as it flies",
     )
     output.add_argument("--overwrite", action="store_true", help="replace an existing RUN")
     nav.set_defaults(func=_cmd_nav)

@@ -124,7 +124,7 @@ def nav_flight(
     try:
         if not refmap.has_codes:
             raise InputError(f"{map_dir}: has no codes yet (run geonav map train)")
-        warp = _frame_warp(flight, flight_dir, refmap, map_dir)
+        warp = frame_warp_for(flight, flight_dir, refmap, map_dir)
         if start_offset_m is not None:
             start = _offset_start(flight, flight_dir, start_offset_m)
         if offline_out is not None:
@@ -148,7 +148,7 @@ MAX_UNCOVERED = 0.15
 mean) and still be localized; level at the map's altitude it must cover all of it."""
 
 
-def _frame_warp(
+def frame_warp_for(
     flight: Flight, flight_dir: Path | str, refmap: ReferenceMap, map_dir: Path | str
 ) -> ReferenceWarp | None:
     """The warp of the flight's camera into the map's, or None where they are the same.
@@ -259,7 +259,7 @@ def _run(
             elif nf.t_ns in biased:
                 nf.fault = "biased_fix"
             if recorder is not None:
-                _log(recorder, nav, nf, image if nf.t_ns == nav.last_frame_ns else None,
+                log_nav_frame(recorder, nav, nf, image if nf.t_ns == nav.last_frame_ns else None,
                      mode == "online", truth_fn)  # fmt: skip
         frames.extend(done)
 
@@ -386,7 +386,7 @@ def _truth_fn(gt: GroundTruth | None) -> Any:
     return at
 
 
-def _log(
+def log_nav_frame(
     recorder: Any,
     nav: Navigator,
     nf: NavFrame,
@@ -394,6 +394,7 @@ def _log(
     with_pose: bool,
     truth_fn: Any,
 ) -> None:
+    """Log one frame of a nav run: its pose (when `with_pose`), its fix as the graph used it."""
     fix = nf.fix
     weights = None
     if fix is not None:

@@ -83,6 +83,8 @@ class RerunRecorder:
         spawn: Also start a viewer and stream to it.
         jpeg_quality: JPEG-compress live and reference images at this quality (None: raw).
         recording_name: Name shown in the viewer (default: the folder of `rrd_path`).
+        viewer_url: Also stream to the Rerun viewer or gRPC server at this URL
+            (``rerun+http://HOST:9876/proxy``).
     """
 
     def __init__(
@@ -94,10 +96,12 @@ class RerunRecorder:
         spawn: bool = False,
         jpeg_quality: int | None = 90,
         recording_name: str | None = None,
+        viewer_url: str | None = None,
     ) -> None:
         if not (math.isfinite(image_rate_hz) and image_rate_hz > 0):
             raise ValueError(f"image_rate_hz must be a positive number, got {image_rate_hz!r}")
         self.rrd_path = None if rrd_path is None else Path(rrd_path)
+        self.viewer_url = viewer_url
         self.image_period_ns = round(1e9 / image_rate_hz)
         self.jpeg_quality = jpeg_quality
         self.rec = rr.RecordingStream(application_id, recording_id=str(uuid.uuid4()))
@@ -117,10 +121,14 @@ class RerunRecorder:
             except RuntimeError as exc:  # no viewer: still write the file
                 logger.warning("could not start the Rerun viewer: %s", str(exc).splitlines()[0])
                 spawn = False
-        if self.rrd_path is not None:
-            self.rrd_path.parent.mkdir(parents=True, exist_ok=True)
-            sinks: list[Any] = [rr.FileSink(self.rrd_path)]
-            if spawn:
+        if self.rrd_path is not None or viewer_url is not None:
+            sinks: list[Any] = []
+            if self.rrd_path is not None:
+                self.rrd_path.parent.mkdir(parents=True, exist_ok=True)
+                sinks.append(rr.FileSink(self.rrd_path))
+            if viewer_url is not None:
+                sinks.append(rr.GrpcSink(viewer_url))
+            elif spawn:
                 sinks.append(rr.GrpcSink())
             self.rec.set_sinks(*sinks)
         elif not spawn:
@@ -478,7 +486,8 @@ class RerunRecorder:
         if self._closed:
             return
         try:
-            self.rec.flush()
+            # a viewer that stopped listening must not hold the run
+            self.rec.flush(timeout_sec=5.0) if self.viewer_url else self.rec.flush()
         except RuntimeError as exc:  # a viewer that went away; the file sink is flushed anyway
             logger.warning("rerun: %s", exc)
         if self.memory is None:
