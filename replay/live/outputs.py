@@ -4,7 +4,9 @@
 connection string (``udpout:HOST:PORT``, ``tcp:HOST:PORT``, a serial device), a
 `HEARTBEAT` once a second whose `system_status` says what the navigator knows (active
 while tracking, critical while coasting or lost, standby before the start-up), and a
-`STATUSTEXT` whenever the navigator's status changes or the solver recovered. A send that
+`STATUSTEXT` whenever the navigator's status changes or the solver recovered, and with
+each heartbeat two named values: ``gn_behind`` (camera frames waiting for the
+navigator) and ``gn_nofix_s`` (seconds since the last fix the graph used; -1: none yet). A send that
 fails (the link went away) is counted and the connection reopened, never raised.
 `JsonUdpSink` sends one JSON object per state to ``HOST:PORT`` for anything else.
 """
@@ -19,6 +21,7 @@ import math
 import os
 import socket
 import time
+from dataclasses import asdict, dataclass
 from typing import Any
 
 from geonav.errors import InputError
@@ -39,6 +42,20 @@ MAV_STATE = {"searching": 3, "tracking": 4, "coasting": 5, "lost": 5}
 """HEARTBEAT system_status per navigator status: STANDBY, ACTIVE, CRITICAL."""
 MAV_SEVERITY = {"tracking": 6, "coasting": 4, "lost": 2, "searching": 5, "recovered": 4}
 """STATUSTEXT severity per event: INFO, WARNING, CRITICAL, NOTICE."""
+
+
+@dataclass(frozen=True, slots=True)
+class Health:
+    """What the heartbeat carries beside the status."""
+
+    t_ns: int
+    """Sensor time [ns]."""
+    frames_behind: int
+    """Camera frames waiting for the navigator."""
+    no_fix_s: float
+    """Sensor seconds since the last fix the graph used; NaN: none yet."""
+
+
 REOPEN_AFTER_S = 1.0
 """A failed connection is reopened no sooner than this after the failure [s]."""
 
@@ -115,12 +132,18 @@ class MavlinkSink:
             return
         self.sent += ok
 
-    def heartbeat(self, status: str) -> None:
-        """A HEARTBEAT with the status as MAV_STATE."""
+    def heartbeat(self, status: str, health: Health) -> None:
+        """A HEARTBEAT with the status as MAV_STATE, and the health as named values."""
         self._send("heartbeat", {
             "type": MAV_TYPE_ONBOARD_CONTROLLER, "autopilot": MAV_AUTOPILOT_INVALID,
             "base_mode": 0, "custom_mode": 0, "system_status": MAV_STATE.get(status, 0),
         })  # fmt: skip
+        boot_ms = int(health.t_ns // 1_000_000) & 0xFFFFFFFF
+        self._send("named_value_int", {"time_boot_ms": boot_ms, "name": b"gn_behind",
+                                       "value": health.frames_behind})  # fmt: skip
+        no_fix = health.no_fix_s if math.isfinite(health.no_fix_s) else -1.0
+        self._send("named_value_float", {"time_boot_ms": boot_ms, "name": b"gn_nofix_s",
+                                         "value": no_fix})  # fmt: skip
 
     def text(self, event: str, text: str) -> None:
         """A STATUSTEXT (at most 50 characters)."""
@@ -166,8 +189,9 @@ class JsonUdpSink:
         """Send the state (or that there is none)."""
         self._send(json_record(state, self.world, t_ns))
 
-    def heartbeat(self, status: str) -> None:
-        """Nothing: every state line carries the status."""
+    def heartbeat(self, status: str, health: Health) -> None:
+        """A line with the status and the health."""
+        self._send({"event": "health", "status": status, **asdict(health)})
 
     def text(self, event: str, text: str) -> None:
         """A line with the event."""

@@ -49,7 +49,7 @@ from geonav.refmap.store import ReferenceMap
 from replay.flight.reader import Flight
 from replay.live.mavlink_in import BODY_T_IMU_FRD, MavlinkSource
 from replay.live.messages import LiveState, json_record
-from replay.live.outputs import JsonUdpSink, MavlinkSink, Sink
+from replay.live.outputs import Health, JsonUdpSink, MavlinkSink, Sink
 from replay.live.playback import Playback
 from replay.live.propagate import StatePropagator
 from replay.runs.faults import Faults
@@ -295,6 +295,8 @@ class _Live:
         self._arrived: dict[int, float] = {}
         self.t0 = time.monotonic()
         self.error: BaseException | None = None
+        self.last_fix_ns: int | None = None
+        """The newest frame whose fix the graph used [ns]."""
         self.interrupted = False
         """The run was stopped by Ctrl-C or SIGTERM (its frames so far are kept)."""
 
@@ -333,8 +335,12 @@ class _Live:
                     s.text(event, text)
             if now_ns * 1e-9 - last_beat >= HEARTBEAT_S:
                 last_beat = now_ns * 1e-9
+                with self._lock:
+                    behind = self._queued_frames
+                last_fix = self.last_fix_ns
+                no_fix = math.nan if last_fix is None else max(0.0, (now_ns - last_fix) * 1e-9)
                 for s in self.sinks:
-                    s.heartbeat(status)
+                    s.heartbeat(status, Health(now_ns, behind, no_fix))
             if state is not None and state.t_ns > last_t:  # nothing new: the IMU stopped
                 last_t = state.t_ns
                 self._send(state, now_ns)
@@ -355,6 +361,8 @@ class _Live:
         now = time.monotonic()
         started = self.propagator.has_state  # the start-up's frames waited for it
         for nf in done:
+            if nf.fix_used:
+                self.last_fix_ns = max(self.last_fix_ns or nf.t_ns, nf.t_ns)
             reset = bool(nf.recovery)
             self.propagator.update(nf, reset=reset)
             if reset:

@@ -98,6 +98,27 @@ class Receiver(threading.Thread):
         return [m for m in self.messages if m["mavpackettype"] == kind]
 
 
+class JsonReceiver(threading.Thread):
+    """The other end of --json-out: one JSON object per datagram."""
+
+    def __init__(self) -> None:
+        super().__init__(daemon=True)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.port = int(self.sock.getsockname()[1])
+        self.records: list[dict[str, Any]] = []
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        while not self.done.is_set():
+            try:
+                self.records.append(json.loads(self.sock.recv(65536)))
+            except TimeoutError:
+                continue
+        self.sock.close()
+
+
 def _live(*args: object, timeout_s: float = 180.0) -> subprocess.CompletedProcess[str]:
     res = subprocess.run(
         [*GEONAV, "nav", "--live", *map(str, args)],
@@ -177,12 +198,23 @@ def test_a_played_flight_goes_out_as_odometry_and_delayed_frames_cost_nothing(
         rx = Receiver(port)
         rx.start()
         run = tmp_path / f"live_{delay_ms}"
+        lines = JsonReceiver()
+        lines.start()
         _live("--map", m, "--flight", flight, "--out", run, "--rate", 2, "--frame-delay-ms",
               delay_ms, "--mavlink-out", f"udpout:127.0.0.1:{port}", "--mavlink-message",
-              "odometry", "--out-rate", 10, *(["--rrd"] if delay_ms == 0 else []))  # fmt: skip
+              "odometry", "--out-rate", 10, "--json-out", f"127.0.0.1:{lines.port}",
+              *(["--rrd"] if delay_ms == 0 else []))  # fmt: skip
         time.sleep(0.5)
         rx.done.set()
         rx.join()
+        lines.done.set()
+        lines.join()
+        # the JSON stream: the same states, and the health once a second
+        states = [r for r in lines.records if r.get("has_pose")]
+        health = [r for r in lines.records if r.get("event") == "health"]
+        sent = (run / "outputs.jsonl").read_text().splitlines()
+        assert len(states) == len(sent) and len(health) >= 8
+        assert states[-1]["t_ns"] == json.loads(sent[-1])["t_ns"]
         odo = rx.of("ODOMETRY")
         assert len(odo) > 100
         t = np.array([o["time_usec"] * 1000 for o in odo], dtype=np.int64)
@@ -204,6 +236,11 @@ def test_a_played_flight_goes_out_as_odometry_and_delayed_frames_cost_nothing(
         assert math.remainder(yaw_enu - last["yaw_rad"], math.tau) == pytest.approx(0, abs=0.05)
         beats = rx.of("HEARTBEAT")
         assert len(beats) >= 8  # one per sensor second
+        # with each, the health: frames waiting, seconds since the last used fix
+        behind = [v["value"] for v in rx.of("NAMED_VALUE_INT") if v["name"] == "gn_behind"]
+        no_fix = [v["value"] for v in rx.of("NAMED_VALUE_FLOAT") if v["name"] == "gn_nofix_s"]
+        assert len(behind) == len(beats) == len(no_fix) and min(behind) >= 0
+        assert no_fix[0] == -1.0 and 0.0 <= no_fix[-1] < 1.0  # none at first; tracking at the end
         stats = json.loads((run / "run.json").read_text())["live_stats"]
         assert stats["send_errors"] == 0
         assert stats["states_sent"] == len((run / "outputs.jsonl").read_text().splitlines())
