@@ -1,8 +1,9 @@
 """`geonav nav --live`: navigate sensor streams as they arrive, and tell an autopilot.
 
 Three threads. The source (`replay.live.playback.Playback`: a logged flight played in
-wall-clock time, or `--rate` times faster) delivers IMU, altitude and camera events when
-their time comes; IMU samples also go straight to the outputs' `StatePropagator`. The
+wall-clock time, or `--rate` times faster; or `replay.live.mavlink_in.MavlinkSource`:
+an autopilot's IMU and barometer, frames from a folder or a stream) delivers IMU,
+altitude and camera events as they come; IMU samples also go straight to the outputs' `StatePropagator`. The
 navigator (this thread) takes the events in arrival order, as `geonav nav` does a log;
 a camera frame that finds more than `max_behind` frames queued behind it is dropped
 (kept as a frame without image, ``image = "dropped"``) so the navigator never falls
@@ -12,10 +13,13 @@ never stalls them; nothing but heartbeats goes out before the start-up is consis
 
 The run folder gets what any online nav run gets (``trajectory.tum``, ``frames.jsonl``,
 ``track.geojson``, ``run.json``, ``metrics.json`` with ground truth), plus
-``outputs.jsonl`` (every state sent, `replay.live.messages.json_record`) and a ``live``
-section in ``run.json`` and ``metrics.json``: messages sent, send errors, frames dropped,
-the most frames queued, the output's interval in sensor time (median, worst) and the
-latency from a frame's arrival to its solved state (median, p95).
+``outputs.jsonl`` (every state sent, `replay.live.messages.json_record`, with its wall
+time) and a ``live`` section in ``run.json`` and ``metrics.json``: messages sent, send
+errors, frames dropped, the most frames queued, the output's interval in sensor time
+(median, worst) and its largest gap in wall time, the latency from a frame's arrival to
+its solved state and to the first message that carries it (median, p95), whether the run
+was stopped, and the source's health counts. Ctrl-C or SIGTERM ends a live run: what it
+has is written as any run's.
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ from geonav.evaluate import json_safe
 from geonav.files import atomic_dir
 from geonav.localize.localizer import Localizer
 from geonav.nav.events import ImuSample
-from geonav.nav.nav_frame import NavFrame
+from geonav.nav.nav_frame import LOST, SEARCHING, TRACKING, NavFrame
 from geonav.nav.navigator import Navigator
 from geonav.nav.navigator_config import NavigatorConfig, StartPose
 from geonav.records import CameraFrame
@@ -295,6 +299,7 @@ class _Live:
         self._arrived: dict[int, float] = {}
         self.t0 = time.monotonic()
         self.error: BaseException | None = None
+        self._status = SEARCHING  # of the newest frame with a pose
         self.last_fix_ns: int | None = None
         """The newest frame whose fix the graph used [ns]."""
         self.interrupted = False
@@ -363,7 +368,10 @@ class _Live:
         for nf in done:
             if nf.fix_used:
                 self.last_fix_ns = max(self.last_fix_ns or nf.t_ns, nf.t_ns)
-            reset = bool(nf.recovery)
+            # a solver restart, or tracking again after being lost: the estimate jumped
+            reset = bool(nf.recovery) or (nf.status == TRACKING and self._status == LOST)
+            if nf.has_pose and nf.status != SEARCHING:
+                self._status = nf.status
             self.propagator.update(nf, reset=reset)
             if reset:
                 self.texts.put(("recovered", f"geonav: solver {nf.recovery}"))

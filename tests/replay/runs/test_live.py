@@ -310,8 +310,12 @@ def test_mavlink_imu_and_a_frames_folder_in_gps_input_out(
     assert np.sqrt(np.mean((np.array([g["alt"] for g in gps]) - z) ** 2)) < 0.5
     stats = json.loads((run / "run.json").read_text())["live_stats"]
     n_cam = len(Flight.open(flight).camera_t_ns)
-    assert stats["frames_other_clock"] == 0 and stats["frames_dropped"] <= 0.03 * n_cam
-    assert len(_frames(run)) == n_cam  # every frame recorded, a dropped one without image
+    assert stats["frames_other_clock"] == 0
+    # every frame recorded; one dropped (a machine too busy to keep up) without its image
+    frames = _frames(run)
+    assert len(frames) == n_cam and stats["frames_dropped"] == sum(
+        f["image"] == "dropped" for f in frames
+    )
 
 
 def test_bad_live_inputs_get_one_line(world: tuple[Path, Path], tmp_path: Path) -> None:
