@@ -89,7 +89,7 @@ def _biased_keys(v: list[float]) -> dict[str, Any]:
 
 
 LIVE_ONLY = ("rate", "frame_delay_ms", "mavlink_in", "frames", "mavlink_out", "json_out",
-             "end_after_silence")  # fmt: skip
+             "end_after_silence", "altitude_offset", "mavlink_message", "out_rate")  # fmt: skip
 
 
 def _given(*options: tuple[str, bool]) -> list[str]:
@@ -210,12 +210,12 @@ def _nav_live(args: argparse.Namespace, s: NavSettings, cfg: Any, start: Any) ->
         frame_delay_ms=0.0 if args.frame_delay_ms is None else args.frame_delay_ms,
         mavlink_in=args.mavlink_in,
         frames=args.frames,
-        altitude_offset_m=args.altitude_offset,
+        altitude_offset_m=0.0 if args.altitude_offset is None else args.altitude_offset,
         end_after_silence_s=args.end_after_silence,
         mavlink_out=args.mavlink_out,
-        mavlink_message=args.mavlink_message,
+        mavlink_message=args.mavlink_message or "gps_input",
         json_out=args.json_out,
-        out_rate_hz=args.out_rate,
+        out_rate_hz=10.0 if args.out_rate is None else args.out_rate,
         rrd=rrd,
         config=cfg,
         start=start,
@@ -400,16 +400,14 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         "--frames",
         metavar="SOURCE",
         help="with --mavlink-in: camera frames from a folder being written (<t_ns>.png, "
-        "the IMU's clock or UNIX time, mapped by SYSTEM_TIME), a video file or an "
-        "OpenCV-readable stream (stamped on arrival)",
+        "the IMU's clock or UNIX time, mapped by SYSTEM_TIME), a video file (at its frame "
+        "rate), a camera index or an OpenCV-readable stream (stamped on arrival)",
     )
     live.add_argument(
         "--altitude-offset",
         type=float,
-        default=0.0,
         metavar="M",
-        help="with --mavlink-in: the barometer's altitude minus the map's world z "
-        "(default: %(default)s)",
+        help="with --mavlink-in: the barometer's altitude minus the map's world z (default 0)",
     )
     live.add_argument(
         "--end-after-silence",
@@ -427,16 +425,14 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
     live.add_argument(
         "--mavlink-message",
         choices=("gps_input", "odometry"),
-        default="gps_input",
         help="GPS_INPUT (WGS84 for the autopilot's MAVLink GPS driver) or ODOMETRY (PX4's "
-        "external vision, local NED) (default: %(default)s)",
+        "external vision, local NED) (default gps_input)",
     )
     live.add_argument(
         "--out-rate",
         type=positive("rate in Hz"),
-        default=10.0,
         metavar="HZ",
-        help="states sent per second of sensor time (default: %(default)s)",
+        help="states sent per second of sensor time (default 10)",
     )
     live.add_argument(
         "--json-out",

@@ -13,8 +13,9 @@
 Camera frames come from `frames`: a folder being written (one image per file, named by
 its exposure time in ns, on the IMU's clock or in UNIX time, which ``SYSTEM_TIME`` maps
 onto the IMU's; frames are held until it has arrived; hidden names, with a leading dot,
-are files still being written), or a video file or stream
-OpenCV opens (each frame stamped on the IMU's clock when it is read). A frame more than
+are files still being written), or a video file, a camera index or a
+stream OpenCV opens (each frame stamped on the IMU's clock when it is read; a file is read
+at its own frame rate). A frame more than
 `MAX_CLOCK_GAP_S` from the IMU's clock is from another clock: it is dropped, counted in
 `health` and warned about once. A link that falls silent is waited for (each silence
 of more than `SILENCE_S` is warned about and counted); with `idle_end_s` the stream ends
@@ -213,15 +214,23 @@ class MavlinkSource:
             stop.wait(0.01)
 
     def _read_stream(self, stop: threading.Event) -> None:
-        cap = cv2.VideoCapture(self.frames)
+        source: str | int = int(self.frames) if self.frames.isdigit() else self.frames
+        cap = cv2.VideoCapture(source)
         if not cap.isOpened():
             self._warn_once("stream", f"--frames {self.frames}: OpenCV cannot open it")
             return
+        paced = Path(self.frames).is_file()  # a file plays at its own frame times
+        wall0: float | None = None
         last_t: int | None = None
         while not stop.is_set():
             ok, image = cap.read()
             if not ok:
                 break
+            if paced:
+                pos_s = cap.get(cv2.CAP_PROP_POS_MSEC) * 1e-3
+                wall0 = time.monotonic() - pos_s if wall0 is None else wall0
+                if stop.wait(max(0.0, wall0 + pos_s - time.monotonic())):
+                    break
             t = self.sensor_now_ns()
             if self._imu_t_ns is None or (last_t is not None and t <= last_t):
                 continue

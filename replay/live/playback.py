@@ -42,7 +42,9 @@ class Playback:
         if not (self.rate > 0):
             raise InputError(f"--rate: expected a positive number, got {self.rate}")
         if not (0.0 <= self.frame_delay_s < 10.0):
-            raise InputError(f"--frame-delay-ms: expected 0 to 10000, got {self.frame_delay_s}")
+            raise InputError(
+                f"--frame-delay-ms: expected 0 to 10000, got {1e3 * self.frame_delay_s:g}"
+            )
 
     def start(self, t0_ns: int) -> None:
         """Map sensor time `t0_ns` to now."""
