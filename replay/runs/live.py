@@ -3,8 +3,9 @@
 Three threads. The source (`replay.live.playback.Playback`: a logged flight played in
 wall-clock time, or `--rate` times faster; or `replay.live.mavlink_in.MavlinkSource`:
 an autopilot's IMU and barometer, frames from a folder or a stream) delivers IMU,
-altitude and camera events as they come; IMU samples also go straight to the outputs' `StatePropagator`. The
-navigator (this thread) takes the events in arrival order, as `geonav nav` does a log;
+altitude and camera events as they come; IMU samples also go straight to the outputs'
+`StatePropagator`. The navigator (this thread) takes the events in arrival order, as
+`geonav nav` does a log;
 a camera frame that finds more than `max_behind` frames queued behind it is dropped
 (kept as a frame without image, ``image = "dropped"``) so the navigator never falls
 further behind the camera. The outputs send, every 1 / `out_rate_hz` of sensor time, the
