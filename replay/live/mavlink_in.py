@@ -3,8 +3,7 @@
 `MavlinkSource` reads, from any pymavlink connection string:
 
 - the IMU: ``HIGHRES_IMU`` (m/s^2, rad/s, ``time_usec``) or ``SCALED_IMU`` (mG, mrad/s,
-  ``time_boot_ms``), in the autopilot's body frame (FRD: `BODY_T_IMU_FRD` is what the
-  navigator is given);
+  ``time_boot_ms``), in the autopilot's body frame (FRD), turned into geonav's FLU body;
 - the barometer: ``HIGHRES_IMU``'s ``pressure_alt`` where its ``fields_updated`` says so,
   else ``SCALED_PRESSURE`` through the standard atmosphere, minus `altitude_offset_m`
   (the barometer's altitude of the map's world z = 0);
@@ -40,12 +39,14 @@ import numpy as np
 from geonav.errors import InputError
 from geonav.nav.events import AltitudeSample, Event, ImuSample
 from geonav.records import CameraFrame
+from replay.flight.import_common import pressure_altitude_m
 from replay.live.outputs import open_connection
 
 logger = logging.getLogger(__name__)
 
-BODY_T_IMU_FRD = np.diag([1.0, -1.0, -1.0, 1.0])
-"""The autopilot's IMU messages are in its body frame, FRD; geonav's body is FLU."""
+FLU_FROM_FRD = np.array([1.0, -1.0, -1.0])
+"""The autopilot's IMU messages are in its body frame, FRD; geonav's body is FLU (x stays,
+y and z flip, as the ULog importer turns PX4's sensor_combined)."""
 SILENCE_S = 1.0
 """A link without a message for this long is silent (warned about, counted) [s]."""
 MAX_CLOCK_GAP_S = 5.0
@@ -54,11 +55,6 @@ HIGHRES_PRESSURE_ALT = 1 << 12
 """HIGHRES_IMU fields_updated: pressure_alt is new."""
 G0_MPS2 = 9.80665
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".tif", ".tiff", ".bmp")
-
-
-def isa_altitude_m(press_hpa: float) -> float:
-    """Altitude of a static pressure in the standard atmosphere (troposphere) [m]."""
-    return 44330.77 * (1.0 - (press_hpa / 1013.25) ** 0.190263)
 
 
 class MavlinkSource:
@@ -117,7 +113,11 @@ class MavlinkSource:
         self._imu_t_ns, self._imu_wall = t_ns, time.monotonic()
         if not self.started.is_set():
             self.started.set()
-        return ImuSample(t_ns, np.asarray(gyro, np.float64), np.asarray(accel, np.float64))
+        return ImuSample(
+            t_ns,
+            np.asarray(gyro, np.float64) * FLU_FROM_FRD,
+            np.asarray(accel, np.float64) * FLU_FROM_FRD,
+        )
 
     def _altitude(self, t_ns: int, altitude_m: float) -> AltitudeSample | None:
         if not math.isfinite(altitude_m) or (self._alt_t_ns is not None and t_ns <= self._alt_t_ns):
@@ -142,7 +142,8 @@ class MavlinkSource:
             out.append(self._imu(t, gyro, accel))
         elif kind == "SCALED_PRESSURE" and not self._highres_baro:
             t = int(msg.time_boot_ms) * 1_000_000
-            out.append(self._altitude(t, isa_altitude_m(float(msg.press_abs))))
+            alt_m = float(pressure_altitude_m(100.0 * float(msg.press_abs)))  # hPa
+            out.append(self._altitude(t, alt_m))
         elif kind == "SYSTEM_TIME" and int(msg.time_unix_usec) > 0:
             self._boot_minus_unix_ns = (
                 int(msg.time_boot_ms) * 1_000_000 - int(msg.time_unix_usec) * 1000

@@ -22,11 +22,11 @@ import cv2
 import numpy as np
 
 from replay.flight.reader import Flight
+from replay.live.messages import FLU_R_FRD
 from replay.live.outputs import open_connection
 
 UNIX_BOOT_NS = 1_766_000_000 * 10**9
 """The UNIX time the served vehicle booted at (for `unix_names`) [ns]."""
-FLU_R_FRD = np.diag([1.0, -1.0, -1.0])
 
 
 def serve_flight(

@@ -52,7 +52,7 @@ from geonav.nav.navigator_config import NavigatorConfig, StartPose
 from geonav.records import CameraFrame
 from geonav.refmap.store import ReferenceMap
 from replay.flight.reader import Flight
-from replay.live.mavlink_in import BODY_T_IMU_FRD, MavlinkSource
+from replay.live.mavlink_in import MavlinkSource
 from replay.live.messages import LiveState, json_record
 from replay.live.outputs import Health, JsonUdpSink, MavlinkSink, Sink
 from replay.live.playback import Playback
@@ -139,7 +139,7 @@ def nav_live(
             raise InputError("--mavlink-in needs --frames")
         source = MavlinkSource(mavlink_in, frames, altitude_offset_m,
                                idle_end_s=end_after_silence_s)  # fmt: skip
-        body_T_imu = BODY_T_IMU_FRD
+        body_T_imu = np.eye(4)  # its samples arrive in the body frame
     else:
         source = Playback(flight, rate, frame_delay_ms * 1e-3, max_frames)
     refmap = ReferenceMap.open(map_dir)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from geonav.nav.events import AltitudeSample, ImuSample
-from replay.live.mavlink_in import MavlinkSource, isa_altitude_m
+from replay.live.mavlink_in import MavlinkSource
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mav  # MAVLink 2 chosen before this import
@@ -25,19 +25,15 @@ def source(tmp_path: Path) -> Iterator[MavlinkSource]:
     s.close()
 
 
-def test_the_standard_atmosphere() -> None:
-    assert isa_altitude_m(1013.25) == pytest.approx(0.0, abs=1e-9)
-    assert isa_altitude_m(898.76) == pytest.approx(1000.0, abs=1.0)  # ISA table
-
-
-def test_scaled_imu_is_si_on_the_boot_clock_and_old_samples_are_counted(
+def test_scaled_imu_is_si_in_the_flu_body_on_the_boot_clock(
     source: MavlinkSource,
 ) -> None:
     msg = mav.MAVLink_scaled_imu_message(1234, 1000, -500, 0, 100, 0, -20, 0, 0, 0)
     (imu,) = source._convert(msg)
     assert isinstance(imu, ImuSample) and imu.t_ns == 1_234_000_000
-    assert imu.accel_mps2 == pytest.approx([9.80665, -4.903325, 0.0])
-    assert imu.gyro_radps == pytest.approx([0.1, 0.0, -0.02])
+    # FRD in, FLU out: forward stays, right and down flip to left and up
+    assert imu.accel_mps2 == pytest.approx([9.80665, 4.903325, 0.0])
+    assert imu.gyro_radps == pytest.approx([0.1, 0.0, 0.02])
     assert source._convert(msg) == [] and source.health["imu_out_of_order"] == 1
 
 
@@ -45,12 +41,12 @@ def test_highres_pressure_altitude_wins_over_scaled_pressure(source: MavlinkSour
     scaled = mav.MAVLink_scaled_pressure_message(1000, 898.76, 0.0, 2000)
     (alt,) = source._convert(scaled)
     assert isinstance(alt, AltitudeSample)
-    assert alt.altitude_m == pytest.approx(1000.0 - 100.0, abs=1.0)  # minus the offset
+    assert alt.altitude_m == pytest.approx(1000.0 - 100.0, abs=1.0)  # ISA 1 km, minus the offset
     hi = mav.MAVLink_highres_imu_message(
         2_000_000, 0, 0, -9.8, 0, 0, 0, 0, 0, 0, 0, 0, 140.0, 20.0, 0x3F | (1 << 12)
     )
     imu, alt2 = source._convert(hi)
-    assert isinstance(imu, ImuSample) and imu.accel_mps2 == pytest.approx([0, 0, -9.8])
+    assert isinstance(imu, ImuSample) and imu.accel_mps2 == pytest.approx([0, 0, 9.8])
     assert isinstance(alt2, AltitudeSample) and alt2.altitude_m == pytest.approx(40.0)
     later = mav.MAVLink_scaled_pressure_message(3000, 898.76, 0.0, 2000)
     assert source._convert(later) == []  # HIGHRES_IMU's barometer is the one taken
