@@ -76,6 +76,8 @@ class NavFrame:
     """Fused velocity (3,) [m/s]."""
     cov_enu_m2: FloatArray | None = None
     """Fused position covariance, world ENU (3, 3) [m^2]."""
+    cov_vel_enu_m2ps2: FloatArray | None = None
+    """Fused velocity covariance, world ENU (3, 3) [m^2/s^2]."""
     yaw_sigma_rad: float = math.nan
     """Fused yaw sigma [rad]."""
     bias_accel_mps2: FloatArray | None = None
@@ -112,6 +114,8 @@ class NavFrame:
         self.velocity_world_mps = np.asarray(kf.state.velocity(), dtype=np.float64)
         self.cov_enu_m2 = position_cov_enu(pose, kf.cov_pose)
         self.cov_enu_m2[0:2, 0:2] += map_bias_sigma_m**2 * np.eye(2)
+        if kf.cov_vel is not None:
+            self.cov_vel_enu_m2ps2 = np.array(kf.cov_vel, dtype=np.float64)
         self.yaw_sigma_rad = math.sqrt(max(0.0, float(xyyaw_cov_enu(pose, kf.cov_pose)[2, 2])))
         self.bias_accel_mps2 = np.asarray(kf.bias.accelerometer(), dtype=np.float64)
         self.bias_gyro_radps = np.asarray(kf.bias.gyroscope(), dtype=np.float64)
@@ -133,6 +137,7 @@ class NavFrame:
             "world_T_body": arr(T),
             "velocity_world_mps": arr(self.velocity_world_mps),
             "cov_enu_m2": arr(self.cov_enu_m2),
+            "cov_vel_enu_m2ps2": arr(self.cov_vel_enu_m2ps2),
             "yaw_sigma_rad": self.yaw_sigma_rad,
             "bias_accel_mps2": arr(self.bias_accel_mps2),
             "bias_gyro_radps": arr(self.bias_gyro_radps),
@@ -186,6 +191,7 @@ class NavFrame:
                 world_T_body=arr(d.get("world_T_body")),
                 velocity_world_mps=arr(d.get("velocity_world_mps")),
                 cov_enu_m2=arr(d.get("cov_enu_m2")),
+                cov_vel_enu_m2ps2=arr(d.get("cov_vel_enu_m2ps2")),
                 yaw_sigma_rad=num(d.get("yaw_sigma_rad")),
                 bias_accel_mps2=arr(d.get("bias_accel_mps2")),
                 bias_gyro_radps=arr(d.get("bias_gyro_radps")),

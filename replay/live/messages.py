@@ -7,7 +7,8 @@ WGS84 through the map's CRS (`geonav.geo.ortho.WorldFrame`); the altitude is the
 
 - `gps_input_fields`: what ArduPilot's and PX4's MAVLink GPS driver read. The accuracies
   are one-sigma values from the graph's covariance: horizontal the larger axis of the
-  position's 2x2 covariance, vertical its z. Nothing here is a satellite fix, so
+  position's 2x2 covariance, vertical its z, speed the larger axis of the horizontal
+  velocity's. Nothing here is a satellite fix, so
   `satellites_visible` is 0 (autopilots that require satellites for a fix must be told
   to accept this one) and `fix_type` is 3D while the navigator has a pose.
 - `odometry_fields`: PX4's external-vision input, pose in local NED, the body FRD
@@ -56,6 +57,8 @@ class LiveState:
     """Velocity (3,), world [m/s]."""
     cov_enu_m2: FloatArray
     """Position covariance (3, 3), world [m^2]."""
+    cov_vel_enu_m2ps2: FloatArray | None
+    """Velocity covariance (3, 3), world [m^2/s^2]; None: unknown."""
     yaw_sigma_rad: float
     """Heading sigma [rad]."""
     status: str
@@ -75,6 +78,15 @@ class LiveState:
     def vertical_sigma_m(self) -> float:
         """One sigma of the world z [m]."""
         return math.sqrt(max(0.0, float(self.cov_enu_m2[2, 2])))
+
+    @property
+    def speed_sigma_mps(self) -> float:
+        """One sigma of the horizontal velocity along its worse axis [m/s]; NaN: unknown."""
+        if self.cov_vel_enu_m2ps2 is None:
+            return math.nan
+        c = self.cov_vel_enu_m2ps2[:2, :2]
+        w = np.linalg.eigvalsh(0.5 * (c + c.T))
+        return math.sqrt(max(0.0, float(w[-1])))
 
     @property
     def yaw_rad(self) -> float:
@@ -105,12 +117,14 @@ def gps_input_fields(state: LiveState | None, world: Any, t_ns: int) -> dict[str
     xyz = state.world_T_body[:3, 3]
     lon, lat = world.lonlat_from_world(xyz[:2])[0]
     v = state.velocity_world_mps
+    speed_sigma = state.speed_sigma_mps
+    ignore = GPS_INPUT_IGNORE_FLAG_HDOP | GPS_INPUT_IGNORE_FLAG_VDOP
+    if not math.isfinite(speed_sigma):
+        ignore |= GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY
     return {
         "time_usec": state.t_ns // 1000,
         "gps_id": 0,
-        "ignore_flags": GPS_INPUT_IGNORE_FLAG_HDOP
-        | GPS_INPUT_IGNORE_FLAG_VDOP
-        | GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY,
+        "ignore_flags": ignore,
         "time_week_ms": 0,
         "time_week": 0,
         "fix_type": GPS_FIX_TYPE_3D_FIX,
@@ -122,7 +136,7 @@ def gps_input_fields(state: LiveState | None, world: Any, t_ns: int) -> dict[str
         "vn": float(v[1]),
         "ve": float(v[0]),
         "vd": -float(v[2]),
-        "speed_accuracy": 0.0,
+        "speed_accuracy": speed_sigma if math.isfinite(speed_sigma) else 0.0,
         "horiz_accuracy": state.horizontal_sigma_m,
         "vert_accuracy": state.vertical_sigma_m,
         "satellites_visible": 0,
@@ -147,7 +161,15 @@ def odometry_fields(state: LiveState) -> dict[str, Any]:
     # roll and pitch are not what the fixes observe; the graph's yaw sigma is
     pose_cov[3, 3] = pose_cov[4, 4] = math.nan
     pose_cov[5, 5] = state.yaw_sigma_rad**2
-    vel_cov = [math.nan] + [0.0] * 20  # unknown: MAVLink's NaN first element
+    if state.cov_vel_enu_m2ps2 is None:
+        vel_cov = [math.nan] + [0.0] * 20  # unknown: MAVLink's NaN first element
+    else:
+        # linear velocity in the body FRD; the angular rates are not estimated
+        frd_R_enu = ned_R_frd.T @ NED_R_ENU
+        twist_cov = np.zeros((6, 6))
+        twist_cov[:3, :3] = frd_R_enu @ state.cov_vel_enu_m2ps2 @ frd_R_enu.T
+        twist_cov[3, 3] = twist_cov[4, 4] = twist_cov[5, 5] = math.nan
+        vel_cov = upper_triangle(twist_cov)
     quality = {"tracking": 100, "coasting": 50, "lost": 1}.get(state.status, 0)
     return {
         "time_usec": state.t_ns // 1000,
@@ -184,6 +206,9 @@ def json_record(state: LiveState | None, world: Any, t_ns: int) -> dict[str, Any
         "yaw_rad": state.yaw_rad,
         "velocity_world_mps": [float(v) for v in state.velocity_world_mps],
         "cov_enu_m2": np.asarray(state.cov_enu_m2, dtype=np.float64).tolist(),
+        "cov_vel_enu_m2ps2": None
+        if state.cov_vel_enu_m2ps2 is None
+        else np.asarray(state.cov_vel_enu_m2ps2, dtype=np.float64).tolist(),
         "yaw_sigma_rad": state.yaw_sigma_rad,
         "reset_counter": state.reset_counter,
         "propagated_s": state.propagated_s,

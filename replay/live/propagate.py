@@ -4,10 +4,12 @@
 solved frame as the navigator returns it (by the navigator's thread); the output thread
 asks it for the state at any later sensor time. So the outputs run at their own steady
 rate and never wait for a slow camera frame: between frames they send the IMU's
-prediction from the last frame the graph solved. The covariance is the graph's at that
-frame plus the IMU noise integrated since (the preintegration's position block turned
-into the world); it leaves out the velocity's own uncertainty times the time propagated,
-centimetres over the tenths of a second between frames.
+prediction from the last frame the graph solved. The covariances are the graph's at that
+frame plus the IMU noise integrated since (the preintegration's position and velocity
+blocks turned into the world); the position's also gains the velocity's own uncertainty
+over the time propagated. They leave out the attitude's uncertainty carried into position
+and the graph's position-velocity correlation: millimetres over the tenths of a second
+between frames.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ class _Solved:
     state: gtsam.NavState
     bias: gtsam.imuBias.ConstantBias
     cov_enu_m2: FloatArray
+    cov_vel_enu_m2ps2: FloatArray | None
     yaw_sigma_rad: float
     status: str
 
@@ -70,8 +73,9 @@ class StatePropagator:
         T = np.asarray(nf.world_T_body, dtype=np.float64)
         state = gtsam.NavState(gtsam.Rot3(T[:3, :3]), T[:3, 3], nf.velocity_world_mps)
         bias = gtsam.imuBias.ConstantBias(nf.bias_accel_mps2, nf.bias_gyro_radps)
+        cov_vel = None if nf.cov_vel_enu_m2ps2 is None else np.array(nf.cov_vel_enu_m2ps2)
         solved = _Solved(int(nf.t_ns), state, bias, np.array(nf.cov_enu_m2, dtype=np.float64),
-                         float(nf.yaw_sigma_rad), nf.status)  # fmt: skip
+                         cov_vel, float(nf.yaw_sigma_rad), nf.status)  # fmt: skip
         with self._lock:
             if self._solved is not None and solved.t_ns <= self._solved.t_ns:
                 return
@@ -98,6 +102,7 @@ class StatePropagator:
                 return None
             t_to = min(int(t_ns), self._stream.t1_ns) if len(self._stream) else s.t_ns
             cov = s.cov_enu_m2.copy()
+            cov_vel = None if s.cov_vel_enu_m2ps2 is None else s.cov_vel_enu_m2ps2.copy()
             state = s.state
             if len(self._stream) >= 2 and t_to > s.t_ns and self._stream.t0_ns <= s.t_ns:
                 pim = gtsam.PreintegratedCombinedMeasurements(self._params, s.bias)
@@ -105,7 +110,12 @@ class StatePropagator:
                 state = pim.predict(s.state, s.bias)
                 R = s.state.attitude().matrix()
                 # GTSAM's order: rotation, position, velocity, biases
-                cov += R @ np.asarray(pim.preintMeasCov())[3:6, 3:6] @ R.T
+                noise = np.asarray(pim.preintMeasCov())
+                cov += R @ noise[3:6, 3:6] @ R.T
+                if cov_vel is not None:
+                    dt = (t_to - s.t_ns) * 1e-9
+                    cov += dt * dt * cov_vel
+                    cov_vel += R @ noise[6:9, 6:9] @ R.T
             else:
                 t_to = s.t_ns
             reset = self.reset_counter
@@ -117,6 +127,7 @@ class StatePropagator:
             world_T_body=T,
             velocity_world_mps=np.asarray(state.velocity(), dtype=np.float64),
             cov_enu_m2=cov,
+            cov_vel_enu_m2ps2=cov_vel,
             yaw_sigma_rad=s.yaw_sigma_rad if math.isfinite(s.yaw_sigma_rad) else math.nan,
             status=s.status,
             reset_counter=reset,

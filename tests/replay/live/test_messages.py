@@ -21,7 +21,7 @@ UTM15 = pyproj.CRS.from_epsg(32615)
 ORIGIN = (576720.0, 5188170.0)
 
 
-def _state(yaw_deg: float = 30.0, pitch_deg: float = 0.0) -> LiveState:
+def _state(yaw_deg: float = 30.0, pitch_deg: float = 0.0, velocity_known: bool = True) -> LiveState:
     y, p = math.radians(yaw_deg), math.radians(pitch_deg)
     Rz = np.array([[math.cos(y), -math.sin(y), 0], [math.sin(y), math.cos(y), 0], [0, 0, 1]])
     # FLU body: a positive pitch about y (left) turns the nose down
@@ -34,6 +34,7 @@ def _state(yaw_deg: float = 30.0, pitch_deg: float = 0.0) -> LiveState:
         world_T_body=T,
         velocity_world_mps=np.array([3.0 * math.cos(y), 3.0 * math.sin(y), 1.0]),
         cov_enu_m2=np.diag([1.0, 4.0, 9.0]),
+        cov_vel_enu_m2ps2=np.diag([0.04, 0.01, 0.09]) if velocity_known else None,
         yaw_sigma_rad=0.01,
         status="tracking",
         reset_counter=3,
@@ -62,6 +63,10 @@ def test_gps_input_is_wgs84_ned_velocity_and_one_sigma_accuracies() -> None:
     assert (f["vn"], f["ve"], f["vd"]) == pytest.approx((v[1], v[0], -1.0))
     assert f["horiz_accuracy"] == pytest.approx(2.0)  # the worse axis: north, 4 m^2
     assert f["vert_accuracy"] == pytest.approx(3.0)
+    assert f["speed_accuracy"] == pytest.approx(0.2)  # the worse axis: east, 0.04 m^2/s^2
+    assert not f["ignore_flags"] & 32  # so the speed accuracy is to be read
+    unknown = gps_input_fields(_state(velocity_known=False), world, s.t_ns)
+    assert unknown["ignore_flags"] & 32 and unknown["speed_accuracy"] == 0.0
     assert f["fix_type"] == 3 and f["satellites_visible"] == 0
     assert f["yaw"] == 6000  # 30 deg CCW from east is 60 deg from north
     none = gps_input_fields(None, world, 7_000)
@@ -99,6 +104,14 @@ def test_odometry_is_local_ned_and_body_frd(pitch_deg: float) -> None:
     assert (c[0], c[6], c[11], c[20]) == pytest.approx((4.0, 1.0, 9.0, 1e-4))
     assert math.isnan(c[15]) and math.isnan(c[18])  # roll and pitch: not sent
     assert f["reset_counter"] == 3 and f["quality"] == 100
+    # the velocity's covariance in the body FRD: north 0.01, east 0.04, down 0.09 turned
+    cv = R.T @ np.diag([0.01, 0.04, 0.09]) @ R
+    v = f["velocity_covariance"]
+    assert (v[0], v[1], v[2], v[6], v[7], v[11]) == pytest.approx(
+        (cv[0, 0], cv[0, 1], cv[0, 2], cv[1, 1], cv[1, 2], cv[2, 2]), abs=1e-12
+    )
+    assert all(math.isnan(v[i]) for i in (15, 18, 20))  # the angular rates: not estimated
+    assert math.isnan(odometry_fields(_state(velocity_known=False))["velocity_covariance"][0])
 
 
 def test_json_records_carry_the_state_and_wgs84() -> None:

@@ -69,3 +69,27 @@ def test_only_newer_frames_replace_the_state_and_resets_are_counted() -> None:
     p.update(_frame(1.1, x=6.0), reset=True)
     s = p.state_at(round(1.1e9))
     assert s is not None and s.world_T_body[0, 3] == 6.0 and s.reset_counter == 1
+
+
+def test_the_velocity_covariance_grows_by_the_accelerometer_noise() -> None:
+    p = _propagator()
+    nf = _frame(1.0)
+    nf.cov_vel_enu_m2ps2 = np.diag([0.01, 0.01, 0.04])
+    p.update(nf)
+    s = p.state_at(round(2.0e9))
+    assert s is not None and s.cov_vel_enu_m2ps2 is not None
+    dt, noise = 1.0, ImuNoise()
+    grown = np.diag(s.cov_vel_enu_m2ps2) - [0.01, 0.01, 0.04]
+    # white accelerometer noise integrated over dt, the accelerometer bias's random walk
+    # integrated twice, and horizontally the gyro's noise tilting gravity
+    walk = noise.accel_noise_density_mps2_rthz**2 * dt
+    walk += noise.accel_random_walk_mps3_rthz**2 * dt**3 / 3
+    tilt = G**2 * noise.gyro_noise_density_radps_rthz**2 * dt**3 / 3
+    assert grown == pytest.approx([walk + tilt, walk + tilt, walk], rel=0.05)
+    # the position gains the velocity's uncertainty over the time propagated
+    plain = _propagator()
+    plain.update(_frame(1.0))
+    s_plain = plain.state_at(round(2.0e9))
+    assert s_plain is not None and s_plain.cov_vel_enu_m2ps2 is None
+    gained = np.diag(s.cov_enu_m2 - s_plain.cov_enu_m2)
+    assert gained == pytest.approx(np.array([0.01, 0.01, 0.04]) * dt**2, rel=1e-9)

@@ -226,6 +226,7 @@ def test_a_played_flight_goes_out_as_odometry_and_delayed_frames_cost_nothing(
         )  # fmt: skip
         rmse[delay_ms] = _check_states(t, xy, sigma, flight, run, 10.0, delay_ms * 1e-3)
         assert {o["frame_id"] for o in odo} == {mavutil.mavlink.MAV_FRAME_LOCAL_NED}
+        assert all(o["velocity_covariance"][0] > 0 for o in odo)  # known, not NaN
         assert {o["child_frame_id"] for o in odo} == {mavutil.mavlink.MAV_FRAME_BODY_FRD}
         # the attitude: body forward (FRD x) in NED against the frames' yaw
         q = np.array(odo[-1]["q"])
@@ -308,6 +309,14 @@ def test_mavlink_imu_and_a_frames_folder_in_gps_input_out(
     gt = Flight.open(flight).read_ground_truth()
     z = np.interp(t, gt.t_ns, gt.world_t_body[:, 2])
     assert np.sqrt(np.mean((np.array([g["alt"] for g in gps]) - z) ** 2)) < 0.5
+    # the velocity and its accuracy: the graph's, grown on the IMU
+    v_ne = np.array([[g["vn"], g["ve"]] for g in gps])
+    v_true = np.column_stack([np.interp(t, gt.t_ns, gt.velocity_world_mps[:, i]) for i in (1, 0)])
+    speed_sigma = np.array([g["speed_accuracy"] for g in gps])
+    assert np.all(speed_sigma > 0) and not any(g["ignore_flags"] & 32 for g in gps)
+    v_err = np.hypot(*(v_ne - v_true).T)
+    inside = np.mean(v_err <= 3.0 * np.sqrt(2.0) * speed_sigma)
+    assert inside >= 0.95, (inside, np.median(v_err / speed_sigma))
     stats = json.loads((run / "run.json").read_text())["live_stats"]
     n_cam = len(Flight.open(flight).camera_t_ns)
     assert stats["frames_other_clock"] == 0
