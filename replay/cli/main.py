@@ -18,7 +18,7 @@ import sys
 from collections.abc import Sequence
 
 from geonav.errors import GeonavError, InputError
-from replay.cli import demo, flight, import_log, localize, nav, render, replay, sim, world
+from replay.cli import demo, flight, import_log, localize, nav, render, replay, sim, study, world
 from replay.cli import eval as eval_command
 from replay.cli import map as map_command
 from replay.cli.args import Parser, common_options
@@ -36,6 +36,7 @@ COMMANDS = (
     nav,
     eval_command,
     replay,
+    study,
     demo,
 )
 """The command modules, in the order `geonav --help` lists them."""

@@ -3,7 +3,7 @@
 ``geonav nav --map MAP --flight FLIGHT --out RUN`` navigates with the localizer in the
 loop (`replay.runs.nav.nav_flight`); ``geonav nav --fixes FIXES.csv --flight FLIGHT --out
 RUN`` fuses fixes from any source with the IMU (`replay.runs.nav_fixes.nav_fixes`).
-Takes ``--config FILE`` (its ``[nav]`` table, `replay.cli.nav_settings.NavSettings`: mode,
+Takes ``--config FILE`` (its ``[nav]`` table, `replay.runs.nav_settings.NavSettings`: mode,
 start, faults and every navigator setting) and writes the resolved settings as
 RUN/config.toml: ``--config RUN/config.toml`` with the same inputs runs it again.
 """
@@ -20,11 +20,11 @@ from replay.cli.args import angles, numbers, positive, positive_int, progress
 from replay.cli.configfile import CONFIG_TOML, Section
 
 if TYPE_CHECKING:
-    from replay.cli.nav_settings import NavSettings
+    from replay.runs.nav_settings import NavSettings
 
 
 def _settings() -> type[NavSettings]:
-    from replay.cli.nav_settings import NavSettings
+    from replay.runs.nav_settings import NavSettings
 
     return NavSettings
 

@@ -2,7 +2,7 @@
 
 Each frozen dataclass is a table of a config file (`replay.cli.configfile`):
 `LocalizeSettings` is ``[localize]``, its `LocalizerConfig` ``[localize.localizer]``,
-and so on (`geonav nav`'s are in `replay.cli.nav_settings`; `geonav sim flight` reads
+and so on (`geonav nav`'s are in `replay.runs.nav_settings`; `geonav sim flight` reads
 ``[sim.flight]`` straight into `replay.sim.flight.SimConfig`). Inputs and outputs (the
 map, flight, run folders) stay on the command line: the same file with other inputs is
 the same experiment on other data.

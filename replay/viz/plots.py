@@ -32,7 +32,8 @@ STATUS_COLOURS = {
 }
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
+    """The pyplot module, on the Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -85,7 +86,7 @@ def plot_track(
     out: Path, fixes: list[LocalizerFix], flight: Flight, map_dir: str | None = None
 ) -> Path:
     """Ground truth and every fix coloured by status, over the map (paper Fig. 6)."""
-    plt = _pyplot()
+    plt = pyplot()
     gt = flight.read_ground_truth()
     xy = np.array([f.world_xy for f in fixes]).reshape(-1, 2)
     status = np.array([f.status.value for f in fixes])
@@ -110,7 +111,7 @@ def plot_track(
     ax.set_ylabel("north [m]")
     ax.legend(loc="best", fontsize=8)
     ax.set_title("fixes by status over the map")
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def plot_errors(out: Path, fixes: list[LocalizerFix], flight: Flight) -> Path:
@@ -118,11 +119,11 @@ def plot_errors(out: Path, fixes: list[LocalizerFix], flight: Flight) -> Path:
 
     As the paper's Fig. 5; rejected fixes in red. Axes: the path tangent at each fix.
     """
-    plt = _pyplot()
+    plt = pyplot()
     gt = flight.read_ground_truth()
     fig, axes = plt.subplots(2, 1, figsize=(10, 6), dpi=110, sharex=True)
     if gt is None or not fixes:
-        return _save(fig, out)
+        return save_figure(fig, out)
     t = np.array([f.t_ns for f in fixes], dtype=np.int64)
     tr = truth_at(gt, t)
     xy = np.array([f.world_xy for f in fixes]).reshape(-1, 2)
@@ -149,10 +150,11 @@ def plot_errors(out: Path, fixes: list[LocalizerFix], flight: Flight) -> Path:
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
     axes[1].set_xlabel("time [s]")
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
-def _save(fig: Any, out: Path) -> Path:
+def save_figure(fig: Any, out: Path) -> Path:
+    """Lay out `fig`, write it to `out` as PNG (atomically) and close it."""
     fig.tight_layout()
     with atomic_file(out) as tmp:
         fig.savefig(tmp, format="png")
