@@ -27,7 +27,6 @@ from tqdm import tqdm
 from geonav.codes.config import PRESETS, AutoencoderConfig
 from geonav.codes.encoder import INPUT_NORMS, Encoder, OnnxEncoder, PcaEncoder, fit_whitening
 from geonav.errors import InputError
-from geonav.geo.path import PathPolyline
 from geonav.imaging.camera import NadirCamera
 from geonav.localize.calibration import CALIBRATION_VIEWS
 from geonav.localize.calibration_store import FixCalibration
@@ -35,7 +34,7 @@ from geonav.localize.calibration_views import live_renderer
 from geonav.localize.kernel import turned_null_peaks
 from geonav.refmap.codestore import write_codes
 from geonav.refmap.retrieval import HeldOutRetrieval, station_ranges
-from geonav.refmap.store import ReferenceMap
+from geonav.refmap.store import VIEWS_IN_MEMORY_BYTES, ReferenceMap, ViewsOnDemand
 
 logger = logging.getLogger(__name__)
 
@@ -338,7 +337,9 @@ def _train_map(
     if encoder_kind == "ae":  # refuse a camera the network cannot take before rendering
         cfg = autoencoder_config(root, refmap.camera, preset, epochs, input_norm, code_dim)
     t0 = time.perf_counter()
-    views = refmap.views(np.arange(len(refmap)), progress=progress)
+    views: Any = ViewsOnDemand(refmap)  # rendered as encoded: too many to hold at once
+    if len(refmap) * refmap.camera.width_px * refmap.camera.height_px <= VIEWS_IN_MEMORY_BYTES:
+        views = refmap.views(np.arange(len(refmap)), progress=progress)
     render_s = time.perf_counter() - t0
     station = refmap.grid.station_m
     info: dict[str, Any] = {"render_s": render_s, "num_views": len(views)}
@@ -347,7 +348,7 @@ def _train_map(
         if encoder_kind == "pca":
             train, _ = split_train_val(station, 0.1, seed=0, block_stations=VAL_BLOCK_STATIONS)
             pca = PcaEncoder.fit(
-                views[train][:: max(1, int(train.sum()) // 8000)],
+                views[np.flatnonzero(train)[:: max(1, int(train.sum()) // 8000)]],
                 code_dim=code_dim or PCA_CODE_DIM,
                 small_hw=pca_small_hw(refmap.camera),
                 norm=input_norm or PCA_INPUT_NORM,
@@ -406,8 +407,8 @@ def turned_null(
     poses[:, 2] = rng.uniform(-math.pi, math.pi, len(j))
     turned = encode_all(encoder, refmap.renderer.render_batch(poses))
     far = refmap.camera.footprint_m(refmap.altitude_m)[1]
-    station = refmap.grid.station_m
-    return turned_null_peaks(codes, station, turned, station[j], far, seed=seed)
+    where = refmap.null_positions
+    return turned_null_peaks(codes, where, turned, where[j], far, seed=seed)
 
 
 def _train_ae(
@@ -450,7 +451,7 @@ def _train_ae(
     score_fn = None
     check = None
     if select == "retrieval" and len(val_idx):
-        path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
+        path = refmap.path
         try:
             check = HeldOutRetrieval.build(
                 refmap.grid, path, live_renderer(refmap, cfg.seed), station[val], seed=cfg.seed + 1

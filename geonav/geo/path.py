@@ -29,10 +29,14 @@ class PathPolyline:
     Attributes:
         world_xy: Vertices (M, 2) [m], consecutive vertices distinct.
         station_m: Arc length of each vertex from the first (M,) [m].
+        heading_rad: The heading its references look along, where that is one for the whole
+            path (an area map's tracks, CCW from east [rad]): `tangent_yaw_at` returns it;
+            None: the tangent of each segment.
     """
 
     world_xy: FloatArray
     station_m: FloatArray
+    heading_rad: float | None = None
 
     def __post_init__(self) -> None:
         xy = np.asarray(self.world_xy, dtype=np.float64)
@@ -42,7 +46,9 @@ class PathPolyline:
             raise ValueError("stations must increase strictly (repeated vertices?)")
 
     @classmethod
-    def from_world_xy(cls, world_xy: npt.ArrayLike) -> PathPolyline:
+    def from_world_xy(
+        cls, world_xy: npt.ArrayLike, heading_rad: float | None = None
+    ) -> PathPolyline:
         """Build from world vertices (M, 2) [m]; repeated consecutive vertices are dropped."""
         xy = np.asarray(world_xy, dtype=np.float64)
         if xy.ndim != 2 or xy.shape[1] != 2:
@@ -51,7 +57,7 @@ class PathPolyline:
         keep = np.concatenate([[True], seg > 1e-9])
         xy = xy[keep]
         station = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-        return cls(xy, station)
+        return cls(xy, station, heading_rad)
 
     @classmethod
     def from_waypoints(cls, waypoints: Waypoints, world: WorldFrame) -> PathPolyline:
@@ -102,9 +108,12 @@ class PathPolyline:
     def tangent_yaw_at(self, station_m: npt.ArrayLike) -> FloatArray:
         """Heading of the path at stations, CCW from east [rad], (N,).
 
-        At a vertex the heading of the segment that starts there is used.
+        At a vertex the heading of the segment that starts there is used; with
+        `heading_rad`, that heading everywhere.
         """
         s = np.atleast_1d(np.asarray(station_m, dtype=np.float64))
+        if self.heading_rad is not None:
+            return np.full(s.shape, self.heading_rad)
         i = self._segment(s)
         d = self.world_xy[i + 1] - self.world_xy[i]
         return np.arctan2(d[:, 1], d[:, 0])

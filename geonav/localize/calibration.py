@@ -152,7 +152,7 @@ def calibrate_fix_covariance(
             f"altitude_spread_m must be in [0, {refmap.altitude_m:g}), got {altitude_spread_m!r}"
         )
     spread = altitude_spread_m if derotate else 0.0
-    path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
+    path = refmap.path
     lateral = min(4.0, refmap.grid.config.lateral_m)
     poses, stations = random_live_poses(
         path, n, seed, lateral_m=lateral, station_ranges_m=station_ranges_m

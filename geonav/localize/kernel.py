@@ -233,21 +233,39 @@ def null_quantiles(
     quantile: float,
     n: int = NULL_VIEWS,
     seed: int = 0,
+    per_view: int | None = None,
 ) -> tuple[float, float]:
     """(q, median) of the map's null: its `quantile` and its median.
 
     The null is the best weight a view gets from references that do not show it (see
-    `null_peak_weight`); NaNs when no reference is `far_m` from another.
+    `null_peak_weight`): from all of them, or with `per_view` from that many drawn at
+    random (a window's worth: on an area map, whose references are many times a window,
+    the best of all of them is near 1 wherever the ground repeats, and no fix could pass);
+    NaNs when no reference is `far_m` from another.
     """
     y = np.asarray(codes, dtype=np.float32)
     st = np.asarray(station_m, dtype=np.float64)
-    far_any = (st - st.min() >= far_m) | (st.max() - st >= far_m)
+    if st.ndim == 1:
+        far_any = (st - st.min() >= far_m) | (st.max() - st >= far_m)
+    else:  # positions: the farthest corner of their box bounds the distance
+        lo, hi = st.min(axis=0), st.max(axis=0)
+        far_any = np.hypot(*np.maximum(st - lo, hi - st).T) >= far_m
     candidates = np.flatnonzero(far_any)
     if not len(candidates):
         return math.nan, math.nan
     rng = np.random.default_rng(seed)
     idx = rng.choice(candidates, min(n, len(candidates)), replace=False)
-    null = _best_far_weights(y, st, idx, y, st, far_m)
+    if per_view is not None and per_view < len(y):  # each view against a window's worth
+        null = np.concatenate([
+            _best_far_weights(y, st, chunk, y[others], st[others], far_m)
+            for chunk, others in (
+                (c, rng.choice(len(y), per_view, replace=False))
+                for c in np.array_split(idx, max(1, len(idx) // 20))
+            )
+        ])  # fmt: skip
+        null = null[np.isfinite(null)]
+    else:
+        null = _best_far_weights(y, st, idx, y, st, far_m)
     return float(np.quantile(null, quantile)), float(np.median(null))
 
 
@@ -261,12 +279,14 @@ def _best_far_weights(
 ) -> npt.NDArray[np.float64]:
     """Per code y[idx], its largest inner product with `others` `far_m` or more away.
 
-    Distances are along the path; -inf where no other is that far.
+    Distances are along the path (`st` (N,) stations) or in the world (`st` (N, 2)
+    positions); -inf where no other is that far.
     """
     peaks = [np.zeros(0)]
     for chunk in np.array_split(idx, max(1, len(idx) // 100)):
         w = y[chunk] @ others.T
-        far = np.abs(st[chunk][:, None] - others_st[None, :]) >= far_m
+        d = st[chunk][:, None] - others_st[None, :]
+        far = (np.abs(d) if d.ndim == 2 else np.sqrt(np.sum(d * d, axis=-1))) >= far_m
         peaks.append(np.where(far, w, -np.inf).max(axis=1))
     return np.concatenate(peaks).astype(np.float64)
 
@@ -315,6 +335,7 @@ def null_peak_weight(
     n: int = NULL_VIEWS,
     seed: int = 0,
     margin: float = 0.0,
+    per_view: int | None = None,
 ) -> float:
     """The `quantile` of the best weight a view gets from references that do not show it.
 
@@ -325,13 +346,16 @@ def null_peak_weight(
 
     Args:
         codes: Unit-norm reference codes (K, D).
-        station_m: Their stations along the path (K,) [m].
+        station_m: Their stations along the path (K,) [m], or their world positions
+            (K, 2) [m] (`geonav.refmap.store.ReferenceMap.null_positions`).
         far_m: How far along the path a reference must be to show other ground [m].
         quantile: In (0, 1].
         n: Most views sampled.
         seed: Seed of the sample.
         margin: Return q + margin (q - median) instead, q the quantile, median the
             null's median.
+        per_view: Compare each view with this many references drawn at random, not all
+            (`null_quantiles`).
     """
-    q, median = null_quantiles(codes, station_m, far_m, quantile, n, seed)
+    q, median = null_quantiles(codes, station_m, far_m, quantile, n, seed, per_view)
     return q + margin * (q - median)

@@ -85,10 +85,11 @@ class Localizer:
             far = refmap.camera.footprint_m(refmap.altitude_m)[1]
             self.null_peak_weight = null_peak_weight(
                 refmap.codes(),
-                refmap.grid.station_m,
+                refmap.null_positions,
                 far,
                 q,
                 margin=self.config.null_margin,
+                per_view=self._window_size(refmap) if refmap.is_area else None,
             )
             turned = refmap.manifest.get("encoder", {}).get("turned_null_peaks")
             if turned:  # the map's ground at every heading (geonav.map_train.turned_null)
@@ -110,9 +111,8 @@ class Localizer:
                 )
         cam = refmap.camera
         self._hw = (cam.height_px, cam.width_px)
-        path_xy = refmap.manifest.get("path", {}).get("world_xy")
         self.path: PathPolyline | None = (
-            PathPolyline.from_world_xy(path_xy) if path_xy is not None else None
+            refmap.path if refmap.manifest.get("path", {}).get("world_xy") is not None else None
         )
         angles = np.asarray(self.config.heading_angles_deg, dtype=np.float64)
         self._angles_deg = angles
@@ -182,6 +182,12 @@ class Localizer:
             station_m: The station the window stands for, recorded as given [m].
         """
         return self._run(live_u8, window, t_ns, station_m, time.perf_counter_ns())
+
+    def _window_size(self, refmap: ReferenceMap) -> int:
+        """References in a window of the map (its middle station's)."""
+        st = refmap.grid.station_m
+        w = refmap.window(float(st[len(st) // 2]), self.config.window_half_m)
+        return max(1, w.stop - w.start)
 
     def _tangent(self, xy: FloatArray, fallback: float) -> float:
         if self.path is None or not np.all(np.isfinite(xy)):

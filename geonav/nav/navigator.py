@@ -51,7 +51,6 @@ import numpy.typing as npt
 
 from factors.imu import ImuNoise
 from geonav.errors import GeonavError
-from geonav.geo.path import PathPolyline
 from geonav.localize.calibration_store import stored_calibration
 from geonav.localize.config import map_scale
 from geonav.localize.fixes import FixStatus
@@ -135,10 +134,9 @@ class Navigator(NavigatorChecks):
         self.refmap = refmap
         self.start = start
         self.localizer = localizer or Localizer(refmap, config=cfg.localizer, threads=threads)
-        path_xy = refmap.manifest.get("path", {}).get("world_xy")
-        if path_xy is None:
+        if refmap.manifest.get("path", {}).get("world_xy") is None:
             raise GeonavError(f"{refmap.root}: the map has no path (manifest 'path.world_xy')")
-        self.path = PathPolyline.from_world_xy(np.asarray(path_xy, dtype=np.float64))
+        self.path = refmap.path
         stations = refmap.grid.station_m
         self._s_lo, self._s_hi = float(stations[0]), float(stations[-1])
         angles = tuple(float(a) for a in self.localizer.config.heading_angles_deg)
@@ -212,7 +210,9 @@ class Navigator(NavigatorChecks):
             if cfg.derotate and math.sqrt(max(0.0, float(cov[2, 2]))) < cfg.derotate_max_sigma_rad:
                 rot = state.pose().rotation().matrix()
                 yaw = math.atan2(rot[1, 0], rot[0, 0])
-                offset = math.remainder(yaw - tangent, 2 * math.pi)
+                fixed = self.localizer.refmap.grid.config.heading_deg  # an area's tracks
+                ref_yaw = tangent if fixed is None else math.radians(fixed)
+                offset = math.remainder(yaw - ref_yaw, 2 * math.pi)
                 offset = offset if abs(offset) <= cfg.derotate_max_rad else 0.0
             if reach + 1.0 <= half:
                 return station, half, "prediction", xy, sigma, offset

@@ -114,8 +114,9 @@ class NavigatorConfig:
     [m] (the references were rendered from there): otherwise z is unobserved, and its
     growing variance leaks into the horizontal covariance through roll and pitch."""
     derotate: bool = True
-    """Turn the live image by the predicted heading's offset from the path tangent before
-    localizing (the references look along the tangent; in turns the two differ)."""
+    """Turn the live image by the predicted heading's offset from the references' heading
+    before localizing: the path tangent (in turns the two differ), or the map's constant
+    heading (`GridConfig.heading_deg`: an area map's tracks)."""
     heading_dither_deg: float = DEROTATE_SIGMA_DEG
     """Add N(0, this) to each de-rotation (a fresh draw per frame, seeded: runs repeat)
     [deg]; 0: none. The heading search resolves about half a degree (the paper's

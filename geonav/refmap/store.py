@@ -21,7 +21,7 @@ import json
 import logging
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -30,7 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from geonav.codes.encoder import Encoder, open_encoder
-from geonav.errors import InputError
+from geonav.errors import GeonavError, InputError
 from geonav.files import atomic_dir, sha256_file
 from geonav.geo.frames import WorldFrame
 from geonav.geo.ortho import Orthophoto
@@ -73,7 +73,7 @@ def check_footprints(
 
 def build_map(
     ortho_path: Path | str,
-    path_file: Path | str,
+    path_file: Path | str | None,
     out_dir: Path | str,
     altitude_m: float = 40.0,
     grid_config: GridConfig | None = None,
@@ -82,12 +82,14 @@ def build_map(
     cache_views: bool = False,
     overwrite: bool = False,
     progress: bool = False,
+    area_file: Path | str | None = None,
+    track_spacing_m: float | None = None,
 ) -> Path:
-    """Build a reference map folder.
+    """Build a reference map folder: a corridor along a path, or an area.
 
     Args:
         ortho_path: The orthophoto (GeoTIFF or image with world file).
-        path_file: The planned path (GeoJSON, KML, GPX or CSV).
+        path_file: The planned path (GeoJSON, KML, GPX or CSV); None with `area_file`.
         out_dir: The map folder to write.
         altitude_m: Flight altitude above ground [m].
         grid_config: Grid spacing, lateral extent and heading.
@@ -96,6 +98,10 @@ def build_map(
         cache_views: Also render every view into ``views.npy``.
         overwrite: Replace an existing map folder.
         progress: Show progress bars.
+        area_file: Cover this polygon instead (`geonav.refmap.area`): parallel tracks at
+            the grid's heading (default: the polygon's long axis) joined into one path.
+        track_spacing_m: Distance between an area's tracks (default: 2 lateral + spacing,
+            their corridors abutting) [m].
 
     Returns:
         The map folder.
@@ -112,9 +118,16 @@ def build_map(
     cam = camera or NadirCamera()
     cfg = grid_config or GridConfig()
     ortho_path = Path(ortho_path)
+    if (path_file is None) == (area_file is None):
+        raise InputError("map build: give a planned path or an area (--area), one of them")
+    area: dict[str, Any] | None = None
     with Orthophoto.open(ortho_path, crs=ortho_crs) as ortho:
-        waypoints = read_waypoints(path_file)
-        path = PathPolyline.from_waypoints(waypoints, ortho.world)
+        if area_file is not None:
+            path, cfg, area = _area_path(Path(area_file), ortho.world, cfg, track_spacing_m)
+            path_file = area_file
+        else:
+            waypoints = read_waypoints(path_file)  # type: ignore[arg-type]
+            path = PathPolyline.from_waypoints(waypoints, ortho.world)
         grid = ReferenceGrid.along(path, cfg)
         ok = check_footprints(ortho, grid, cam, altitude_m)
         if not ok.all():
@@ -149,9 +162,49 @@ def build_map(
                 parts[VIEWS] = sha256_file(tmp / VIEWS)
             manifest = _manifest(ortho, path, grid, cam, altitude_m, out, parts, str(path_file))
             manifest["ortho"]["crs_override"] = ortho_crs
+            if area is not None:
+                manifest["area"] = area
             (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     logger.info("wrote %s: %d reference poses along %.1f m", out, len(grid), path.length_m)
     return out
+
+
+def _area_path(
+    area_file: Path, world: WorldFrame, cfg: GridConfig, track_spacing_m: float | None
+) -> tuple[PathPolyline, GridConfig, dict[str, Any]]:
+    """An area's serpentine path, the grid at the tracks' heading, the manifest's entry."""
+    from geonav.refmap.area import long_axis_deg, polygon_world, read_area, serpentine
+
+    polygon = read_area(area_file)
+    try:
+        ring = polygon_world(polygon, world)
+    except GeonavError:
+        raise InputError(
+            f"{area_file}: has lat/lon vertices, but the orthophoto is in a local frame "
+            "without CRS; give x,y in the orthophoto's frame instead"
+        ) from None
+    heading = long_axis_deg(ring) if cfg.heading_deg is None else cfg.heading_deg
+    spacing = (
+        2.0 * cfg.lateral_steps * cfg.spacing_m + cfg.spacing_m
+        if track_spacing_m is None
+        else track_spacing_m
+    )
+    vertices, tracks = serpentine(ring, heading, spacing, cfg.lateral_steps * cfg.spacing_m)
+    path = PathPolyline.from_world_xy(vertices, math.radians(heading))
+    area = {
+        "source": str(area_file),
+        "polygon_world_xy": ring.tolist(),
+        "tracks": tracks,
+        "track_spacing_m": spacing,
+        "heading_deg": heading,
+        "area_km2": _shoelace(ring) * 1e-6,
+    }
+    return path, replace(cfg, heading_deg=heading), area
+
+
+def _shoelace(xy: npt.NDArray[np.float64]) -> float:
+    x, y = xy[:, 0], xy[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
 def _manifest(
@@ -302,6 +355,33 @@ class ReferenceMap:
         scale = None if self._code_scale is None else self._code_scale[idx]
         return dequantise(self._codes[idx], scale)
 
+    @property
+    def path(self) -> PathPolyline:
+        """The map's path; an area map's (its tracks joined) has the tracks' heading.
+
+        (`PathPolyline.heading_rad`: its tangent is that heading everywhere.)
+        """
+        heading = None
+        if self.is_area:
+            heading = math.radians(float(self.manifest["area"]["heading_deg"]))
+        return PathPolyline.from_world_xy(np.asarray(self.manifest["path"]["world_xy"]), heading)
+
+    @property
+    def is_area(self) -> bool:
+        """True for an area map (`geonav map build --area`: tracks joined into one path)."""
+        return "area" in self.manifest
+
+    @property
+    def null_positions(self) -> npt.NDArray[np.float64]:
+        """Where the references are, to tell views of other ground from a view's own.
+
+        Stations along the path (N,) [m] on a corridor, world positions (N, 2) [m] on an
+        area map (whose neighbouring tracks lie far apart along its path).
+        """
+        if self.is_area:
+            return np.asarray(self.grid.world_xyyaw[:, :2], dtype=np.float64)
+        return np.asarray(self.grid.station_m, dtype=np.float64)
+
     def window(self, station_m: float, half_width_m: float = 4.0) -> slice:
         """Reference poses within +-half_width of a station (a slice: binary search)."""
         return self.grid.window(station_m, half_width_m)
@@ -339,6 +419,36 @@ class ReferenceMap:
     def close(self) -> None:
         """Close the orthophoto."""
         self.ortho.close()
+
+
+VIEWS_IN_MEMORY_BYTES = 2 * 1024**3
+"""A map whose views take more than this is encoded from views rendered as they are
+indexed (`ViewsOnDemand`), not from all of them rendered at once."""
+
+
+class ViewsOnDemand:
+    """A map's views as an indexable sequence, each index rendering what it names.
+
+    Indexed like the array of all views (an int, a slice, integer indices or a boolean
+    mask over the views); holds none of them, so a map of any size can be encoded batch
+    by batch.
+    """
+
+    def __init__(self, refmap: ReferenceMap) -> None:
+        self.refmap = refmap
+
+    def __len__(self) -> int:
+        return len(self.refmap)
+
+    def __getitem__(self, index: Any) -> npt.NDArray[np.uint8]:
+        if isinstance(index, slice):
+            return self.refmap.views(np.arange(len(self))[index])
+        a = np.asarray(index)
+        if a.dtype == bool:
+            return self.refmap.views(np.flatnonzero(a))
+        if a.ndim == 0:
+            return self.refmap.views(a[None])[0]
+        return self.refmap.views(a.astype(np.intp))
 
 
 def _open_ortho(root: Path, manifest: dict[str, Any]) -> Orthophoto:

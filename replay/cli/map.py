@@ -59,9 +59,12 @@ CALIBRATE = Section("map.calibrate", _calibrate_settings)
 
 
 def _cmd_map_build(args: argparse.Namespace) -> None:
+    from geonav.errors import InputError
     from geonav.refmap.store import build_map
 
     s = BUILD.resolve(args)
+    if (args.path is None) == (args.area is None):
+        raise InputError("geonav map build: give --path PATH or --area POLYGON (one of them)")
     out = build_map(
         args.ortho,
         args.path,
@@ -73,6 +76,8 @@ def _cmd_map_build(args: argparse.Namespace) -> None:
         cache_views=s.cache_views,
         overwrite=args.overwrite,
         progress=progress(args),
+        area_file=args.area,
+        track_spacing_m=s.track_spacing_m,
     )
     BUILD.write(Path(out) / CONFIG_TOML, s)
     print(out)
@@ -179,7 +184,7 @@ def _add_build(msub: Any, common: argparse.ArgumentParser) -> None:
     build = msub.add_parser(
         "build",
         parents=[common],
-        help="lay the reference grid along a path and write MAP/",
+        help="lay the reference grid along a path (or over an area) and write MAP/",
         description="Lay reference poses every SPACING metres along the path and every SPACING "
         "metres across it out to +-LATERAL (paper III-A: 0.5 m and 5 m give 42 poses per "
         "metre), check every view (WxH pixels over HFOV, from ALTITUDE) lies on the "
@@ -201,8 +206,17 @@ def _add_build(msub: Any, common: argparse.ArgumentParser) -> None:
     inputs.add_argument(
         "--path",
         type=Path,
-        required=True,
+        default=None,
         help="planned path: GeoJSON LineString (WGS84), KML, GPX, or CSV x,y / lat,lon",
+    )
+    inputs.add_argument(
+        "--area",
+        type=Path,
+        default=None,
+        metavar="POLYGON",
+        help="instead of --path, cover a region: a GeoJSON Polygon (WGS84) or a CSV of its "
+        "vertices, with parallel tracks at --heading (default: the polygon's long axis) "
+        "joined into one path",
     )
     algo = build.add_argument_group("algorithm")
     BUILD.add_config_option(algo)
@@ -252,6 +266,15 @@ def _add_build(msub: Any, common: argparse.ArgumentParser) -> None:
         type=heading,
         metavar="tangent|DEG",
         help="view heading: the path tangent, or constant degrees CCW from east",
+    )
+    BUILD.option(
+        algo,
+        "--track-spacing",
+        key="track_spacing_m",
+        type=positive("spacing in metres"),
+        metavar="M",
+        help="with --area: distance between tracks, metres (default: 2 LATERAL + SPACING, "
+        "the corridors abutting)",
     )
     output = build.add_argument_group("output")
     output.add_argument("--out", type=Path, required=True, help="map folder to write")

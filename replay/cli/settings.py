@@ -43,8 +43,15 @@ class MapBuildSettings:
     the autoencoder needs multiples of its step, 32 for every preset)."""
     hfov_deg: float = 90.0
     """Horizontal field of view of the reference views [deg]."""
+    track_spacing_m: float | None = None
+    """An area map's distance between tracks [m]; left out: 2 lateral + spacing (their
+    corridors abutting)."""
 
     def __post_init__(self) -> None:
+        if self.track_spacing_m is not None and not (
+            math.isfinite(self.track_spacing_m) and self.track_spacing_m > 0
+        ):
+            raise ValueError(f"track_spacing_m must be > 0, got {self.track_spacing_m}")
         if not (math.isfinite(self.altitude_m) and self.altitude_m > 0):
             raise ValueError(
                 f"altitude_m must be a positive number of metres, got {self.altitude_m}"

@@ -48,6 +48,7 @@ def _cmd_sim_flight(args: argparse.Namespace) -> None:
             overwrite=args.overwrite,
             progress=progress(args),
             camera=camera,
+            flight_path=args.path,
         )
     except ValueError as exc:  # stations outside the map's path
         raise InputError(f"geonav sim flight: {exc}") from None
@@ -78,6 +79,14 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         default=None,
         metavar="ORTHO2",
         help="render the live views from this orthophoto (another date)",
+    )
+    inputs.add_argument(
+        "--path",
+        type=Path,
+        default=None,
+        help="fly this planned path over the map instead of the map's own (a waypoint "
+        "file as geonav map build takes): a flight off the map's path, or across an area "
+        "map; stations are along it",
     )
     algo = simf.add_argument_group("algorithm")
     FLIGHT.add_config_option(algo)

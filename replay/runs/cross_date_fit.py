@@ -97,7 +97,7 @@ def _map_null(refmap: ReferenceMap) -> tuple[float, float] | None:
     if quantile is None or not refmap.has_codes:
         return None
     far = refmap.camera.footprint_m(refmap.altitude_m)[1]
-    return null_quantiles(refmap.codes(), refmap.grid.station_m, far, quantile)
+    return null_quantiles(refmap.codes(), refmap.null_positions, far, quantile)
 
 
 def wrong_map_scores(map_dir: Path, flight_dir: Path, every: int = 1) -> npt.NDArray[np.float64]:

@@ -109,7 +109,7 @@ def localize_flight(
         raise InputError(f"{flight_dir}: the flight has no camera stream (mav0/cam0)")
     refmap = ReferenceMap.open(map_dir)
     try:
-        path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
+        path = refmap.path
         t_cam = flight.camera_t_ns
         index = np.arange(0, len(t_cam), every)[:max_frames]
         if prior_tum is not None and str(prior_tum) == "gnss":

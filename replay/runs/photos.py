@@ -108,7 +108,7 @@ def localize_photos(
         except ValueError as e:
             raise InputError(f"{flight.root}: {e}") from None
         warps = {turn: ReferenceWarp(_turned(live, turn), refmap.camera) for turn in TURNS_DEG}
-        path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
+        path = refmap.path
         lateral_m = float(np.max(np.abs(refmap.grid.lateral_index))) * refmap.grid.config.spacing_m
         loc = Localizer(refmap, config=cfg, threads=threads)
         gnss_at = {int(t): i for i, t in enumerate(gnss.t_ns.tolist())}

@@ -25,6 +25,7 @@ from tqdm import tqdm
 from geonav.errors import InputError
 from geonav.geo.ortho import Orthophoto
 from geonav.geo.path import PathPolyline
+from geonav.geo.waypoints import read_waypoints
 from geonav.imaging.camera import BODY_R_CAM
 from geonav.imaging.lighting import CONDITIONS, condition_lighting
 from geonav.imaging.live_camera import LiveCamera
@@ -121,8 +122,9 @@ def simulate_flight(
     overwrite: bool = False,
     progress: bool = False,
     camera: LiveCamera | None = None,
+    flight_path: Path | str | None = None,
 ) -> Path:
-    """Simulate a flight along a map's path and write it as a flight folder.
+    """Simulate a flight along a map's path (or another) and write it as a flight folder.
 
     Args:
         map_dir: A map folder from `geonav map build`.
@@ -134,6 +136,9 @@ def simulate_flight(
         camera: Render the live views through this camera (lens, size, mount;
             `geonav.imaging.live_render`); None: the map's reference camera, gimballed.
         progress: Show a progress bar over the camera frames.
+        flight_path: Fly this planned path (a waypoint file, `geonav.geo.waypoints`) over
+            the map instead of the map's own, looking along its tangent: a flight off the
+            path the map was built for, or across an area map.
 
     Returns:
         The flight folder.
@@ -141,13 +146,14 @@ def simulate_flight(
     cfg = config or SimConfig()
     refmap = ReferenceMap.open(map_dir)
     try:
-        path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
-        tcfg = replace(
-            cfg.trajectory,
-            altitude_m=refmap.altitude_m,
-            heading_deg=refmap.grid.config.heading_deg,
-            seed=cfg.seed,
-        )
+        heading = refmap.grid.config.heading_deg
+        if flight_path is not None:
+            path = PathPolyline.from_waypoints(read_waypoints(flight_path), refmap.ortho.world)
+            heading = cfg.trajectory.heading_deg
+        else:
+            path = PathPolyline.from_world_xy(np.asarray(refmap.manifest["path"]["world_xy"]))
+        tcfg = replace(cfg.trajectory, altitude_m=refmap.altitude_m, heading_deg=heading,
+                       seed=cfg.seed)  # fmt: skip
         flight = Trajectory.along(path, tcfg)
         traj: Motion = flight
         if cfg.hand_held_s > 0:

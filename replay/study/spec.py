@@ -14,12 +14,14 @@ evaluated (`replay.study.tasks`). The file's tables:
   visual_odometry = false``); the variants are one axis of the grid, named ``variant``;
 - ``[grid]``: the axes. Every leaf is a list of values for the key at its place:
   ``[grid.sim.flight] seed = [0, 1, 2]``, ``[grid.world] seed = [0, 1]``, ``[grid.nav.faults]
-  blackout_start_s = [10.0]``. A setting whose value is a list takes a list of lists.
+  blackout_start_s = [10.0]``. A setting whose value is a list takes a list of lists;
+- ``[zip]``: lists of one length taken together, as one axis (``[zip.sim.flight] seed =
+  [100, 101]`` with ``condition = ["noon", "dusk"]``: seed 100 at noon, 101 at dusk).
 
 The runs are every combination of the axes (variants first, then the axes in the order
-written). Each is checked up front (an unknown key or a bad value is a one-line error
-naming the file and the key, before anything runs) and named by a hash of what it
-runs, so a run keeps its folder when axes are added or reordered.
+written, then the zipped ones). Each is checked up front (an unknown key or a bad value
+is a one-line error naming the file and the key, before anything runs) and named by a
+hash of what it runs, so a run keeps its folder when axes are added or reordered.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from typing import Any, Literal
 from geonav.config import ConfigError, from_dict, read_toml
 
 MODES = ("online", "offline")
-TABLES = ("study", "world", "sim", "nav", "variants", "grid")
+TABLES = ("study", "world", "sim", "nav", "variants", "grid", "zip")
 """The top-level tables of a study file."""
 
 
@@ -195,28 +197,27 @@ def read_study(path: Path | str) -> Study:
     for vname, vtable in variants.items():
         if set(vtable) - {"sim", "nav"}:
             raise ConfigError(path, f"variants.{vname}", "expected [sim.flight] and [nav] tables")
-    grid = raw.get("grid", {})
-    if not isinstance(grid, Mapping):
-        raise ConfigError(path, "grid", "expected a table")
-    axes: list[tuple[str, list[Any]]] = []
+    # the axes as groups of settings: one per [grid] list, one for all of [zip]
+    groups: list[list[dict[str, Any]]] = []
     if variants:
-        axes.append(("variant", list(variants)))
-    for key, values in _leaves(grid):
-        root = key.split(".")[0]
-        if root not in ("world", "sim", "nav") or key.startswith("sim.") != (root == "sim"):
-            raise ConfigError(
-                path, f"grid.{key}", "expected an axis under world, sim.flight or nav"
-            )
-        if root == "sim" and not key.startswith("sim.flight."):
-            raise ConfigError(path, f"grid.{key}", "expected an axis under sim.flight")
-        if not isinstance(values, list) or not values:
-            raise ConfigError(path, f"grid.{key}", f"expected a list of values, got {values!r}")
-        axes.append((key, values))
+        groups.append([{"variant": name} for name in variants])
+    for key, axis_values in _axis_leaves(raw, "grid", path):
+        groups.append([{key: v} for v in axis_values])
+    zipped = _axis_leaves(raw, "zip", path)
+    if zipped:
+        n = {len(v) for _, v in zipped}
+        if len(n) != 1:
+            raise ConfigError(path, "zip", "expected lists of one length (taken together)")
+        groups.append([{k: v[i] for k, v in zipped} for i in range(n.pop())])
+    axes = [k for g in groups for k in g[0]]
+    twice = sorted({k for k in axes if axes.count(k) > 1})
+    if twice:
+        raise ConfigError(path, twice[0], "an axis of both [grid] and [zip]")
     runs: list[RunSpec] = []
     worlds: dict[str, WorldSpec] = {}
-    for index, combo in enumerate(itertools.product(*(v for _, v in axes))):
+    for index, combo in enumerate(itertools.product(*groups)):
         world, sim, nav = copy.deepcopy(world0), copy.deepcopy(sim0), copy.deepcopy(nav0)
-        values = dict(zip((k for k, _ in axes), combo, strict=True))
+        values = {k: v for part in combo for k, v in part.items()}
         for key, value in values.items():
             if key == "variant":
                 _, vsim, vnav = _tables(variants[value], path, f"variants.{value}.")
@@ -243,7 +244,27 @@ def read_study(path: Path | str) -> Study:
         run = RunSpec(index, values, spec, sim, nav, modes)
         runs.append(run)
         worlds.setdefault(spec.key(), spec)
-    return Study(path, name, tuple(k for k, _ in axes), tuple(runs), modes, worlds)
+    return Study(path, name, tuple(axes), tuple(runs), modes, worlds)
+
+
+def _axis_leaves(raw: Mapping[str, Any], table: str, path: Path) -> list[tuple[str, list[Any]]]:
+    """The (key, values) of the [grid] or [zip] table, checked."""
+    grid = raw.get(table, {})
+    if not isinstance(grid, Mapping):
+        raise ConfigError(path, table, "expected a table")
+    out = []
+    for key, values in _leaves(grid):
+        root = key.split(".")[0]
+        if root not in ("world", "sim", "nav"):
+            raise ConfigError(
+                path, f"{table}.{key}", "expected an axis under world, sim.flight or nav"
+            )
+        if root == "sim" and not key.startswith("sim.flight."):
+            raise ConfigError(path, f"{table}.{key}", "expected an axis under sim.flight")
+        if not isinstance(values, list) or not values:
+            raise ConfigError(path, f"{table}.{key}", f"expected a list of values, got {values!r}")
+        out.append((key, values))
+    return out
 
 
 def describe(run: RunSpec) -> str:

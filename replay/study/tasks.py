@@ -137,10 +137,12 @@ def run_flight(run: RunSpec, made: dict[str, Any], folder: Path | str) -> dict[s
     log.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     roots = [logging.getLogger(n) for n in ("geonav", "factors", "replay")]
     console = {r.name: list(r.handlers) for r in roots}
+    levels = {r.name: r.level for r in roots}
     for r in roots:
         for h in console[r.name]:
             r.removeHandler(h)
         r.addHandler(log)
+        r.setLevel(min(r.getEffectiveLevel(), logging.INFO))
     try:
         with _single_thread():
             result = _navigate(run, made, folder)
@@ -153,6 +155,7 @@ def run_flight(run: RunSpec, made: dict[str, Any], folder: Path | str) -> dict[s
     finally:
         for r in roots:
             r.removeHandler(log)
+            r.setLevel(levels[r.name])
             for h in console[r.name]:
                 r.addHandler(h)
         log.close()

@@ -146,6 +146,16 @@ def test_a_study_file_expands_into_runs_and_bad_ones_get_one_line(
     again = read_study(_study(tmp_path / "b", small_map, swapped))
     assert {r.run_id for r in again.runs} == {r.run_id for r in study.runs}
     assert len({r.run_id for r in study.runs}) == 8
+    # [zip]: lists taken together, one axis beside the grid's
+    zipped = STUDY + '[zip.sim.flight]\nimu_preset = ["adis16448", "icm20602"]\n'
+    zipped += "[zip.sim.flight.trajectory]\ncruise_speed_mps = [2.0, 3.0]\n"
+    (tmp_path / "z").mkdir()
+    z = read_study(_study(tmp_path / "z", small_map, zipped))
+    assert len(z.runs) == 16 and z.axes[-2:] == (
+        "sim.flight.imu_preset", "sim.flight.trajectory.cruise_speed_mps"
+    )  # fmt: skip
+    pairs = {(r.sim["imu_preset"], r.sim["trajectory"]["cruise_speed_mps"]) for r in z.runs}
+    assert pairs == {("adis16448", 2.0), ("icm20602", 3.0)}
     # bad studies: one line, exit 2, naming the file and the key
     bad = tmp_path / "bad.toml"
     for text, key in (
@@ -157,6 +167,11 @@ def test_a_study_file_expands_into_runs_and_bad_ones_get_one_line(
         (STUDY + "\n[grid.sim.flight.trajectory]\ncruise_speed_mps = []\n", "cruise_speed_mps"),
         (STUDY + "\n[extra]\n", "extra"),
         (STUDY.replace("[world]", "[world]\nseed = 1"), "world.seed"),
+        (zipped.replace("[2.0, 3.0]", "[2.0]"), "zip"),
+        (
+            zipped.replace('imu_preset = ["adis16448", "icm20602"]', "seed = [0, 1]"),
+            "sim.flight.seed",
+        ),
     ):
         bad.write_text(text.format(map=small_map))
         one_line_exit_2(geonav("study", bad, "--list"), "bad.toml", key)
