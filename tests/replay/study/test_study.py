@@ -291,6 +291,9 @@ def test_a_study_runs_on_a_ray_cluster_at_its_address(small_map: Path, tmp_path:
     # the cluster and its client both with Ray's token authentication (the token where
     # `ray start` keeps it)
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "token"}
+    token = subprocess.run([RAY, "get-auth-token", "--generate"], capture_output=True,
+                           timeout=60, check=False, env=env)  # fmt: skip
+    assert token.returncode == 0, token.stderr[-2000:]
     start = subprocess.run(
         [RAY, "start", "--head", "--num-cpus", "2", "--node-ip-address", "127.0.0.1",
          "--port", str(gcs), "--ray-client-server-port", str(client),
