@@ -43,6 +43,8 @@ from replay.study.tasks import prepare_map, run_flight
 
 logger = logging.getLogger(__name__)
 
+CLIENT_TRIES = 3
+"""Connections tried when a Ray Client server answers but fails to start this client's."""
 RESULT = "result.json"
 """A run's result, written last: a run folder with one is finished."""
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -274,9 +276,21 @@ def _start_ray(address: str | None, workers: int) -> Any:
             logging.ERROR
         )
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # Ray Client's own words on a timeout
-            ray.init(address=address, **kwargs)
+        for attempt in range(CLIENT_TRIES):
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # Ray Client's own words on a timeout
+                    ray.init(address=address, **kwargs)
+                break
+            except (ConnectionError, RuntimeError) as exc:
+                # the cluster answered, but the server it starts for this client did not
+                if "Initialization failure from server" not in str(exc):
+                    raise
+                if attempt == CLIENT_TRIES - 1:
+                    raise
+                logger.warning("%s: its client server did not start; trying again", address)
+                ray.shutdown()
+                time.sleep(2.0)
     except (ConnectionError, TimeoutError, RuntimeError, ValueError) as exc:
         hint = ""
         if str(address).startswith("ray://") and not os.environ.get("RAY_AUTH_MODE"):
