@@ -14,6 +14,7 @@ from collections.abc import Iterable
 
 import numpy as np
 import numpy.typing as npt
+import rerun as rr
 import rerun.blueprint as rrb
 from rerun.blueprint.api import VisualizerLike
 from rerun.encodings import EntityPathLike
@@ -119,6 +120,25 @@ def weight_heatmap(
     top = np.nanmax(w) if np.any(np.isfinite(w)) else math.nan
     grid[rows, cols] = w / top if top > 0 else w
     return viridis_rgb(grid)
+
+
+def ground_quad(img: npt.NDArray[np.uint8], bounds: tuple[float, float, float, float]) -> rr.Mesh3D:
+    """An image of the ground (north up) as a textured quad at z = 0.
+
+    `bounds` is (x0, x1, y0, y1) in the world frame [m].
+    """
+    x0, x1, y0, y1 = bounds
+    rgb = np.repeat(img[:, :, None], 3, axis=2) if img.ndim == 2 else img[:, :, :3]
+    h, w = rgb.shape[:2]
+    u0, v0 = 0.5 / w, 0.5 / h  # half a pixel in, so edges do not wrap
+    return rr.Mesh3D(
+        # Image top is north (y1): top-left, top-right, bottom-right, bottom-left.
+        vertex_positions=[[x0, y1, 0.0], [x1, y1, 0.0], [x1, y0, 0.0], [x0, y0, 0.0]],
+        vertex_texcoords=[[u0, v0], [1 - u0, v0], [1 - u0, 1 - v0], [u0, 1 - v0]],
+        triangle_indices=[[0, 2, 1], [0, 3, 2]],
+        vertex_normals=[[0.0, 0.0, 1.0]] * 4,
+        albedo_texture=np.ascontiguousarray(rgb),
+    )
 
 
 def default_blueprint(map_box_xy: npt.ArrayLike | None = None) -> rrb.Blueprint:

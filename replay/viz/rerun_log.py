@@ -54,6 +54,7 @@ from replay.viz.rerun_layout import (
     decimate,
     default_blueprint,
     ellipse_xy,
+    ground_quad,
     sigma3,
     timestamps,
     viridis_rgb,
@@ -165,29 +166,14 @@ class RerunRecorder:
         from replay.viz.plots import map_overview
 
         self._refmap = refmap
-        path_xy = np.asarray(refmap.manifest["path"]["world_xy"], dtype=np.float64).reshape(-1, 2)
+        path_xy = refmap.path.world_xy
         grid_xy = refmap.grid.world_xyyaw[:, :2]
         pts = np.concatenate([path_xy, grid_xy]) if len(grid_xy) else path_xy
         margin = max(refmap.camera.footprint_m(refmap.altitude_m)) + 10.0
         box = np.concatenate([pts.min(axis=0) - margin, pts.max(axis=0) + margin])
         over = map_overview(refmap.root, box, max_side_px=max_side_px)
         if over is not None:
-            img, (x0, x1, y0, y1) = over
-            rgb = np.repeat(img[:, :, None], 3, axis=2) if img.ndim == 2 else img[:, :, :3]
-            h, w = rgb.shape[:2]
-            u0, v0 = 0.5 / w, 0.5 / h  # half a pixel in, so edges do not wrap
-            self.rec.log(
-                P.ORTHO,
-                rr.Mesh3D(
-                    # Image top is north (y1): top-left, top-right, bottom-right, bottom-left.
-                    vertex_positions=[[x0, y1, 0.0], [x1, y1, 0.0], [x1, y0, 0.0], [x0, y0, 0.0]],
-                    vertex_texcoords=[[u0, v0], [1 - u0, v0], [1 - u0, 1 - v0], [u0, 1 - v0]],
-                    triangle_indices=[[0, 2, 1], [0, 3, 2]],
-                    vertex_normals=[[0.0, 0.0, 1.0]] * 4,
-                    albedo_texture=np.ascontiguousarray(rgb),
-                ),
-                static=True,
-            )
+            self.rec.log(P.ORTHO, ground_quad(*over), static=True)
         keep = decimate(len(grid_xy), 50_000)
         self.rec.log(
             P.GRID,
