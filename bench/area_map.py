@@ -11,8 +11,11 @@ along a line through the area's middle (the planned path), one that leaves it, d
 reported: their RMSE, frames with a pose, and the ratio.
 
 Run: `.venv/bin/python bench/area_map.py [--work bench_out/area] [--inset 60] [--off 50]
-[--encoder pca|ae] [--reuse] [--max-frames N]` (`--reuse`: the map of an earlier run, its
-training's timings from its manifest). Prints one JSON object.
+[--encoder pca|ae] [--encoder-file MAP] [--workers N] [--reuse] [--max-frames N]`
+(`--reuse`: the map of an earlier run, its training's timings from its manifest;
+`--encoder-file`: encode with another map's encoder, e.g. the corridor autoencoder of
+bench/turku_localize.py; `--workers N`: in tiles on an embedded Ray). Prints one JSON
+object.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import numpy as np
 from geonav.geo.ortho import Orthophoto
 from geonav.map_train import train_map
 from geonav.refmap.store import ReferenceMap, build_map
+from replay.cluster import RayTileEncoder
 from replay.runs.nav import nav_flight
 from replay.sim.flight import SimConfig, simulate_flight
 from replay.sim.trajectory import TrajectoryConfig
@@ -52,6 +56,18 @@ def main() -> None:
     ap.add_argument("--inset", type=float, default=60.0, help="metres in from every edge")
     ap.add_argument("--off", type=float, default=50.0, help="how far the flight leaves [m]")
     ap.add_argument("--encoder", default="pca", choices=("pca", "ae"))
+    ap.add_argument(
+        "--encoder-file",
+        type=Path,
+        default=None,
+        help="encode with this map's (or file's) encoder instead of fitting one",
+    )
+    ap.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="encode in tiles on an embedded Ray of this many workers",
+    )
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--reuse", action="store_true", help="keep WORK/map (built and trained)")
     ap.add_argument("--max-frames", type=int, default=None, help="navigate only these")
@@ -87,7 +103,9 @@ def main() -> None:
         enc = json.loads((map_dir / "manifest.json").read_text())["encoder"]
         train_s = math.nan
     else:
-        train_map(map_dir, encoder_kind=args.encoder, workdir=work / "train", progress=True)
+        tiles = RayTileEncoder(args.workers, progress=True) if args.workers > 1 else None
+        train_map(map_dir, encoder_kind=args.encoder, workdir=work / "train", progress=True,
+                  encoder_file=args.encoder_file, tiles=tiles)  # fmt: skip
         train_s = time.perf_counter() - t0
         enc = json.loads((map_dir / "manifest.json").read_text())["encoder"]
     refmap = ReferenceMap.open(map_dir)
@@ -115,7 +133,9 @@ def main() -> None:
                 "area_km2": area_km2,
                 "tracks": tracks,
                 "references": n_refs,
-                "encoder": args.encoder,
+                "encoder": enc["kind"],
+                "encoder_from": enc.get("encoder_from"),
+                "tiles_workers": args.workers if enc.get("encoded_in_tiles") else None,
                 "build_s": round(build_s, 1),
                 "train_encode_calibrate_s": round(train_s, 1),
                 "fit_s": round(enc["fit_s"], 1),

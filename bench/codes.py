@@ -59,7 +59,7 @@ def best_match_rates(
 
 
 def _encode_refs(m: ReferenceMap, enc: object) -> np.ndarray:
-    from geonav.map_train import encode_all
+    from geonav.map_encode import encode_all
 
     return encode_all(enc, m.views(np.arange(len(m))))  # type: ignore[arg-type]
 

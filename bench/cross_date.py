@@ -1,27 +1,28 @@
 """Across dates, the ablation: what preprocessing, augmentation and code size each buy.
 
-Each variant is one `geonav eval --pairs` (`replay.runs.cross_date.evaluate_pairs`) over the
+A study (`geonav study`, kind ``pairs``): each variant is one run, one `geonav eval --pairs`
+(`replay.runs.cross_date.evaluate_pairs`), as a task on an embedded Ray, over the
 LEVIR-CD pairs of the shared data (map from image A, flight from image B co-registered onto
 A, from B as it ships, and the same date beside it); printed is one JSON object with, per
 variant, the pooled and per-place success and RMSE of the accepted fixes and the NEES under
 the cross-date calibration.
 Slow (the autoencoder variants train four models each, about 5 minutes apiece on 2
-cores): run `.venv/bin/python bench/cross_date.py [--variants pca-unit,pca-grad,...]
-[--pairs DIR] [--keep DIR]`.
+cores, two at once): run `.venv/bin/python bench/cross_date.py [--variants
+pca-unit,pca-grad,...] [--pairs DIR] [--keep DIR [--resume [--retry-failed]]]
+[--workers N | --sequential]`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import shutil
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from replay.runs.cross_date import evaluate_pairs
+from replay.study.runner import run_study
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "levir_cd"
 
@@ -55,49 +56,26 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
-def _row(result: dict[str, Any]) -> dict[str, Any]:
-    enc = result["encoders"][0]
-    o = result["overall"][enc]
+def study_toml(root: Path, names: list[str]) -> str:
+    """The study of the chosen variants: one `evaluate_pairs` run each."""
+    import tomli_w
 
-    def r(v: float) -> float | None:
-        return None if not math.isfinite(v) else round(v, 3)
-
-    return (
-        {
-            key: {k: r(v) if isinstance(v, float) else v for k, v in o[key].items()}
-            for key in ("cross_date", "cross_date_as_shipped", "same_date")
-        }
-        | {
-            key: {k: r(v) if isinstance(v, float) else v for k, v in o[key].items()}
-            for key in ("nav_cross_date", "nav_same_date")
-            if key in o
-        }
-        | {
-            "places": {
-                name: {
-                    "coregistration_px": [round(v, 2) for v in p["coregistration_px"]],
-                    "success_rate": r(p[enc]["cross_date"]["success_rate"]),
-                    "rmse_m": r(p[enc]["cross_date"]["rmse_m"]),
-                    "nees_cross_date_calibration": r(
-                        p[enc]["cross_date"]["nees_cross_date_calibration"]
-                    ),
-                    "as_shipped_rmse_m": r(p[enc]["cross_date_as_shipped"]["rmse_m"]),
-                    "nav_rmse_m": r(p[enc].get("nav_cross_date", {}).get("rmse_m", math.nan)),
-                    "nav_nees": r(p[enc].get("nav_cross_date", {}).get("nees_mean", math.nan)),
-                    "same_date_rmse_m": r(p[enc]["same_date"]["rmse_m"]),
-                }
-                for name, p in result["places"].items()
-            },
-            "total_s": result["total_s"],
-        }
-    )
+    variants = {n: {"pairs": {k: list(v) if isinstance(v, tuple) else v
+                              for k, v in VARIANTS[n].items()}} for n in names}  # fmt: skip
+    doc = {"study": {"name": "cross_date", "kind": "pairs"}, "pairs": {"root": str(root)},
+           "variants": variants}  # fmt: skip
+    return tomli_w.dumps(doc)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated names")
     ap.add_argument("--pairs", type=Path, default=DATA, help="folder with A/ and B/")
-    ap.add_argument("--keep", type=Path, default=None, help="keep the runs in this folder")
+    ap.add_argument("--keep", type=Path, default=None, help="the study folder (kept)")
+    ap.add_argument("--resume", action="store_true", help="finish the study in --keep")
+    ap.add_argument("--retry-failed", action="store_true", help="with --resume, redo failed")
+    ap.add_argument("--workers", type=int, default=None, help="tasks at once (default: cores)")
+    ap.add_argument("--sequential", action="store_true", help="one after another, no Ray")
     args = ap.parse_args()
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in names if v not in VARIANTS]
@@ -107,18 +85,25 @@ def main() -> int:
     if not args.pairs.is_dir():
         print(f"{args.pairs}: no image pairs (expected A/ and B/)", file=sys.stderr)
         return 2
-    work = args.keep or Path(tempfile.mkdtemp())
-    out: dict[str, Any] = {"bench": "cross_date", "pairs": str(args.pairs), "variants": {}}
+    tmp = Path(tempfile.mkdtemp())
+    work = args.keep or tmp / "study"
     try:
-        for name in names:
-            res = evaluate_pairs(args.pairs, work / name, **VARIANTS[name])
-            out["variants"][name] = _row(res)
+        study = tmp / "cross_date.toml"
+        study.write_text(study_toml(args.pairs.resolve(), names))
+        summary = run_study(study, work, resume=args.resume, retry_failed=args.retry_failed,
+                            workers=args.workers,
+                            sequential=args.sequential, progress=True)  # fmt: skip
     finally:
         if args.keep is None:
-            shutil.rmtree(work, ignore_errors=True)
+            shutil.rmtree(tmp, ignore_errors=True)
+    rows = {k.removeprefix("variant="): v for k, v in summary["by_run"].items()}
+    out = {"bench": "cross_date", "pairs": str(args.pairs), "study": str(work),
+           "executor": summary["executor"], "workers": summary["workers"],
+           "wall_s": round(summary["wall_s"], 1), "runs_failed": summary["runs_failed"],
+           "variants": rows}  # fmt: skip
     json.dump(out, sys.stdout, indent=2)
     sys.stdout.write("\n")
-    return 0
+    return 0 if not summary["runs_failed"] else 1
 
 
 if __name__ == "__main__":

@@ -22,16 +22,29 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from tqdm import tqdm
 
 from geonav.codes.config import PRESETS, AutoencoderConfig
-from geonav.codes.encoder import INPUT_NORMS, Encoder, OnnxEncoder, PcaEncoder, fit_whitening
+from geonav.codes.encoder import (
+    INPUT_NORMS,
+    Encoder,
+    OnnxEncoder,
+    PcaEncoder,
+    fit_whitening,
+    open_encoder,
+)
 from geonav.errors import InputError
 from geonav.imaging.camera import NadirCamera
 from geonav.localize.calibration import CALIBRATION_VIEWS
 from geonav.localize.calibration_store import FixCalibration
 from geonav.localize.calibration_views import live_renderer
-from geonav.localize.kernel import turned_null_peaks
+from geonav.map_encode import (
+    TileEncoder,
+    check_encoder_fits,
+    encode_all,
+    encoder_file_kind,
+    encoder_from,
+    turned_null,
+)
 from geonav.refmap.codestore import write_codes
 from geonav.refmap.retrieval import HeldOutRetrieval, station_ranges
 from geonav.refmap.store import VIEWS_IN_MEMORY_BYTES, ReferenceMap, ViewsOnDemand
@@ -51,8 +64,6 @@ magnitude), which match across dates where raw grey values do not (docs/results.
 sections 7 and 17)."""
 PCA_CODE_DIM = 256
 """The PCA encoder's code length unless told otherwise."""
-TURNED_NULL_VIEWS = 2000
-"""Views of the map's ground at random headings behind its turned null (`turned_null`)."""
 
 
 def split_train_val(
@@ -93,23 +104,6 @@ def split_train_val(
     val_blocks[rng.choice(n_blocks, size=n_val, replace=False)] = True
     val = val_blocks[blocks][index]
     return ~val, val
-
-
-def encode_all(
-    encoder: Encoder, views: npt.NDArray[np.uint8], batch: int = 256, progress: bool = False
-) -> npt.NDArray[np.float32]:
-    """Codes of every view, (N, D) float32."""
-    out = [
-        encoder.encode(views[i : i + batch])
-        for i in tqdm(
-            range(0, len(views), batch),
-            desc="encode",
-            unit="batch",
-            disable=not progress,
-            leave=False,
-        )
-    ]
-    return np.concatenate(out)
 
 
 def pca_small_hw(camera: NadirCamera) -> tuple[int, int]:
@@ -180,6 +174,8 @@ def train_map(
     calibration_views: int = CALIBRATION_VIEWS,
     input_norm: str | None = None,
     code_dim: int | None = None,
+    encoder_file: Path | str | None = None,
+    tiles: TileEncoder | None = None,
 ) -> Path:
     """Train the map's encoder, store its codes and calibrate the fix covariance.
 
@@ -212,6 +208,11 @@ def train_map(
             raw-pixel baseline).
         code_dim: Length of the codes; None: the preset's for ``ae``, `PCA_CODE_DIM` for
             ``pca``.
+        encoder_file: Encode with this encoder instead of fitting one: an ``.onnx`` or
+            ``.npz`` file, or a map folder with codes (its encoder; the same camera size).
+            `encoder_kind` and the training arguments are then not used.
+        tiles: Encode the references tile by tile with this (`geonav.map_encode`,
+            `replay.cluster.RayTileEncoder`); None: all in this process.
 
     Returns:
         The map folder.
@@ -226,6 +227,7 @@ def train_map(
         raise InputError(f"--input-norm: expected one of {INPUT_NORMS}, got {input_norm!r}")
     if code_dim is not None and code_dim < 1:
         raise InputError(f"--code-dim: expected a positive integer, got {code_dim}")
+    enc_from = None if encoder_file is None else encoder_from(encoder_file)
     refmap = ReferenceMap.open(root)
     try:
         _train_map(
@@ -244,6 +246,8 @@ def train_map(
             select,
             input_norm,
             code_dim,
+            enc_from,
+            tiles,
         )
     finally:
         refmap.close()
@@ -331,21 +335,33 @@ def _train_map(
     select: str,
     input_norm: str | None = None,
     code_dim: int | None = None,
+    encoder_file: Path | None = None,
+    tiles: TileEncoder | None = None,
 ) -> Path:
     root = refmap.root
     cfg = None
-    if encoder_kind == "ae":  # refuse a camera the network cannot take before rendering
+    if encoder_file is not None:
+        encoder_kind = "file"
+    elif encoder_kind == "ae":  # refuse a camera the network cannot take before rendering
         cfg = autoencoder_config(root, refmap.camera, preset, epochs, input_norm, code_dim)
     t0 = time.perf_counter()
     views: Any = ViewsOnDemand(refmap)  # rendered as encoded: too many to hold at once
-    if len(refmap) * refmap.camera.width_px * refmap.camera.height_px <= VIEWS_IN_MEMORY_BYTES:
+    fits = len(refmap) * refmap.camera.width_px * refmap.camera.height_px <= VIEWS_IN_MEMORY_BYTES
+    if fits and (encoder_kind == "ae" or tiles is None):  # training needs them all anyway
         views = refmap.views(np.arange(len(refmap)), progress=progress)
     render_s = time.perf_counter() - t0
     station = refmap.grid.station_m
     info: dict[str, Any] = {"render_s": render_s, "num_views": len(views)}
     t0 = time.perf_counter()
+    encoder: Encoder
     with tempfile.TemporaryDirectory() as tmp:
-        if encoder_kind == "pca":
+        if encoder_file is not None:  # another map's, or one fitted elsewhere
+            encoder = open_encoder(encoder_file, threads=threads)
+            check_encoder_fits(encoder, refmap, encoder_file)
+            enc_file, encoder_kind = encoder_file, encoder_file_kind(encoder_file)
+            info["preset"] = "file"
+            info["encoder_from"] = str(encoder_file)
+        elif encoder_kind == "pca":
             train, _ = split_train_val(station, 0.1, seed=0, block_stations=VAL_BLOCK_STATIONS)
             pca = PcaEncoder.fit(
                 views[np.flatnonzero(train)[:: max(1, int(train.sum()) // 8000)]],
@@ -354,7 +370,7 @@ def _train_map(
                 norm=input_norm or PCA_INPUT_NORM,
             )
             enc_file = pca.save(Path(tmp) / "encoder_pca.npz")
-            encoder: Encoder = pca
+            encoder = pca
             info["preset"] = "pca"
             info["input_norm"] = pca.norm
         elif cfg is not None:
@@ -380,35 +396,16 @@ def _train_map(
             raise InputError(f"--encoder: expected ae or pca, got {encoder_kind!r}")
         info["fit_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        codes = encode_all(encoder, views, progress=progress)
+        if tiles is not None:  # tile by tile, wherever `tiles` runs them
+            codes = tiles(refmap, Path(enc_file))
+            info["encoded_in_tiles"] = True
+        else:
+            codes = encode_all(encoder, views, progress=progress)
         info["encode_s"] = time.perf_counter() - t0
         info["codes_per_s"] = len(views) / max(info["encode_s"], 1e-9)
         turned = turned_null(refmap, encoder, codes)
         info["turned_null_peaks"] = [round(float(v), 4) for v in turned]
         return write_codes(root, enc_file, encoder_kind, codes, dtype=code_dtype, info=info)
-
-
-def turned_null(
-    refmap: ReferenceMap,
-    encoder: Encoder,
-    codes: npt.NDArray[np.float32],
-    views: int = TURNED_NULL_VIEWS,
-    seed: int = 0,
-) -> npt.NDArray[np.float64]:
-    """The map's null from its own ground seen at random headings (`turned_null_peaks`).
-
-    `views` poses of the grid (seeded), each turned to a heading drawn uniformly, rendered
-    as the references are and encoded; the localizer's peak must beat their
-    `LocalizerConfig.null_quantile` too.
-    """
-    rng = np.random.default_rng([seed, 7])
-    j = rng.choice(len(refmap), min(views, len(refmap)), replace=False)
-    poses = refmap.grid.world_xyyaw[j].copy()
-    poses[:, 2] = rng.uniform(-math.pi, math.pi, len(j))
-    turned = encode_all(encoder, refmap.renderer.render_batch(poses))
-    far = refmap.camera.footprint_m(refmap.altitude_m)[1]
-    where = refmap.null_positions
-    return turned_null_peaks(codes, where, turned, where[j], far, seed=seed)
 
 
 def _train_ae(

@@ -238,10 +238,12 @@ def null_quantiles(
     """(q, median) of the map's null: its `quantile` and its median.
 
     The null is the best weight a view gets from references that do not show it (see
-    `null_peak_weight`): from all of them, or with `per_view` from that many drawn at
-    random (a window's worth: on an area map, whose references are many times a window,
-    the best of all of them is near 1 wherever the ground repeats, and no fix could pass);
-    NaNs when no reference is `far_m` from another.
+    `null_peak_weight`): from all of them, or with `per_view` from one window of that
+    many consecutive references at a random place (seeded), what the kernel compares a
+    live view with when the prediction is elsewhere. On an area map, whose references are
+    many times a window, the best of all of them is near 1 wherever the ground repeats
+    (and so is the best of as many drawn one by one, neighbours in a window being alike),
+    and no fix could pass. NaNs when no reference is `far_m` from another.
     """
     y = np.asarray(codes, dtype=np.float32)
     st = np.asarray(station_m, dtype=np.float64)
@@ -255,15 +257,16 @@ def null_quantiles(
         return math.nan, math.nan
     rng = np.random.default_rng(seed)
     idx = rng.choice(candidates, min(n, len(candidates)), replace=False)
-    if per_view is not None and per_view < len(y):  # each view against a window's worth
-        null = np.concatenate([
-            _best_far_weights(y, st, chunk, y[others], st[others], far_m)
-            for chunk, others in (
-                (c, rng.choice(len(y), per_view, replace=False))
-                for c in np.array_split(idx, max(1, len(idx) // 20))
-            )
+    if per_view is not None and per_view < len(y):  # each view against one window
+        starts = rng.integers(0, len(y) - per_view + 1, len(idx))
+        null = np.array([
+            _best_far_weights(y, st, idx[k : k + 1], y[s : s + per_view], st[s : s + per_view],
+                              far_m)[0]
+            for k, s in enumerate(starts)
         ])  # fmt: skip
         null = null[np.isfinite(null)]
+        if not null.size:
+            return math.nan, math.nan
     else:
         null = _best_far_weights(y, st, idx, y, st, far_m)
     return float(np.quantile(null, quantile)), float(np.median(null))
@@ -354,8 +357,8 @@ def null_peak_weight(
         seed: Seed of the sample.
         margin: Return q + margin (q - median) instead, q the quantile, median the
             null's median.
-        per_view: Compare each view with this many references drawn at random, not all
-            (`null_quantiles`).
+        per_view: Compare each view with one window of this many consecutive references
+            at a random place, not with all of them (`null_quantiles`).
     """
     q, median = null_quantiles(codes, station_m, far_m, quantile, n, seed, per_view)
     return q + margin * (q - median)

@@ -430,25 +430,30 @@ class ViewsOnDemand:
     """A map's views as an indexable sequence, each index rendering what it names.
 
     Indexed like the array of all views (an int, a slice, integer indices or a boolean
-    mask over the views); holds none of them, so a map of any size can be encoded batch
-    by batch.
+    mask over the views), or of views [start, stop) only; holds none of them, so a map of
+    any size can be encoded batch by batch.
     """
 
-    def __init__(self, refmap: ReferenceMap) -> None:
+    def __init__(self, refmap: ReferenceMap, start: int = 0, stop: int | None = None) -> None:
         self.refmap = refmap
+        self.start = int(start)
+        self.stop = len(refmap) if stop is None else int(stop)
+        if not 0 <= self.start <= self.stop <= len(refmap):
+            raise ValueError(f"views [{start}, {stop}) of a map of {len(refmap)}")
 
     def __len__(self) -> int:
-        return len(self.refmap)
+        return self.stop - self.start
 
     def __getitem__(self, index: Any) -> npt.NDArray[np.uint8]:
+        idx = np.arange(self.start, self.stop)
         if isinstance(index, slice):
-            return self.refmap.views(np.arange(len(self))[index])
+            return self.refmap.views(idx[index])
         a = np.asarray(index)
         if a.dtype == bool:
-            return self.refmap.views(np.flatnonzero(a))
+            return self.refmap.views(idx[a])
         if a.ndim == 0:
-            return self.refmap.views(a[None])[0]
-        return self.refmap.views(a.astype(np.intp))
+            return self.refmap.views(idx[a][None])[0]
+        return self.refmap.views(idx[a.astype(np.intp)])
 
 
 def _open_ortho(root: Path, manifest: dict[str, Any]) -> Orthophoto:

@@ -111,10 +111,22 @@ def _cmd_map_train(args: argparse.Namespace) -> None:
         calibration_views=s.calibration_views,
         input_norm=s.input_norm,
         code_dim=s.code_dim,
+        encoder_file=args.encoder_file,
+        tiles=_tiles(args),
     )
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, rank 0 writes the map
         TRAIN.write(Path(out) / CONFIG_TOML, s, others)
     print(out)
+
+
+def _tiles(args: argparse.Namespace) -> Any:
+    """A Ray tile encoder when --workers or --address asks for one, else None."""
+    if args.workers is None and args.address is None:
+        return None
+    from replay.cluster import RayTileEncoder
+
+    workers = args.workers or os.cpu_count() or 1
+    return RayTileEncoder(workers, args.address, progress=progress(args))
 
 
 def _cmd_map_calibrate(args: argparse.Namespace) -> None:
@@ -302,6 +314,15 @@ def _add_train(msub: Any, common: argparse.ArgumentParser) -> None:
     )
     inputs = train.add_argument_group("inputs")
     inputs.add_argument("map", type=Path, help="map folder (geonav map build)")
+    inputs.add_argument(
+        "--encoder-file",
+        type=Path,
+        default=None,
+        metavar="FILE_OR_MAP",
+        help="encode with this encoder instead of fitting one: an .onnx or .npz file, or a "
+        "map folder with codes (its encoder; the same camera size). The training options "
+        "are then not used",
+    )
     algo = train.add_argument_group("algorithm")
     TRAIN.add_config_option(algo)
     TRAIN.option(
@@ -353,6 +374,21 @@ def _add_train(msub: Any, common: argparse.ArgumentParser) -> None:
         key="threads",
         type=positive_int,
         help="onnxruntime threads when encoding the map (default: %(default)s)",
+    )
+    tiles = train.add_argument_group(
+        "tiles", "encode the map tile by tile as Ray tasks (replay.cluster.RayTileEncoder)"
+    )
+    tiles.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="encode on an embedded local Ray of this many workers (default: in this process)",
+    )
+    tiles.add_argument(
+        "--address",
+        default=None,
+        help="encode on the Ray cluster at ray://HOST:PORT or HOST:PORT (its nodes need "
+        "geonav, and MAP and its orthophoto at the same path)",
     )
     output = train.add_argument_group("output")
     TRAIN.option(

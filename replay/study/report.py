@@ -20,9 +20,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from geonav.evaluate import json_safe
 from geonav.files import atomic_file
 from replay.runs.cross_date_nav import nav_row, pooled_navigation
-from replay.study.spec import Study, describe
+from replay.study.spec import RunSpec, Study, describe
 
 METRIC_COLUMNS = (
     ("frames_with_pose", "frames_with_pose"),
@@ -33,6 +34,30 @@ METRIC_COLUMNS = (
     ("coverage_3sigma", "coverage_3sigma"),
 )
 """Per mode: (column suffix, metrics.json key)."""
+PAIRS_COLUMNS = (
+    ("cross_date", "success_rate"),
+    ("cross_date", "rmse_m"),
+    ("cross_date", "nees_cross_date_calibration"),
+    ("cross_date_as_shipped", "rmse_m"),
+    ("same_date", "success_rate"),
+    ("same_date", "rmse_m"),
+    ("nav_cross_date", "rmse_m"),
+    ("nav_cross_date", "nees_mean"),
+    ("nav_same_date", "rmse_m"),
+)
+"""A ``pairs`` study's columns: (table of `replay.study.tasks.summary_row`, key), pooled
+over the places."""
+
+
+def _pairs_row(row: dict[str, Any], result: dict[str, Any]) -> dict[str, Any]:
+    p = result.get("pairs", {})
+    for table, key in PAIRS_COLUMNS:
+        row[f"{table}_{key}"] = (p.get(table) or {}).get(key)
+    row["places"] = len(p.get("places", {})) if p else None
+    for key in ("wall_s", "host", "pid"):
+        row[key] = result.get(key)
+    row["error"] = result.get("error", "")
+    return row
 
 
 def flat_row(study: Study, result: dict[str, Any]) -> dict[str, Any]:
@@ -42,6 +67,8 @@ def flat_row(study: Study, result: dict[str, Any]) -> dict[str, Any]:
         v = result["values"].get(axis)
         row[axis] = json.dumps(v) if isinstance(v, list | dict) else v
     row["status"] = result["status"]
+    if study.kind == "pairs":
+        return _pairs_row(row, result)
     metrics = result.get("metrics", {})
     any_m: dict[str, Any] = next(iter(metrics.values()), {})
     row["frames"] = any_m.get("frames")
@@ -106,6 +133,11 @@ def summary(
     """The pooled figures of `results` (all runs, and per value of each axis)."""
     out: dict[str, Any] = {"study": study.name, "runs_planned": len(study.runs),
                            "complete": len(results) == len(study.runs), **extra}  # fmt: skip
+    if study.kind == "pairs":  # each run pools its places already; runs differ in settings
+        ok = [r for r in results if r["status"] == "ok"]
+        out.update(runs=len(results), runs_ok=len(ok), runs_failed=len(results) - len(ok))
+        out["by_run"] = {describe(_spec(study, r)): r.get("pairs") for r in ok}
+        return out
     out.update(_pool(results, study.modes))
     by: dict[str, Any] = {}
     for axis in study.axes:
@@ -123,6 +155,10 @@ def summary(
     return out
 
 
+def _spec(study: Study, result: dict[str, Any]) -> RunSpec:
+    return study.runs[int(result["index"])]
+
+
 def write_results(
     study: Study, out: Path, results: Sequence[dict[str, Any]], extra: dict[str, Any]
 ) -> dict[str, Any]:
@@ -138,22 +174,12 @@ def write_results(
         tmp.write_text(buf.getvalue())
     s = summary(study, results, extra)
     with atomic_file(out / "summary.json") as tmp:
-        tmp.write_text(json.dumps(_safe(s), indent=2) + "\n")
+        tmp.write_text(json.dumps(json_safe(s), indent=2) + "\n")
     with atomic_file(out / "report.md") as tmp:
         tmp.write_text(report_md(study, results, s))
-    if any(r["status"] == "ok" for r in results):
+    if study.kind == "flights" and any(r["status"] == "ok" for r in results):
         plot_results(study, results, out / "plots.png")
     return s
-
-
-def _safe(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _safe(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_safe(x) for x in v]
-    return v
 
 
 def _f(v: Any, fmt: str = ".3f") -> str:
@@ -176,6 +202,8 @@ def report_md(study: Study, results: Sequence[dict[str, Any]], s: dict[str, Any]
         + ("" if s["complete"] else " (incomplete: --resume finishes it)")
         + f"; from {study.path.name}."
     )
+    if study.kind == "pairs":
+        return "\n".join(lines + _pairs_md(study, results)) + "\n"
     lines += ["", "| | runs | RMSE pooled | RMSE median | worst | NEES (band) | 3-sigma |",
               "|---|---|---|---|---|---|---|"]  # fmt: skip
 
@@ -214,6 +242,27 @@ def report_md(study: Study, results: Sequence[dict[str, Any]], s: dict[str, Any]
             cells[2] = f"failed: {r.get('error', '')}"
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _pairs_md(study: Study, results: Sequence[dict[str, Any]]) -> list[str]:
+    """Per run (pooled over its places): the localizer across dates and the same date."""
+    lines = ["", "| run | values | success across dates | RMSE | NEES (cross-date model) | "
+             "as shipped RMSE | same date RMSE | navigated RMSE | navigated NEES |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in sorted(results, key=lambda r: int(r["index"])):
+        cells: list[str] = [r["run"], describe(_spec(study, r))]
+        if r["status"] != "ok":
+            cells += [f"failed: {r.get('error', '')}"] + [""] * 6
+        else:
+            p = r["pairs"]
+            cd, nav = p["cross_date"], p.get("nav_cross_date") or {}
+            cells += [_f(cd.get("success_rate"), ".1%"), _f(cd.get("rmse_m")) + " m",
+                      _f(cd.get("nees_cross_date_calibration"), ".2f"),
+                      _f(p["cross_date_as_shipped"].get("rmse_m")) + " m",
+                      _f(p["same_date"].get("rmse_m")) + " m",
+                      _f(nav.get("rmse_m")) + " m", _f(nav.get("nees_mean"), ".2f")]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 def plot_results(study: Study, results: Sequence[dict[str, Any]], out: Path) -> Path:

@@ -29,7 +29,6 @@ import os
 import shutil
 import signal
 import time
-import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -37,19 +36,15 @@ from typing import Any
 
 from geonav.errors import InputError
 from geonav.files import atomic_file
+from replay.cluster import start_ray
 from replay.study.report import write_results
 from replay.study.spec import RunSpec, Study, describe, read_study
-from replay.study.tasks import prepare_map, run_flight
+from replay.study.tasks import prepare_map, run_flight, run_pairs
 
 logger = logging.getLogger(__name__)
 
-CLIENT_TRIES = 3
-"""Connections tried when a Ray Client server answers but fails to start this client's."""
 RESULT = "result.json"
 """A run's result, written last: a run folder with one is finished."""
-WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-"""The embedded Ray's worker environment: the numeric libraries' thread pools held to one
-thread, one core per task."""
 
 
 def run_dir(out: Path, run: RunSpec) -> Path:
@@ -85,6 +80,8 @@ def _save(out: Path, run: RunSpec, result: dict[str, Any]) -> dict[str, Any]:
 def execute_run(run: RunSpec, made: dict[str, Any], out: str) -> dict[str, Any]:
     """One run of the study in `out`, its result saved in its folder (a task's body)."""
     folder = run_dir(Path(out), run)
+    if run.pairs is not None:
+        return _save(Path(out), run, run_pairs(run, folder))
     return _save(Path(out), run, run_flight(run, made, folder))
 
 
@@ -201,8 +198,10 @@ def _sequential(
     with _bar(len(todo), progress) as bar:
         for run in todo:
             key = run.world.key()
-            if key not in made:
-                made[key] = prepare_map(run.world, out / "maps" / key)
+            if key not in made:  # a pairs study's runs make their own maps
+                made[key] = (
+                    {} if run.pairs is not None else prepare_map(run.world, out / "maps" / key)
+                )
             bar.set_postfix_str(describe(run), refresh=False)
             keep(execute_run(run, made[key], str(out)))
             bar.update(1)
@@ -219,15 +218,19 @@ def _on_ray(
 ) -> None:
     if not todo:
         return
-    ray = _start_ray(address, workers)
+    ray = start_ray(address, workers, "geonav study")
     try:
         prepare = ray.remote(num_cpus=1, max_retries=0)(prepare_map)
         execute = ray.remote(num_cpus=1, max_retries=0)(execute_run)
         maps = {}
         for run in todo:
             key = run.world.key()
-            if key not in maps:
-                maps[key] = prepare.remote(run.world, str(out / "maps" / key))
+            if key not in maps:  # a pairs study's runs make their own maps
+                maps[key] = (
+                    {}
+                    if run.pairs is not None
+                    else prepare.remote(run.world, str(out / "maps" / key))
+                )
         pending = {execute.remote(run, maps[run.world.key()], str(out)): run for run in todo}
         failed = 0
         with _bar(len(todo), progress) as bar:
@@ -256,47 +259,3 @@ def _task_failed(run: RunSpec, exc: BaseException) -> dict[str, Any]:
     error = "task: " + " ".join(str(exc).split())
     return {"run": run.run_id, "index": run.index, "values": run.values, "status": "failed",
             "error": error[:500]}  # fmt: skip
-
-
-def _start_ray(address: str | None, workers: int) -> Any:
-    try:
-        import ray
-    except ImportError:  # pragma: no cover (a dependency)
-        raise InputError("geonav study needs ray (pip install 'ray[client]')") from None
-    kwargs: dict[str, Any] = {
-        "include_dashboard": False,
-        "log_to_driver": False,
-        "logging_level": logging.WARNING,
-    }
-    if address is None:  # a cluster's nodes keep their own environment
-        kwargs["num_cpus"] = workers
-        kwargs["runtime_env"] = {"env_vars": WORKER_ENV}
-        # an embedded cluster on loopback: its token authentication needs no reminder
-        logging.getLogger("ray._private.authentication.authentication_token_setup").setLevel(
-            logging.ERROR
-        )
-    try:
-        for attempt in range(CLIENT_TRIES):
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")  # Ray Client's own words on a timeout
-                    ray.init(address=address, **kwargs)
-                break
-            except (ConnectionError, RuntimeError) as exc:
-                # the cluster answered, but the server it starts for this client did not
-                if "Initialization failure from server" not in str(exc):
-                    raise
-                if attempt == CLIENT_TRIES - 1:
-                    raise
-                logger.warning("%s: its client server did not start; trying again", address)
-                ray.shutdown()
-                time.sleep(2.0)
-    except (ConnectionError, TimeoutError, RuntimeError, ValueError) as exc:
-        hint = ""
-        if str(address).startswith("ray://") and not os.environ.get("RAY_AUTH_MODE"):
-            hint = "; a cluster with token authentication needs RAY_AUTH_MODE=token here too"
-        raise InputError(
-            f"--address {address}: no Ray cluster to connect to "
-            f"({' '.join(str(exc).split())}{hint})"
-        ) from None
-    return ray

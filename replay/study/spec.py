@@ -3,7 +3,8 @@
 A study is a grid of flights, each simulated over a map, navigated online and offline and
 evaluated (`replay.study.tasks`). The file's tables:
 
-- ``[study]``: ``name`` (default: the file's stem), ``modes`` (``["online", "offline"]``);
+- ``[study]``: ``name`` (default: the file's stem), ``modes`` (``["online", "offline"]``),
+  ``kind`` (``flights``, the default, or ``pairs``: see below);
 - ``[world]``: the map every run flies over (`WorldSpec`): a procedural world
   (``size_m``, ``seed``, ``path_m``, the map's grid and encoder), or ``map = "PATH"``, an
   existing map with codes (a real one);
@@ -17,6 +18,14 @@ evaluated (`replay.study.tasks`). The file's tables:
   blackout_start_s = [10.0]``. A setting whose value is a list takes a list of lists;
 - ``[zip]``: lists of one length taken together, as one axis (``[zip.sim.flight] seed =
   [100, 101]`` with ``condition = ["noon", "dusk"]``: seed 100 at noon, 101 at dusk).
+
+A study of ``kind = "pairs"`` runs `replay.runs.cross_date.evaluate_pairs` instead (what
+``geonav eval --pairs`` does: maps from the older images of real two-date pairs, flights
+over the newer), one evaluation per run: its ``[pairs]`` table holds that function's
+arguments (``root``, the pairs' folder, relative to the study file; ``encoders``,
+``input_norm``, ``preset``, ...), and the variants and axes are ``pairs`` tables and keys
+(``[variants.grad.pairs] input_norm = "grad"``, ``[grid.pairs] code_dim = [64, 256]``); it
+has no ``[world]``, ``[sim]`` or ``[nav]``.
 
 The runs are every combination of the axes (variants first, then the axes in the order
 written, then the zipped ones). Each is checked up front (an unknown key or a bad value
@@ -38,7 +47,7 @@ from typing import Any, Literal
 from geonav.config import ConfigError, from_dict, read_toml
 
 MODES = ("online", "offline")
-TABLES = ("study", "world", "sim", "nav", "variants", "grid", "zip")
+TABLES = ("study", "world", "sim", "nav", "pairs", "variants", "grid", "zip")
 """The top-level tables of a study file."""
 
 
@@ -98,10 +107,15 @@ class RunSpec:
     nav: dict[str, Any]
     """The run's ``[nav]`` table, resolved."""
     modes: tuple[str, ...]
+    pairs: dict[str, Any] | None = None
+    """A ``pairs`` study's run: `replay.runs.cross_date.evaluate_pairs`'s arguments (the
+    world, sim and nav tables are then unused)."""
 
     @property
     def run_id(self) -> str:
         """The run's name: a hash of what it runs (not of where it sits in the grid)."""
+        if self.pairs is not None:
+            return _hash({"pairs": self.pairs})
         return _hash({"world": asdict(self.world), "sim": self.sim, "nav": self.nav,
                       "modes": list(self.modes)})  # fmt: skip
 
@@ -117,7 +131,9 @@ class Study:
     runs: tuple[RunSpec, ...]
     modes: tuple[str, ...] = MODES
     worlds: dict[str, WorldSpec] = field(default_factory=dict)
-    """The distinct maps, by `WorldSpec.key`."""
+    """The distinct maps, by `WorldSpec.key` (none in a ``pairs`` study)."""
+    kind: Literal["flights", "pairs"] = "flights"
+    """What a run is: a flight, or an evaluation of image pairs (`RunSpec.pairs`)."""
 
 
 def _hash(obj: Any) -> str:
@@ -182,37 +198,22 @@ def read_study(path: Path | str) -> Study:
             expected = ", ".join(f"[{t}]" for t in TABLES)
             raise ConfigError(path, top, f"unknown table; expected one of: {expected}")
     head = raw.get("study", {})
-    if not isinstance(head, Mapping) or set(head) - {"name", "modes"}:
-        raise ConfigError(path, "study", "expected the keys name and modes only")
+    if not isinstance(head, Mapping) or set(head) - {"name", "modes", "kind"}:
+        raise ConfigError(path, "study", "expected the keys name, modes and kind only")
     name = str(head.get("name", path.stem))
+    kind = head.get("kind", "flights")
+    if kind not in ("flights", "pairs"):
+        raise ConfigError(path, "study.kind", f"expected flights or pairs, got {kind!r}")
+    if kind == "pairs":
+        return _pairs_study(raw, path, name)
+    if "pairs" in raw:
+        raise ConfigError(path, "pairs", 'a [pairs] table needs [study] kind = "pairs"')
     modes = tuple(head.get("modes", MODES))
     if not modes or any(m not in MODES for m in modes) or len(set(modes)) != len(modes):
         raise ConfigError(path, "study.modes", f"expected some of {list(MODES)}, got {modes!r}")
     world0, sim0, nav0 = _tables(raw, path, "")
-    variants = raw.get("variants", {})
-    if not isinstance(variants, Mapping) or not all(
-        isinstance(v, Mapping) for v in variants.values()
-    ):
-        raise ConfigError(path, "variants", "expected [variants.NAME] tables")
-    for vname, vtable in variants.items():
-        if set(vtable) - {"sim", "nav"}:
-            raise ConfigError(path, f"variants.{vname}", "expected [sim.flight] and [nav] tables")
-    # the axes as groups of settings: one per [grid] list, one for all of [zip]
-    groups: list[list[dict[str, Any]]] = []
-    if variants:
-        groups.append([{"variant": name} for name in variants])
-    for key, axis_values in _axis_leaves(raw, "grid", path):
-        groups.append([{key: v} for v in axis_values])
-    zipped = _axis_leaves(raw, "zip", path)
-    if zipped:
-        n = {len(v) for _, v in zipped}
-        if len(n) != 1:
-            raise ConfigError(path, "zip", "expected lists of one length (taken together)")
-        groups.append([{k: v[i] for k, v in zipped} for i in range(n.pop())])
-    axes = [k for g in groups for k in g[0]]
-    twice = sorted({k for k in axes if axes.count(k) > 1})
-    if twice:
-        raise ConfigError(path, twice[0], "an axis of both [grid] and [zip]")
+    variants = _variants(raw, path, {"sim", "nav"}, "[sim.flight] and [nav] tables")
+    groups, axes = _groups(raw, path, variants, ("world", "sim", "nav"))
     runs: list[RunSpec] = []
     worlds: dict[str, WorldSpec] = {}
     for index, combo in enumerate(itertools.product(*groups)):
@@ -247,7 +248,85 @@ def read_study(path: Path | str) -> Study:
     return Study(path, name, tuple(axes), tuple(runs), modes, worlds)
 
 
-def _axis_leaves(raw: Mapping[str, Any], table: str, path: Path) -> list[tuple[str, list[Any]]]:
+def _variants(
+    raw: Mapping[str, Any], path: Path, allowed: set[str], expected: str
+) -> Mapping[str, Any]:
+    variants = raw.get("variants", {})
+    if not isinstance(variants, Mapping) or not all(
+        isinstance(v, Mapping) for v in variants.values()
+    ):
+        raise ConfigError(path, "variants", "expected [variants.NAME] tables")
+    for vname, vtable in variants.items():
+        if set(vtable) - allowed:
+            raise ConfigError(path, f"variants.{vname}", f"expected {expected}")
+    return variants
+
+
+def _groups(
+    raw: Mapping[str, Any], path: Path, variants: Mapping[str, Any], roots: tuple[str, ...]
+) -> tuple[list[list[dict[str, Any]]], list[str]]:
+    """The axes as groups of settings (one per [grid] list, one for all of [zip]); names."""
+    groups: list[list[dict[str, Any]]] = []
+    if variants:
+        groups.append([{"variant": name} for name in variants])
+    for key, axis_values in _axis_leaves(raw, "grid", path, roots):
+        groups.append([{key: v} for v in axis_values])
+    zipped = _axis_leaves(raw, "zip", path, roots)
+    if zipped:
+        n = {len(v) for _, v in zipped}
+        if len(n) != 1:
+            raise ConfigError(path, "zip", "expected lists of one length (taken together)")
+        groups.append([{k: v[i] for k, v in zipped} for i in range(n.pop())])
+    axes = [k for g in groups for k in g[0]]
+    twice = sorted({k for k in axes if axes.count(k) > 1})
+    if twice:
+        raise ConfigError(path, twice[0], "an axis of both [grid] and [zip]")
+    return groups, axes
+
+
+def _pairs_study(raw: Mapping[str, Any], path: Path, name: str) -> Study:
+    """A study whose runs are `evaluate_pairs` calls (see the module)."""
+    import inspect
+
+    from replay.runs.cross_date import evaluate_pairs
+
+    for table in ("world", "sim", "nav"):
+        if table in raw:
+            raise ConfigError(path, table, "a pairs study has no [world], [sim] or [nav]")
+    base = raw.get("pairs", {})
+    if not isinstance(base, Mapping):
+        raise ConfigError(path, "pairs", "expected a table")
+    variants = _variants(raw, path, {"pairs"}, "a [pairs] table")
+    groups, axes = _groups(raw, path, variants, ("pairs",))
+    known = set(inspect.signature(evaluate_pairs).parameters) - {"out", "progress"}
+    runs = []
+    for index, combo in enumerate(itertools.product(*groups)):
+        args = dict(copy.deepcopy(base))
+        values = {k: v for part in combo for k, v in part.items()}
+        for key, value in values.items():
+            if key == "variant":
+                vtable = variants[value].get("pairs", {})
+                if not isinstance(vtable, Mapping):
+                    raise ConfigError(path, f"variants.{value}.pairs", "expected a table")
+                _merge(args, vtable)
+            else:
+                _set(args, key[len("pairs.") :], value)
+        for key, value in args.items():
+            where = f"pairs.{key}"
+            if key not in known:
+                raise ConfigError(path, where, f"unknown key; expected some of {sorted(known)}")
+            if isinstance(value, Mapping):
+                raise ConfigError(path, where, "expected a value, not a table")
+        if "root" not in args:
+            raise ConfigError(path, "pairs.root", "expected the pairs' folder")
+        args["root"] = str((path.parent / str(args["root"])).resolve())
+        runs.append(RunSpec(index, values, WorldSpec(), {}, {}, (), pairs=args))
+    return Study(path, name, tuple(axes), tuple(runs), (), {}, kind="pairs")
+
+
+def _axis_leaves(
+    raw: Mapping[str, Any], table: str, path: Path, roots: tuple[str, ...]
+) -> list[tuple[str, list[Any]]]:
     """The (key, values) of the [grid] or [zip] table, checked."""
     grid = raw.get(table, {})
     if not isinstance(grid, Mapping):
@@ -255,10 +334,9 @@ def _axis_leaves(raw: Mapping[str, Any], table: str, path: Path) -> list[tuple[s
     out = []
     for key, values in _leaves(grid):
         root = key.split(".")[0]
-        if root not in ("world", "sim", "nav"):
-            raise ConfigError(
-                path, f"{table}.{key}", "expected an axis under world, sim.flight or nav"
-            )
+        if root not in roots:
+            under = "pairs" if roots == ("pairs",) else "world, sim.flight or nav"
+            raise ConfigError(path, f"{table}.{key}", f"expected an axis under {under}")
         if root == "sim" and not key.startswith("sim.flight."):
             raise ConfigError(path, f"{table}.{key}", "expected an axis under sim.flight")
         if not isinstance(values, list) or not values:

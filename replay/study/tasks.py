@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import shutil
 import socket
@@ -129,10 +130,51 @@ def run_flight(run: RunSpec, made: dict[str, Any], folder: Path | str) -> dict[s
                             "host": socket.gethostname(), "pid": os.getpid()}  # fmt: skip
     if "error" in made:
         return {**base, "status": "failed", "error": made["error"], "wall_s": 0.0}
+    try:
+        with _run_folder(folder), _single_thread():
+            result = _navigate(run, made, folder)
+        return {**base, "status": "ok", "error": "", **result,
+                "wall_s": time.perf_counter() - t0}  # fmt: skip
+    except Exception as exc:
+        (folder / "error.txt").write_text(traceback.format_exc())
+        return {**base, "status": "failed", "error": _one_line(exc),
+                "wall_s": time.perf_counter() - t0}  # fmt: skip
+
+
+def run_pairs(run: RunSpec, folder: Path | str) -> dict[str, Any]:
+    """One evaluation of image pairs (a ``pairs`` study's run) into `folder`, replaced.
+
+    Returns:
+        The run's result: ``status``, ``error``, ``pairs`` (`summary_row` of the
+        evaluation), timings and where it ran. The flights' images are deleted after.
+    """
+    from replay.runs.cross_date import evaluate_pairs
+
+    assert run.pairs is not None  # noqa: S101 (a pairs study's run)
+    folder = Path(folder)
+    t0 = time.perf_counter()
+    base: dict[str, Any] = {"run": run.run_id, "index": run.index, "values": run.values,
+                            "host": socket.gethostname(), "pid": os.getpid()}  # fmt: skip
+    args: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in run.pairs.items()}
+    try:
+        with _run_folder(folder), _single_thread():
+            result = evaluate_pairs(out=folder / "pairs", **args)
+        for cam in (folder / "pairs").glob("*/flight_*/mav0/cam0"):
+            shutil.rmtree(cam, ignore_errors=True)
+        return {**base, "status": "ok", "error": "", "pairs": summary_row(result),
+                "wall_s": time.perf_counter() - t0}  # fmt: skip
+    except Exception as exc:
+        (folder / "error.txt").write_text(traceback.format_exc())
+        return {**base, "status": "failed", "error": _one_line(exc),
+                "wall_s": time.perf_counter() - t0}  # fmt: skip
+
+
+@contextmanager
+def _run_folder(folder: Path) -> Iterator[None]:
+    """A fresh `folder` whose log.txt takes the run's log (not the console, which has a bar)."""
     if folder.exists():
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
-    # the run's log goes to its folder, not to the console (where a progress bar runs)
     log = logging.FileHandler(folder / "log.txt")
     log.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     roots = [logging.getLogger(n) for n in ("geonav", "factors", "replay")]
@@ -144,14 +186,7 @@ def run_flight(run: RunSpec, made: dict[str, Any], folder: Path | str) -> dict[s
         r.addHandler(log)
         r.setLevel(min(r.getEffectiveLevel(), logging.INFO))
     try:
-        with _single_thread():
-            result = _navigate(run, made, folder)
-        return {**base, "status": "ok", "error": "", **result,
-                "wall_s": time.perf_counter() - t0}  # fmt: skip
-    except Exception as exc:
-        (folder / "error.txt").write_text(traceback.format_exc())
-        return {**base, "status": "failed", "error": _one_line(exc),
-                "wall_s": time.perf_counter() - t0}  # fmt: skip
+        yield
     finally:
         for r in roots:
             r.removeHandler(log)
@@ -159,6 +194,43 @@ def run_flight(run: RunSpec, made: dict[str, Any], folder: Path | str) -> dict[s
             for h in console[r.name]:
                 r.addHandler(h)
         log.close()
+
+
+def summary_row(result: dict[str, Any]) -> dict[str, Any]:
+    """An `evaluate_pairs` result in brief (its first encoder): pooled and per place, rounded.
+
+    The localizer's ``cross_date``, ``cross_date_as_shipped`` and ``same_date`` figures,
+    the navigation's (``nav_cross_date``, ``nav_same_date``) where it ran, and per place its
+    co-registration, success, RMSE, NEES and navigation; ``total_s``.
+    """
+    enc = result["encoders"][0]
+    o = result["overall"][enc]
+
+    def r(v: float) -> float | None:
+        return None if not math.isfinite(v) else round(v, 3)
+
+    def rounded(table: dict[str, Any]) -> dict[str, Any]:
+        return {k: r(v) if isinstance(v, float) else v for k, v in table.items()}
+
+    out = {key: rounded(o[key]) for key in ("cross_date", "cross_date_as_shipped", "same_date")}
+    out |= {key: rounded(o[key]) for key in ("nav_cross_date", "nav_same_date") if key in o}
+    out["places"] = {
+        name: {
+            "coregistration_px": [round(v, 2) for v in p["coregistration_px"]],
+            "success_rate": r(p[enc]["cross_date"]["success_rate"]),
+            "rmse_m": r(p[enc]["cross_date"]["rmse_m"]),
+            "nees_cross_date_calibration": r(
+                p[enc]["cross_date"].get("nees_cross_date_calibration", math.nan)
+            ),
+            "as_shipped_rmse_m": r(p[enc]["cross_date_as_shipped"]["rmse_m"]),
+            "nav_rmse_m": r(p[enc].get("nav_cross_date", {}).get("rmse_m", math.nan)),
+            "nav_nees": r(p[enc].get("nav_cross_date", {}).get("nees_mean", math.nan)),
+            "same_date_rmse_m": r(p[enc]["same_date"]["rmse_m"]),
+        }
+        for name, p in result["places"].items()
+    }
+    out["total_s"] = result["total_s"]
+    return out
 
 
 def _navigate(run: RunSpec, made: dict[str, Any], folder: Path) -> dict[str, Any]:

@@ -97,6 +97,26 @@ def test_the_null_of_an_area_is_taken_in_the_world() -> None:
     assert windowed < world
 
 
+def test_an_area_null_compares_a_view_with_one_window_not_scattered_references() -> None:
+    # neighbours alike, as on a map: blocks of 40 consecutive references share a code
+    rng = np.random.default_rng(1)
+    blocks = rng.normal(size=(100, 32))
+    codes = np.repeat(blocks, 40, axis=0) + 0.02 * rng.normal(size=(4000, 32))
+    codes = (codes / np.linalg.norm(codes, axis=1, keepdims=True)).astype(np.float32)
+    xy = np.column_stack([np.arange(4000) * 0.5, np.zeros(4000)])  # one long track
+    _, windowed = null_quantiles(codes, xy, 40.0, 0.99, n=300, per_view=40)
+    # a window of 40 shows one or two blocks; 40 references drawn one by one, ~40 of them
+    views = rng.choice(4000, 300, replace=False)
+    scattered = []
+    for i in views:
+        far = np.flatnonzero(np.abs(xy[:, 0] - xy[i, 0]) >= 40.0)
+        scattered.append(float((codes[rng.choice(far, 40, replace=False)] @ codes[i]).max()))
+    unit = blocks / np.linalg.norm(blocks, axis=1, keepdims=True)
+    two = [float((unit[rng.choice(100, 2, replace=False)] @ unit[k]).max()) for k in range(100)]
+    assert windowed < np.median(scattered) - 0.1
+    assert abs(windowed - np.median(two)) < 0.08  # the best of two blocks
+
+
 @pytest.fixture
 def ortho(tmp_path: Path) -> Path:
     """A 150 m x 120 m textured UTM orthophoto."""

@@ -8,6 +8,7 @@ in this process (no Ray) is the reference every Ray run must reproduce, timings 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -281,6 +282,17 @@ def _port() -> int:
         return int(s.getsockname()[1])
 
 
+def _wait_for_port(port: int, proc: subprocess.Popen[bytes], log: Path) -> None:
+    """Until the cluster's client server listens on `port` (or its start fails)."""
+    deadline = time.monotonic() + 120.0
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, log.read_text()[-2000:]
+        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 1.0):
+            return
+        time.sleep(0.5)
+    raise AssertionError(f"no Ray client server on port {port}: {log.read_text()[-2000:]}")
+
+
 def test_a_study_runs_on_a_ray_cluster_at_its_address(small_map: Path, tmp_path: Path) -> None:
     text = STUDY.replace("[variants.plain]\n", "").split("[variants.past_the_end")[0]
     text += '\n[grid.sim.flight]\nseed = [0]\ncondition = ["noon", "evening"]\n'
@@ -294,14 +306,18 @@ def test_a_study_runs_on_a_ray_cluster_at_its_address(small_map: Path, tmp_path:
     token = subprocess.run([RAY, "get-auth-token", "--generate"], capture_output=True,
                            timeout=60, check=False, env=env)  # fmt: skip
     assert token.returncode == 0, token.stderr[-2000:]
-    start = subprocess.run(
-        [RAY, "start", "--head", "--num-cpus", "2", "--node-ip-address", "127.0.0.1",
-         "--port", str(gcs), "--ray-client-server-port", str(client),
-         "--include-dashboard", "false", "--disable-usage-stats"],
-        capture_output=True, text=True, timeout=120, check=False, env=env,
-    )  # fmt: skip
+    # in the foreground (--block) in a session of its own: stopped by killing that session,
+    # not by `ray stop`, which would stop every Ray on the machine (other tests' too)
+    log = tmp_path / "ray_start.log"
+    with log.open("w") as f:
+        head = subprocess.Popen(
+            [RAY, "start", "--head", "--block", "--num-cpus", "2", "--node-ip-address",
+             "127.0.0.1", "--port", str(gcs), "--ray-client-server-port", str(client),
+             "--include-dashboard", "false", "--disable-usage-stats"],
+            stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+        )  # fmt: skip
     try:
-        assert start.returncode == 0, start.stderr[-2000:]
+        _wait_for_port(client, head, log)
         out = tmp_path / "out"
         res = subprocess.run(
             [*GEONAV, "study", study, "--out", out, "--address", f"ray://127.0.0.1:{client}"],
@@ -310,9 +326,23 @@ def test_a_study_runs_on_a_ray_cluster_at_its_address(small_map: Path, tmp_path:
         assert res.returncode == 0, res.stderr[-3000:]
         _tables_equal(out, reference)
         assert json.loads((out / "summary.json").read_text())["executor"].startswith("ray://")
+        # beside that cluster, a study with no --address starts its own Ray (not joining it)
+        own = tmp_path / "own"
+        res = subprocess.run([*GEONAV, "study", study, "--out", own], capture_output=True,
+                             text=True, timeout=600, check=False, env=env)  # fmt: skip
+        assert res.returncode == 0, res.stderr[-3000:]
+        _tables_equal(own, reference)
+        assert json.loads((own / "summary.json").read_text())["executor"] == "ray"
     finally:
-        subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120, check=False,
-                       env=env)  # fmt: skip
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+            head.wait(timeout=60)
+        time.sleep(2.0)  # the session's other processes
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(head.pid, signal.SIGKILL)
     # nothing listening there any more: one line (after Ray Client's retries, made short)
     quick = {**env, "RAY_CLIENT_INITIAL_CONNECTION_TIMEOUT_S": "1",
              "RAY_CLIENT_MAX_CONNECTION_TIMEOUT_S": "2"}  # fmt: skip
