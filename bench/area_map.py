@@ -49,6 +49,26 @@ def _size(folder: Path) -> int:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
 
+def _ratio(nav: dict) -> float | None:
+    rmse = [nav.get(k, {}).get("rmse_horizontal_m") for k in ("off_path", "on_path")]
+    return rmse[0] / rmse[1] if all(rmse) else None
+
+
+def window_query_us(map_dir: Path, n: int = 20000) -> float:
+    """Median time of one window query and the read of its codes, at random stations [us]."""
+    refmap = ReferenceMap.open(map_dir)
+    try:
+        st = refmap.grid.station_m
+        times = []
+        for s in np.random.default_rng(0).uniform(st.min(), st.max(), n):
+            t0 = time.perf_counter_ns()
+            refmap.codes(refmap.window(float(s), 4.0))
+            times.append(time.perf_counter_ns() - t0)
+    finally:
+        refmap.close()
+    return float(np.median(times)) / 1e3
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=ROOT / "bench_out" / "area")
@@ -71,6 +91,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--reuse", action="store_true", help="keep WORK/map (built and trained)")
     ap.add_argument("--max-frames", type=int, default=None, help="navigate only these")
+    ap.add_argument("--skip-flights", action="store_true", help="the map's figures only")
     args = ap.parse_args()
     if not args.ortho.is_file():
         raise SystemExit(f"{args.ortho}: missing (the shared data)")
@@ -116,7 +137,10 @@ def main() -> None:
         refmap.close()
     store = _size(map_dir)
     nav = {}
-    for name, path in (("on_path", on), ("off_path", off)):
+    windows = {"area_us": round(window_query_us(map_dir), 1)}
+    if args.encoder_file is not None and args.encoder_file.is_dir():  # the corridor map
+        windows["corridor_us"] = round(window_query_us(args.encoder_file), 1)
+    for name, path in () if args.skip_flights else (("on_path", on), ("off_path", off)):
         cfg = SimConfig(trajectory=TrajectoryConfig(cruise_speed_mps=5.0), seed=args.seed)
         f = simulate_flight(map_dir, work / f"flight_{name}", cfg, overwrite=True,
                             flight_path=path)  # fmt: skip
@@ -146,12 +170,10 @@ def main() -> None:
                 ),
                 "store_bytes": store,
                 "store_mb_per_km2": round(store / 1e6 / area_km2, 1),
+                "window_and_codes_median": windows,
                 "off_m": args.off,
                 "nav": nav,
-                "rmse_ratio_off_on": nav["off_path"]["rmse_horizontal_m"]
-                / nav["on_path"]["rmse_horizontal_m"]
-                if nav["on_path"]["rmse_horizontal_m"] and nav["off_path"]["rmse_horizontal_m"]
-                else None,
+                "rmse_ratio_off_on": _ratio(nav),
             },
             indent=2,
         )

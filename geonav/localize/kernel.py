@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -362,3 +363,58 @@ def null_peak_weight(
     """
     q, median = null_quantiles(codes, station_m, far_m, quantile, n, seed, per_view)
     return q + margin * (q - median)
+
+
+def null_by_search_size(
+    codes: npt.ArrayLike,
+    world_xy: npt.ArrayLike,
+    far_m: float,
+    quantile: float,
+    sizes: Sequence[int],
+    n: int = NULL_VIEWS,
+    seed: int = 0,
+    margin: float = 0.0,
+) -> dict[int, float]:
+    """The null of searches of each size: q + margin (q - median) per number of references.
+
+    A search of S consecutive references (a window, or a coarse search along an area map's
+    tracks) compares the live view with S references: the more it compares, the higher the
+    best of them at the wrong place. Per size, for up to `n` views (seeded), the largest
+    inner product with one run of S consecutive references at a random place, those at
+    least `far_m` away in the world (`null_quantiles` with ``per_view=S``, all sizes from
+    one product of the views' codes with the map's).
+
+    Args:
+        codes: Unit-norm reference codes (K, D), in the grid's order.
+        world_xy: Their world positions (K, 2) [m].
+        far_m: How far a reference must be to show other ground [m].
+        quantile: In (0, 1].
+        sizes: Search sizes [references]; each is clipped to K.
+        n: Most views sampled.
+        seed: Seed of the sample and of the searches' places.
+        margin: As `null_peak_weight`'s.
+    """
+    y = np.asarray(codes, dtype=np.float32)
+    xy = np.asarray(world_xy, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(y), min(n, len(y)), replace=False)
+    sizes = sorted({max(1, min(int(s), len(y))) for s in sizes})
+    starts = {s: rng.integers(0, len(y) - s + 1, len(idx)) for s in sizes}
+    best = {s: np.full(len(idx), -np.inf) for s in sizes}
+    for chunk in np.array_split(np.arange(len(idx)), max(1, len(idx) // 20)):
+        w = y[idx[chunk]] @ y.T  # (views, K)
+        d = xy[idx[chunk]][:, None, :] - xy[None, :, :]
+        w[np.einsum("vkc,vkc->vk", d, d) < far_m**2] = -np.inf
+        for s in sizes:
+            for row, v in enumerate(chunk):
+                a = starts[s][v]
+                best[s][v] = w[row, a : a + s].max()
+    out = {}
+    for s in sizes:
+        v = best[s][np.isfinite(best[s])]
+        if not v.size:
+            out[s] = math.nan
+            continue
+        q, med = float(np.quantile(v, quantile)), float(np.median(v))
+        out[s] = q + margin * (q - med)
+    return out

@@ -35,6 +35,7 @@ from geonav.localize.kernel import (
     localize_weights,
     nan_cov,
     nan_xy,
+    null_by_search_size,
     null_peak_weight,
     path_axes_R_world,
 )
@@ -76,6 +77,10 @@ class Localizer:
         )
         """The settings, scaled to the map (`LocalizerConfig.for_map`), with the map's
         null peak (`LocalizerConfig.null_quantile`) in `min_peak_weight`."""
+        self.search_nulls: dict[int, float] = {}
+        """On an area map, the peak a fix found by a search of up to N references must beat,
+        by N (`null_by_search_size`; at least `null_peak_weight`); empty elsewhere (a
+        corridor's null is taken against the whole map already)."""
         self.null_peak_weight = math.nan
         """The peak a fix must beat on this map (`LocalizerConfig.null_quantile` and
         `null_margin`, or the same quantile of its turned null where the map has one,
@@ -104,6 +109,8 @@ class Localizer:
                     refmap.root,
                     self.null_peak_weight,
                 )
+            if refmap.is_area:  # a wider search must beat the null of its own size
+                self.search_nulls = self._search_nulls(refmap, far, q)
             if math.isfinite(self.null_peak_weight):
                 self.config = replace(
                     self.config,
@@ -182,6 +189,26 @@ class Localizer:
             station_m: The station the window stands for, recorded as given [m].
         """
         return self._run(live_u8, window, t_ns, station_m, time.perf_counter_ns())
+
+    def _search_nulls(self, refmap: ReferenceMap, far_m: float, q: float) -> dict[int, float]:
+        """`search_nulls`: sizes a window times 4^j up to the whole map, never decreasing."""
+        k, n = self._window_size(refmap), len(refmap)
+        sizes = [k * 4**j for j in range(64) if k * 4 ** (j - 1) < n]
+        nulls = null_by_search_size(
+            refmap.codes(), refmap.null_positions, far_m, q, sizes, margin=self.config.null_margin
+        )
+        out, floor = {}, self.null_peak_weight
+        for size in sorted(nulls):
+            floor = max(floor, nulls[size]) if math.isfinite(nulls[size]) else floor
+            out[size] = floor
+        return out
+
+    def search_null(self, references: int) -> float:
+        """The peak a search of this many references must beat (`search_nulls`)."""
+        for size, null in self.search_nulls.items():
+            if references <= size:
+                return null
+        return self.null_peak_weight
 
     def _window_size(self, refmap: ReferenceMap) -> int:
         """References in a window of the map (its middle station's)."""
@@ -309,6 +336,10 @@ class Localizer:
                 Y, w, kf = kernel(start, stop, y)
         tc = time.perf_counter_ns()
         tm["codes"], tm["kernel"] = _ms(ta, tb), _ms(tb, tc)
+        if coarse is not None and self.search_nulls and kf.status is FixStatus.OK:
+            c0, c1 = base["search_window"]
+            if not w[kf.best] > self.search_null(c1 - c0):  # the best of many, elsewhere
+                kf = replace(kf, status=FixStatus.LOW_PEAK)
 
         hf: HeadingFix | None = None
         usable = kf.best >= 0 and kf.status is not FixStatus.DEGENERATE_COV

@@ -11,7 +11,11 @@ import pytest
 
 from geonav.errors import InputError
 from geonav.geo.ortho import write_geotiff
+from geonav.imaging.camera import NadirCamera
+from geonav.localize.fixes import FixStatus
 from geonav.localize.kernel import null_quantiles
+from geonav.localize.localizer import Localizer
+from geonav.map_train import train_map
 from geonav.refmap.area import long_axis_deg, read_area, serpentine
 from geonav.refmap.grid import GridConfig
 from geonav.refmap.store import ReferenceMap, build_map
@@ -168,3 +172,40 @@ def test_build_map_refuses_a_path_and_an_area_together(ortho: Path, tmp_path: Pa
     path.write_text("x,y\n580055,6696940\n580095,6696940\n")
     with pytest.raises(InputError, match="one of them"):
         build_map(ortho, path, tmp_path / "m", area_file=path, grid_config=GridConfig())
+
+
+def test_a_wide_search_of_an_area_must_beat_the_null_of_its_size(
+    ortho: Path, tmp_path: Path
+) -> None:
+    x0, y0 = 580000.0, 6697000.0
+    area = tmp_path / "area.csv"
+    area.write_text(f"x,y\n{x0 + 50},{y0 - 70}\n{x0 + 80},{y0 - 70}\n{x0 + 80},{y0 - 50}\n"
+                    f"{x0 + 50},{y0 - 50}\n")  # fmt: skip
+    grid = GridConfig(spacing_m=0.5, lateral_m=2.0, heading_deg=0.0)
+    root = build_map(ortho, None, tmp_path / "m", area_file=area, grid_config=grid,
+                     camera=NadirCamera(hfov_deg=60.0))  # fmt: skip
+    train_map(root, encoder_kind="pca", calibration_views=0)
+    m = ReferenceMap.open(root)
+    try:
+        loc = Localizer(m)
+        sizes = list(loc.search_nulls)
+        mid = m.window(float(m.grid.station_m[len(m) // 2]), loc.config.window_half_m)
+        window = mid.stop - mid.start  # a window's references: the first size
+        assert sizes[0] == window and sizes[-1] >= len(m) and len(sizes) >= 2
+        nulls = list(loc.search_nulls.values())
+        assert nulls[0] >= loc.null_peak_weight and nulls == sorted(nulls)  # never lower
+        assert loc.search_null(window + 1) == loc.search_nulls[sizes[1]]
+        # a view of the map's own ground found by a search of the whole map
+        k = len(m) // 3
+        view = m.view(k)
+        wide = loc.localize(view, float(m.grid.station_m[k]), search_half_m=1e4)
+        assert wide.status is FixStatus.OK and wide.search_window == (0, len(m))
+        assert np.hypot(*(wide.world_xy - m.grid.world_xyyaw[k, :2])) < 0.5
+        # the same peak under a search null above it: refused, while a window still takes it
+        loc.search_nulls = dict.fromkeys(sizes, float(wide.top_weight[0]) + 1e-6)
+        assert loc.localize(view, float(m.grid.station_m[k]), search_half_m=1e4).status is (
+            FixStatus.LOW_PEAK
+        )
+        assert loc.localize(view, float(m.grid.station_m[k])).status is FixStatus.OK
+    finally:
+        m.close()
