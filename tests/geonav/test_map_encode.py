@@ -90,8 +90,10 @@ def test_encoder_from_refuses_what_is_not_an_encoder(tmp_path: Path) -> None:
     one_line_exit_2(res, str(bare), "has no encoder")
     pca = tmp_path / "other"
     train_map(_map(tmp_path, "other"), encoder_kind="pca", calibration_views=0)
-    quick = {"RAY_CLIENT_INITIAL_CONNECTION_TIMEOUT_S": "1",
-             "RAY_CLIENT_MAX_CONNECTION_TIMEOUT_S": "2"}  # Ray Client's retries, made short
+    quick = {
+        "RAY_CLIENT_INITIAL_CONNECTION_TIMEOUT_S": "1",
+        "RAY_CLIENT_MAX_CONNECTION_TIMEOUT_S": "2",
+    }  # Ray Client's retries, made short
     res = subprocess.run(
         [*GEONAV, "map", "train", str(bare), "--encoder-file", str(pca), "--address",
          f"ray://127.0.0.1:{_port()}", "--calibration-views", "0", "--quiet"],
