@@ -333,6 +333,18 @@ def test_a_study_runs_on_a_ray_cluster_at_its_address(small_map: Path, tmp_path:
         assert res.returncode == 0, res.stderr[-3000:]
         _tables_equal(own, reference)
         assert json.loads((own / "summary.json").read_text())["executor"] == "ray"
+        # a map encoded tile by tile on the cluster: the same store as the one made here
+        again = build_map(small_map.parent / "w.tif", small_map.parent / "path.csv",
+                          tmp_path / "again", grid_config=GridConfig(0.5, 4.0))  # fmt: skip
+        res = subprocess.run(
+            [*GEONAV, "map", "train", again, "--encoder-file", small_map, "--address",
+             f"ray://127.0.0.1:{client}", "--calibration-views", "0", "--quiet"],
+            capture_output=True, text=True, timeout=600, check=False, env=env,
+        )  # fmt: skip
+        assert res.returncode == 0, res.stderr[-3000:]
+        made, tiled = (json.loads((m / "manifest.json").read_text()) for m in (small_map, again))
+        assert tiled["encoder"]["encoded_in_tiles"]
+        assert tiled["parts"]["codes.npy"] == made["parts"]["codes.npy"]
     finally:
         os.killpg(head.pid, signal.SIGTERM)
         try:
