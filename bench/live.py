@@ -18,7 +18,8 @@ navigated twice on this machine, one run after the other:
   against the ground truth at their own times beside the logged run's RMSE.
 
 Run: `.venv/bin/python bench/live.py [--map M --flight F] [--source playback|mavlink]
-[--frame-delay-ms MS] [--max-frames N]`. Prints one JSON object.
+[--frame-delay-ms MS] [--imu-message highres_imu|scaled_imu] [--max-frames N]`. Prints one
+JSON object.
 """
 
 from __future__ import annotations
@@ -98,6 +99,12 @@ def main() -> None:
     ap.add_argument("--flight", type=Path, default=ROOT / "demo_out" / "flights" / "noon")
     ap.add_argument("--source", choices=("playback", "mavlink"), default="playback")
     ap.add_argument("--frame-delay-ms", type=float, default=0.0)
+    ap.add_argument(
+        "--imu-message",
+        choices=("highres_imu", "scaled_imu"),
+        default="highres_imu",
+        help="what --source mavlink serves the IMU as",
+    )
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--out-rate", type=float, default=10.0)
     args = ap.parse_args()
@@ -128,12 +135,17 @@ def main() -> None:
             server = threading.Thread(
                 target=serve_flight,
                 args=(args.flight, f"udpout:127.0.0.1:{port_in}", frames),
-                kwargs={"frame_delay_s": args.frame_delay_ms * 1e-3, "n_frames": args.max_frames},
+                kwargs={
+                    "frame_delay_s": args.frame_delay_ms * 1e-3,
+                    "n_frames": args.max_frames,
+                    "imu_message": args.imu_message,
+                },
                 daemon=True,
             )
             threading.Timer(2.0, server.start).start()  # after the link is open
             nav_live(args.map, args.flight, work / "live", mavlink_in=f"udpin:127.0.0.1:{port_in}",
-                     frames=str(frames), mavlink_out=out, out_rate_hz=args.out_rate)  # fmt: skip
+                     frames=str(frames), mavlink_out=out, out_rate_hz=args.out_rate,
+                     end_after_silence_s=2.0)  # fmt: skip
         live_s = time.perf_counter() - t
         time.sleep(0.5)
         done.set()
@@ -157,6 +169,7 @@ def main() -> None:
             "map": str(args.map),
             "flight": str(args.flight),
             "source": args.source,
+            "imu_message": args.imu_message if args.source == "mavlink" else None,
             "frame_delay_ms": args.frame_delay_ms,
             "out_rate_hz": args.out_rate,
             "logged": logged,

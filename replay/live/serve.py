@@ -1,8 +1,10 @@
 """A logged flight served as an autopilot and a camera would: MAVLink IMU and frames.
 
 `serve_flight` sends the flight's IMU as ``HIGHRES_IMU`` (the body frame FRD, with the
-barometer's altitude as ``pressure_alt`` on the samples where it has one) and a
-``SYSTEM_TIME`` every second over a pymavlink connection, and writes its camera frames
+barometer's altitude as ``pressure_alt`` on the samples where it has one), or as
+``SCALED_IMU`` (mG and mrad/s integers, milliseconds) with the barometer as
+``SCALED_PRESSURE`` (its ISA pressure, hPa), and a ``SYSTEM_TIME`` every second over a
+pymavlink connection, and writes its camera frames
 into a folder when their time comes (`frame_delay_s` after exposure), each written to a
 temporary name first and renamed, named by its exposure time: on the IMU's clock, or in
 UNIX time (`unix_names`, which ``SYSTEM_TIME`` maps back). What `geonav nav --live
@@ -17,11 +19,13 @@ import os
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
 from replay.flight.reader import Flight
+from replay.live.mavlink_in import G0_MPS2
 from replay.live.messages import FLU_R_FRD
 from replay.live.outputs import open_connection
 
@@ -38,8 +42,14 @@ def serve_flight(
     unix_names: bool = False,
     stop: threading.Event | None = None,
     n_frames: int | None = None,
+    imu_message: str = "highres_imu",
 ) -> int:
-    """Serve the flight until it ends (or `stop`); the number of IMU messages sent."""
+    """Serve the flight until it ends (or `stop`); the number of IMU messages sent.
+
+    `imu_message`: ``highres_imu`` or ``scaled_imu`` (with ``SCALED_PRESSURE``).
+    """
+    if imu_message not in ("highres_imu", "scaled_imu"):
+        raise ValueError(f"imu_message must be highres_imu or scaled_imu, got {imu_message!r}")
     flight = Flight.open(flight_dir)
     imu = flight.read_imu()
     alt = flight.read_altitude()
@@ -91,6 +101,10 @@ def serve_flight(
             next_time += 1_000_000_000
         baro = alt_at.get(i)
         g, a = gyro[i], accel[i]
+        if imu_message == "scaled_imu":
+            _send_scaled(link, t, a, g, baro)
+            sent += 1
+            continue
         link.mav.highres_imu_send(
             t // 1000, a[0], a[1], a[2], g[0], g[1], g[2], 0.0, 0.0, 0.0, 0.0, 0.0,
             baro if baro is not None else 0.0, 20.0, 0x3F | ((1 << 12) if baro is not None else 0),
@@ -100,3 +114,18 @@ def serve_flight(
         write_frames(math.inf)  # the frames after the IMU's last sample
     link.close()
     return sent
+
+
+def _send_scaled(link: Any, t_ns: int, accel: Any, gyro: Any, baro_m: float | None) -> None:
+    """One IMU sample as SCALED_IMU, and the barometer's as SCALED_PRESSURE when it has one."""
+    ms = t_ns // 1_000_000
+
+    def int16(v: float) -> int:
+        return int(np.clip(round(v), -32767, 32767))
+
+    mg = [int16(1000.0 * v / G0_MPS2) for v in accel]
+    mrad = [int16(1000.0 * v) for v in gyro]
+    link.mav.scaled_imu_send(ms, *mg, *mrad, 0, 0, 0)
+    if baro_m is not None:  # the ISA pressure at that altitude, inverted as mavlink_in reads it
+        pressure_pa = 101325.0 * (1.0 - baro_m / 44330.8) ** (1.0 / 0.190263)
+        link.mav.scaled_pressure_send(ms, pressure_pa / 100.0, 0.0, 2000)

@@ -183,15 +183,21 @@ def _check_states(
     return rmse
 
 
-def test_a_played_flight_goes_out_as_odometry_and_delayed_frames_cost_nothing(
-    world: tuple[Path, Path], tmp_path: Path
-) -> None:
+@pytest.fixture(scope="module")
+def logged(world: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> float:
+    """The flight's RMSE from `geonav nav` (logged, online): what a live run must match."""
     m, flight = world
-    ref = tmp_path / "ref"
+    ref = tmp_path_factory.mktemp("logged") / "ref"
     res = subprocess.run([*GEONAV, "nav", "--map", m, "--flight", flight, "--out", ref],
                          capture_output=True, text=True, check=False)  # fmt: skip
     assert res.returncode == 0, res.stderr
-    logged = json.loads((ref / "metrics.json").read_text())["rmse_horizontal_m"]
+    return float(json.loads((ref / "metrics.json").read_text())["rmse_horizontal_m"])
+
+
+def test_a_played_flight_goes_out_as_odometry_and_delayed_frames_cost_nothing(
+    world: tuple[Path, Path], logged: float, tmp_path: Path
+) -> None:
+    m, flight = world
     rmse = {}
     for delay_ms in (0, 150):
         port = _free_port()
@@ -325,6 +331,52 @@ def test_mavlink_imu_and_a_frames_folder_in_gps_input_out(
     assert len(frames) == n_cam and stats["frames_dropped"] == sum(
         f["image"] == "dropped" for f in frames
     )
+
+
+def test_scaled_imu_and_scaled_pressure_in(
+    world: tuple[Path, Path], logged: float, tmp_path: Path
+) -> None:
+    # an autopilot that sends SCALED_IMU (mG, mrad/s, ms) and SCALED_PRESSURE (hPa) only
+    m, flight = world
+    port_in, port_out = _free_port(), _free_port()
+    rx = Receiver(port_out)
+    rx.start()
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [*GEONAV, "nav", "--live", "--map", m, "--flight", flight, "--out", run,
+         "--mavlink-in", f"udpin:127.0.0.1:{port_in}", "--frames", frames,
+         "--end-after-silence", "2", "--mavlink-out", f"udpout:127.0.0.1:{port_out}"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    time.sleep(3.0)  # its imports
+    sent = serve_flight(flight, f"udpout:127.0.0.1:{port_in}", frames, rate=1.0,
+                        imu_message="scaled_imu")  # fmt: skip
+    _, err = proc.communicate(timeout=120)
+    rx.done.set()
+    rx.join()
+    assert proc.returncode == 0, err[-3000:]
+    assert sent > 1000
+    gps = [g for g in rx.of("GPS_INPUT") if g["fix_type"] == 3]
+    assert len(gps) > 100
+    refmap = ReferenceMap.open(m)
+    try:
+        xy = np.array(
+            [refmap.ortho.world.world_from_lonlat(g["lon"] * 1e-7, g["lat"] * 1e-7)[0]
+             for g in gps]
+        )  # fmt: skip
+    finally:
+        refmap.close()
+    t = np.array([g["time_usec"] * 1000 for g in gps], dtype=np.int64)
+    sigma = np.array([g["horiz_accuracy"] for g in gps])
+    # integers of 1 mG and 1 mrad/s: the accuracy of the logged run still
+    rmse = _check_states(t, xy, sigma, flight, run, 10.0)
+    assert rmse <= 1.3 * logged + 0.02, (rmse, logged)
+    # the altitude from SCALED_PRESSURE's ISA pressure
+    gt = Flight.open(flight).read_ground_truth()
+    z = np.interp(t, gt.t_ns, gt.world_t_body[:, 2])
+    assert np.sqrt(np.mean((np.array([g["alt"] for g in gps]) - z) ** 2)) < 0.5
 
 
 def test_bad_live_inputs_get_one_line(world: tuple[Path, Path], tmp_path: Path) -> None:
