@@ -267,34 +267,28 @@ def test_a_played_flight_goes_out_as_odometry_and_delayed_frames_cost_nothing(
     assert rmse[150] <= 1.2 * rmse[0] + 0.02, rmse
 
 
-def test_mavlink_imu_and_a_frames_folder_in_gps_input_out(
-    world: tuple[Path, Path], tmp_path: Path
-) -> None:
+def _served_run(
+    world: tuple[Path, Path], run: Path, extra: list[Any], **serve: Any
+) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray, np.ndarray]:
+    """`geonav nav --live --mavlink-in` into `run` on the flight served (`serve_flight`),
+    GPS_INPUT out: its 3-D fixes, their times [ns], world xy [m] and horizontal sigmas."""
     m, flight = world
     port_in, port_out = _free_port(), _free_port()
-    # a ground station's viewer (a gRPC server) the run streams to as it flies
-    station = rr.RecordingStream("station")  # the server lives as long as its stream
-    viewer = rr.serve_grpc(grpc_port=_free_port(), recording=station)
     rx = Receiver(port_out)
     rx.start()
-    frames = tmp_path / "frames"
+    frames = run.parent / f"{run.name}_frames"
     frames.mkdir()
-    run = tmp_path / "run"
     proc = subprocess.Popen(
         [*GEONAV, "nav", "--live", "--map", m, "--flight", flight, "--out", run,
          "--mavlink-in", f"udpin:127.0.0.1:{port_in}", "--frames", frames,
-         "--end-after-silence", "2",
-         "--mavlink-out", f"udpout:127.0.0.1:{port_out}", "--rrd", viewer],
+         "--end-after-silence", "2", "--mavlink-out", f"udpout:127.0.0.1:{port_out}", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     time.sleep(3.0)  # its imports
-    # frames named in UNIX time, 100 ms late: SYSTEM_TIME maps them onto the IMU's clock
-    sent = serve_flight(flight, f"udpout:127.0.0.1:{port_in}", frames, rate=1.0,
-                        frame_delay_s=0.1, unix_names=True)  # fmt: skip
+    sent = serve_flight(flight, f"udpout:127.0.0.1:{port_in}", frames, rate=1.0, **serve)
     _, err = proc.communicate(timeout=120)
     rx.done.set()
     rx.join()
-    station.disconnect()
     assert proc.returncode == 0, err[-3000:]
     assert sent > 1000
     gps = [g for g in rx.of("GPS_INPUT") if g["fix_type"] == 3]
@@ -309,6 +303,23 @@ def test_mavlink_imu_and_a_frames_folder_in_gps_input_out(
         refmap.close()
     t = np.array([g["time_usec"] * 1000 for g in gps], dtype=np.int64)
     sigma = np.array([g["horiz_accuracy"] for g in gps])
+    return gps, t, xy, sigma
+
+
+def test_mavlink_imu_and_a_frames_folder_in_gps_input_out(
+    world: tuple[Path, Path], tmp_path: Path
+) -> None:
+    _, flight = world
+    # a ground station's viewer (a gRPC server) the run streams to as it flies
+    station = rr.RecordingStream("station")  # the server lives as long as its stream
+    viewer = rr.serve_grpc(grpc_port=_free_port(), recording=station)
+    # frames named in UNIX time, 100 ms late: SYSTEM_TIME maps them onto the IMU's clock
+    run = tmp_path / "run"
+    try:
+        gps, t, xy, sigma = _served_run(world, run, ["--rrd", viewer], frame_delay_s=0.1,
+                                        unix_names=True)  # fmt: skip
+    finally:
+        station.disconnect()
     rmse = _check_states(t, xy, sigma, flight, run, 10.0, 0.1)
     assert rmse < 0.5
     assert {g["satellites_visible"] for g in gps} == {0}
@@ -337,39 +348,9 @@ def test_scaled_imu_and_scaled_pressure_in(
     world: tuple[Path, Path], logged: float, tmp_path: Path
 ) -> None:
     # an autopilot that sends SCALED_IMU (mG, mrad/s, ms) and SCALED_PRESSURE (hPa) only
-    m, flight = world
-    port_in, port_out = _free_port(), _free_port()
-    rx = Receiver(port_out)
-    rx.start()
-    frames = tmp_path / "frames"
-    frames.mkdir()
+    _, flight = world
     run = tmp_path / "run"
-    proc = subprocess.Popen(
-        [*GEONAV, "nav", "--live", "--map", m, "--flight", flight, "--out", run,
-         "--mavlink-in", f"udpin:127.0.0.1:{port_in}", "--frames", frames,
-         "--end-after-silence", "2", "--mavlink-out", f"udpout:127.0.0.1:{port_out}"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    time.sleep(3.0)  # its imports
-    sent = serve_flight(flight, f"udpout:127.0.0.1:{port_in}", frames, rate=1.0,
-                        imu_message="scaled_imu")  # fmt: skip
-    _, err = proc.communicate(timeout=120)
-    rx.done.set()
-    rx.join()
-    assert proc.returncode == 0, err[-3000:]
-    assert sent > 1000
-    gps = [g for g in rx.of("GPS_INPUT") if g["fix_type"] == 3]
-    assert len(gps) > 100
-    refmap = ReferenceMap.open(m)
-    try:
-        xy = np.array(
-            [refmap.ortho.world.world_from_lonlat(g["lon"] * 1e-7, g["lat"] * 1e-7)[0]
-             for g in gps]
-        )  # fmt: skip
-    finally:
-        refmap.close()
-    t = np.array([g["time_usec"] * 1000 for g in gps], dtype=np.int64)
-    sigma = np.array([g["horiz_accuracy"] for g in gps])
+    gps, t, xy, sigma = _served_run(world, run, [], imu_message="scaled_imu")
     # integers of 1 mG and 1 mrad/s: the accuracy of the logged run still
     rmse = _check_states(t, xy, sigma, flight, run, 10.0)
     assert rmse <= 1.3 * logged + 0.02, (rmse, logged)
