@@ -134,6 +134,9 @@ def main() -> int:
                 "best_match_offset_east_north_m": [round(float(v), 2) for v in d],
                 "heading_minus_gimbal_yaw_deg": round(dyaw, 1),
                 "image_turn_deg": turn,
+                "view_offset_forward_left_m": [
+                    round(float(p.get(f"view_offset_{a}_m", 0.0)), 2) for a in ("forward", "left")
+                ],
                 "peak": round(float(fix.top_weight[0]), 3),
                 "accepted": fix.accepted,
             }

@@ -213,19 +213,27 @@ class ReferenceWarp:
         self._shape = (len(nodes_v), len(nodes_u))
         self._w_u = _linear_weights(ref.width_px, nodes_u).T.copy()  # (nodes, W)
         self._w_v = _linear_weights(ref.height_px, nodes_v)  # (H, nodes)
-        self._last: tuple[tuple[float, float, float], tuple[Maps, Maps]] | None = None
+        self._last: tuple[tuple[float, ...], tuple[Maps, Maps]] | None = None
         # The live image halved (`cv2.pyrDown`) to about the reference's resolution before
         # the remap (a bilinear remap that skips pixels aliases): the nearest power of two.
         ratio = float(live.intrinsics[0]) / ref.fx_px
         self.prefilter_levels = max(0, round(math.log2(max(ratio, 1e-9))))
         """How many times the live image is halved before the remap."""
-        self._scaled: tuple[tuple[float, float, float], tuple[Maps, Maps]] | None = None
+        self._scaled: tuple[tuple[float, ...], tuple[Maps, Maps]] | None = None
 
-    def maps(self, altitude_m: float, pitch: float = 0.0, roll: float = 0.0) -> tuple[Maps, Maps]:
+    def maps(
+        self,
+        altitude_m: float,
+        pitch: float = 0.0,
+        roll: float = 0.0,
+        offset_m: tuple[float, float] = (0.0, 0.0),
+    ) -> tuple[Maps, Maps]:
         """map_x, map_y (H, W) float32 into the live image, for the body's altitude and tilt.
 
         Both views from the body at `altitude_m` above the ground with the same heading;
-        the live camera under the body's `pitch` and `roll` (a gimbal's: none).
+        the live camera under the body's `pitch` and `roll` (a gimbal's: none). `offset_m`
+        moves the reference view's ground by (forward, left) metres in the level body
+        frame: the view of a reference camera that far from the body's nadir.
 
         Raises:
             ValueError: The live camera does not see all of the reference view's ground
@@ -236,13 +244,14 @@ class ReferenceWarp:
         live, ref = self.live, self.ref
         if live.mount == "gimbal":
             pitch = roll = 0.0
-        key = (float(altitude_m), float(pitch), float(roll))
+        key = (float(altitude_m), float(pitch), float(roll), float(offset_m[0]), float(offset_m[1]))
         if self._last is not None and self._last[0] == key:
             return self._last[1]
         body = np.array([0.0, 0.0, altitude_m])
         cam_T_world = np.linalg.inv(live.world_T_cam(body, 0.0, pitch, roll))
         r, t = cam_T_world[:3, :3], cam_T_world[:3, 3]
-        cam = (altitude_m * self._ground_1m) @ r[:, :2].T + t
+        ground = altitude_m * self._ground_1m + np.asarray(offset_m, dtype=np.float64)
+        cam = ground @ r[:, :2].T + t
         if np.any(cam[:, 2] <= 1e-6 * altitude_m):
             raise ValueError(
                 f"the live camera ({live.width_px}x{live.height_px}) looks away from part of "
@@ -275,15 +284,19 @@ class ReferenceWarp:
         altitude_m: float,
         pitch: float = 0.0,
         roll: float = 0.0,
+        offset_m: tuple[float, float] = (0.0, 0.0),
     ) -> npt.NDArray[np.uint8] | npt.NDArray[np.float32]:
-        """A live image as the reference camera would have seen the same ground (one remap)."""
+        """A live image as the reference camera would have seen the same ground (one remap).
+
+        `offset_m` as in `maps`.
+        """
         live = self.live
         if image.shape[:2] != (live.height_px, live.width_px):
             raise ValueError(
                 f"image is {image.shape[1]}x{image.shape[0]}, the live camera "
                 f"{live.width_px}x{live.height_px}"
             )
-        map_x, map_y = self.maps(altitude_m, pitch, roll)
+        map_x, map_y = self.maps(altitude_m, pitch, roll, offset_m)
         n = self.prefilter_levels
         if n > 0:
             key = self._last[0] if self._last is not None else None

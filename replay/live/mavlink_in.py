@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -170,12 +171,13 @@ class MavlinkSource:
         last_t: int | None = None
         tries: dict[str, int] = {}
         while not stop.is_set():
-            for p in sorted(self.folder.iterdir()):
-                if (
-                    p.name in seen
-                    or p.name.startswith(".")
-                    or p.suffix.lower() not in IMAGE_SUFFIXES
-                ):
+            # only the names not seen yet become paths (the folder grows by a frame a tick)
+            for name in sorted(set(os.listdir(self.folder)) - seen):
+                p = self.folder / name
+                if name.startswith("."):  # still being written
+                    continue
+                if p.suffix.lower() not in IMAGE_SUFFIXES:
+                    seen.add(name)
                     continue
                 try:
                     t_name = int(p.stem)

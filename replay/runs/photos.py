@@ -135,21 +135,31 @@ def localize_photos(
                 row["status"] = "not_nadir"
                 continue
             gnss_xy = world.world_from_lonlat(lon, lat)[0]
-            station = float(path.project(gnss_xy)[0][0])
-            margin = 3.0 * prior_sigma_m
-            if outside_corridor_m(path, gnss_xy, lateral_m) > prior_sigma_m:
-                row["status"] = "outside_map"
-                continue
+            yaw0 = math.radians(90.0 - gimbal_yaw) if math.isfinite(gimbal_yaw) else math.nan
+            views: list[tuple[tuple[float, float], float]] = [
+                ((0.0, 0.0), float(path.project(gnss_xy)[0][0]))
+            ]
+            off_corridor = outside_corridor_m(path, gnss_xy, lateral_m) > prior_sigma_m
+            if off_corridor:
+                if not math.isfinite(yaw0):
+                    row["status"] = "outside_map"
+                    continue
+                views = view_offsets_m(path, gnss_xy, lateral_m, yaw0, 3.0 * prior_sigma_m)
             frame = flight.frame(k)
             assert frame.image_gray_u8 is not None  # noqa: S101  (strict open: no bad frames)
             found = _best_turn(
-                loc, warps, frame.image_gray_u8, h, path, station, gimbal_yaw, margin, int(t)
-            )
+                loc, warps, frame.image_gray_u8, h, path, views, gimbal_yaw,
+                3.0 * prior_sigma_m, int(t),
+            )  # fmt: skip
             if found is None:
-                row["status"] = "not_covered"
+                # an offset view that no turn covers: the photo does not reach the map
+                row["status"] = "outside_map" if off_corridor else "not_covered"
                 continue
-            turn, fix = found
+            turn, offset, fix = found
             row["image_turn_deg"] = turn
+            if any(offset):
+                row["view_offset_forward_m"], row["view_offset_left_m"] = offset
+                fix = photo_fix_from_offset_view(fix, offset, yaw0)
             fixes.append(fix)
             row["status"] = fix.status.value
             if fix.accepted:
@@ -197,6 +207,76 @@ def outside_corridor_m(path: PathPolyline, world_xy: FloatArray, lateral_m: floa
     return math.hypot(along, max(cross - lateral_m, 0.0))
 
 
+def view_offsets_m(
+    path: PathPolyline,
+    world_xy: FloatArray,
+    lateral_m: float,
+    yaw_rad: float,
+    inset_m: float,
+    step_m: float = 1.0,
+) -> list[tuple[tuple[float, float], float]]:
+    """Views of the map for a photo taken outside its corridor: ((forward, left) [m], station).
+
+    The photo's footprint is larger than the reference camera's, so a photo taken past
+    the map's end or beside it may still see the map. Each view is the offset, in the level
+    body frame at `yaw_rad`, from the photo's point `world_xy` to a point of the corridor,
+    and that point's station: first the point `inset_m` inside the map's ends (the prior's
+    window then lies on the map), then `step_m` nearer each, the nearest point of the
+    corridor last. `ReferenceWarp` refuses the views the photo does not cover; the first
+    it covers is used (`_best_turn`).
+    """
+    xy = np.asarray(world_xy, dtype=np.float64).reshape(2)
+    length = path.length_m
+    nearest_s = float(np.clip(path.project(xy)[0][0], 0.0, length))
+    inset_s = float(np.clip(nearest_s, min(inset_m, length / 2), max(length - inset_m, length / 2)))
+    n = max(1, math.ceil(abs(nearest_s - inset_s) / step_m))
+    views = []
+    for s in np.linspace(inset_s, nearest_s, n + 1 if nearest_s != inset_s else 1):
+        on_path = path.point_at(float(s))[0]
+        tangent = float(path.tangent_yaw_at(float(s))[0])
+        normal = np.array([-math.sin(tangent), math.cos(tangent)])
+        cross = float(np.clip((xy - on_path) @ normal, -lateral_m, lateral_m))
+        body = _rot(yaw_rad).T @ (on_path + cross * normal - xy)
+        views.append(((float(body[0]), float(body[1])), float(s)))
+    return views
+
+
+OFFSET_SCALE_SIGMA = 0.05
+"""Relative uncertainty of an offset view's distance from the photo's nadir [-]: the
+height above take-off is not the height above the ground (DJI's relative altitude; the
+ground not level)."""
+
+
+def photo_fix_from_offset_view(
+    fix: LocalizerFix, offset_m: tuple[float, float], yaw_prior_rad: float
+) -> LocalizerFix:
+    """The photo's own fix from the fix of its view `offset_m` from its nadir.
+
+    The offset is turned by the fix's heading (the prior's where it has none) and taken
+    off; its uncertainty joins the covariance: the heading's sigma across it and
+    `OFFSET_SCALE_SIGMA` along it.
+    """
+    if not fix.accepted:
+        return fix
+    yaw = fix.yaw_rad if fix.has_heading else yaw_prior_rad
+    d = _rot(yaw) @ np.array(offset_m, dtype=np.float64)
+    n = float(np.hypot(*d))
+    u = d / n if n > 0 else np.zeros(2)
+    across = np.array([-u[1], u[0]])
+    std_yaw = fix.std_yaw_rad if math.isfinite(fix.std_yaw_rad) else math.radians(5.0)
+    cov = (
+        np.asarray(fix.cov_xy_m2, dtype=np.float64)
+        + (OFFSET_SCALE_SIGMA * n) ** 2 * np.outer(u, u)
+        + (std_yaw * n) ** 2 * np.outer(across, across)
+    )
+    return replace(fix, world_xy=np.asarray(fix.world_xy, dtype=np.float64) - d, cov_xy_m2=cov)
+
+
+def _rot(yaw_rad: float) -> FloatArray:
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, -s], [s, c]])
+
+
 def _turned(live: LiveCamera, turn_deg: float) -> LiveCamera:
     """The camera turned about the body's z axis: its image up at `turn_deg` CCW from forward."""
     c, s = math.cos(math.radians(turn_deg)), math.sin(math.radians(turn_deg))
@@ -211,38 +291,42 @@ def _best_turn(
     image_u8: Any,
     altitude_m: float,
     path: PathPolyline,
-    station_m: float,
+    views: list[tuple[tuple[float, float], float]],
     gimbal_yaw_deg: float,
     search_half_m: float,
     t_ns: int,
-) -> tuple[float, LocalizerFix] | None:
-    """(turn [deg], fix): the photo localized under each quarter turn; the highest peak wins.
+) -> tuple[float, tuple[float, float], LocalizerFix] | None:
+    """(turn [deg], view offset [m], fix): the photo under each quarter turn; the best wins.
 
     A photo's image may be stored turned from what its gimbal yaw says (an EXIF
     orientation dropped by a converter, a gimbal yaw that is the airframe's tail). Each
     turn warps the image as if the camera were turned by it about the body's z axis
     (CCW); the heading prior stays the gimbal yaw, so the fix's heading is that of the
     turned image's up direction and the photo's own up is at the fix's heading plus the
-    turn. None: no turn covers the map's view.
+    turn. `views`: ((forward, left) offset from the photo's nadir, station) in order of
+    preference (`view_offsets_m`); each turn takes the first its warp covers. None: no
+    turn covers any view.
     """
     yaw0 = math.radians(90.0 - gimbal_yaw_deg) if math.isfinite(gimbal_yaw_deg) else None
-    station = float(np.clip(station_m, 0.0, path.length_m))
-    tangent = float(path.tangent_yaw_at(station)[0])
-    best: tuple[float, float, LocalizerFix] | None = None
+    best: tuple[float, float, tuple[float, float], LocalizerFix] | None = None
     for turn, warp in warps.items():
-        try:
-            warped = warp(image_u8, altitude_m)
-        except ValueError:
-            continue
-        offset = 0.0 if yaw0 is None else wrap_angle(yaw0 - tangent)
-        fix = loc.localize(
-            warped, station, t_ns, search_half_m=search_half_m, yaw_offset_rad=offset,
-            altitude_m=altitude_m,
-        )  # fmt: skip
-        peak = float(fix.top_weight[0]) if len(fix.top_weight) else -math.inf
-        if best is None or peak > best[0]:
-            best = (peak, turn, fix)
-    return None if best is None else (best[1], best[2])
+        for offset_m, station_m in views:
+            try:
+                warped = warp(image_u8, altitude_m, offset_m=offset_m)
+            except ValueError:
+                continue
+            station = float(np.clip(station_m, 0.0, path.length_m))
+            tangent = float(path.tangent_yaw_at(station)[0])
+            yaw_offset = 0.0 if yaw0 is None else wrap_angle(yaw0 - tangent)
+            fix = loc.localize(
+                warped, station, t_ns, search_half_m=search_half_m, yaw_offset_rad=yaw_offset,
+                altitude_m=altitude_m,
+            )  # fmt: skip
+            peak = float(fix.top_weight[0]) if len(fix.top_weight) else -math.inf
+            if best is None or peak > best[0]:
+                best = (peak, turn, offset_m, fix)
+            break
+    return None if best is None else (best[1], best[2], best[3])
 
 
 def _fill(

@@ -98,3 +98,33 @@ def test_markers_land_where_the_lens_puts_them_and_warp_back_onto_the_reference_
     assert in_ref.sum() >= 10
     for uv in ref_px[in_ref]:
         assert np.hypot(*(centroid(np.asarray(warped), uv, 4) - centroid(ref, uv, 4))) < 0.5
+
+
+@pytest.mark.parametrize("offset_m", [(8.0, -6.0), (-5.0, 9.0)])
+def test_an_offset_reference_view_is_the_reference_render_at_the_offset_ground(
+    markers: Path, offset_m: tuple[float, float]
+) -> None:
+    """A view taken `offset_m` (forward, left) from the nadir of a tilted fixed camera is
+    the reference camera's own render with the body moved by that offset, turned by its
+    heading (`ReferenceWarp.maps(offset_m=...)`)."""
+    k, d = LENSES["radial-tangential"]
+    cam = LiveCamera(1280, 720, k, "radial-tangential", d, mount="fixed")
+    x, y, yaw, alt = 2.5, -3.0, math.radians(35.0), 40.0
+    pitch, roll = math.radians(-8.0), math.radians(6.0)
+    c, s = math.cos(yaw), math.sin(yaw)
+    shifted = (x + c * offset_m[0] - s * offset_m[1], y + s * offset_m[0] + c * offset_m[1])
+    with Orthophoto.open(markers) as ortho:
+        view = LiveRenderer(ortho, cam, alt).render((x, y, yaw), alt, pitch, roll)
+        ref = Renderer(ortho, REF, alt).render((*shifted, yaw), alt)
+    warped = np.asarray(ReferenceWarp(cam, REF)(view, alt, pitch, roll, offset_m))
+    h = REF.view_H_ground([*shifted, alt], yaw)
+    q = np.column_stack([MARKERS_WORLD, np.ones(len(MARKERS_WORLD))]) @ h.T
+    ref_px = q[:, :2] / q[:, 2:]
+    in_ref = (ref_px[:, 0] > 8) & (ref_px[:, 0] < 311) & (ref_px[:, 1] > 8) & (ref_px[:, 1] < 151)
+    assert in_ref.sum() >= 10
+    for uv in ref_px[in_ref]:
+        assert np.hypot(*(centroid(warped, uv, 4) - centroid(ref, uv, 4))) < 0.5
+    # the view without the offset is elsewhere: the test can tell them apart
+    plain = np.asarray(ReferenceWarp(cam, REF)(view, alt, pitch, roll))
+    miss = np.abs(plain.astype(float) - ref).mean()
+    assert miss > 2.0 * np.abs(warped.astype(float) - ref).mean()

@@ -55,10 +55,10 @@ def test_real_photos_are_localized_near_their_gps_and_gimbal_yaw(run: tuple[Path
     with (out / "photos.csv").open() as f:
         rows = {r["file"]: r for r in csv.DictReader(f)}
     assert set(rows) == set(meta)
-    # The last photo's 40 deg view leaves the orthophoto; every other one is localized.
-    assert rows["DJI_0029.jpg"]["status"] == "outside_map"
+    # Every photo is localized; the last one's GPS is past the map's end, and it is
+    # localized from its view of the map 8-12 m behind its nadir.
     ok = [n for n, r in rows.items() if r["status"] == "ok"]
-    assert sorted(ok) == [f"DJI_00{k}.jpg" for k in range(24, 29)]
+    assert sorted(ok) == [f"DJI_00{k}.jpg" for k in range(24, 30)]
     for name in ok:
         r, m = rows[name], meta[name]
         north_m = (float(r["lat_deg"]) - float(m["lat"])) * 111_200.0
@@ -71,3 +71,11 @@ def test_real_photos_are_localized_near_their_gps_and_gimbal_yaw(run: tuple[Path
         assert abs(d_yaw - 180.0) < 5.0, (name, r["yaw_deg"], m["xmp_GimbalYawDegree"])
     feats = json.loads((out / "photos.geojson").read_text())["features"]
     assert {f["properties"]["file"] for f in feats} >= set(ok)
+    # The last photo's position agrees with the others' on the GPS's bias (one receiver,
+    # one minute): its offset from its GPS within 1 m of theirs on average.
+    props = {f["properties"]["file"]: f["properties"] for f in feats}
+    off = {n: (props[n]["offset_east_m"], props[n]["offset_north_m"]) for n in ok}
+    last = off.pop("DJI_0029.jpg")
+    mean = [sum(v[i] for v in off.values()) / len(off) for i in (0, 1)]
+    assert math.hypot(last[0] - mean[0], last[1] - mean[1]) < 1.0, (last, mean)
+    assert props["DJI_0029.jpg"]["view_offset_forward_m"] < -6.0

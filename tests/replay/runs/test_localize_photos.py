@@ -8,6 +8,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from geonav.geo.ortho import Orthophoto, write_geotiff
@@ -26,8 +27,9 @@ LENS = LiveCamera(480, 270, (260.0, 260.0, 239.5, 134.5))
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, tuple[float, ...]]]:
-    """A PCA map along a 40 m path, five photos (one image stored turned by 180 deg, one
-    without GPS, one off the map), imported and localized; the photos' true poses."""
+    """A PCA map along a 40 m path, six photos (one image stored turned by 180 deg, one
+    without GPS, one off the map, one past the map's end that still sees it), imported and
+    localized; the photos' true poses."""
     d = tmp_path_factory.mktemp("photos")
     ortho = d / "t.tif"
     write_geotiff(ortho, textured(700, 1000, seed=7), "EPSG:32634", (0.15, 0, X0, 0, -0.15, Y0))
@@ -50,6 +52,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, tuple
             "p3.jpg": (x0 + 30.0, y + 0.3, 270.0, 90.0),  # stored upside down
             "p4.jpg": (x0 + 25.0, y, 90.0, 90.0),  # no GPS
             "p5.jpg": (x0 + 20.0, y + 30.0, 90.0, 90.0),  # 30 m off the corridor
+            "p6.jpg": (x0 + 45.0, y + 0.4, 91.0, 90.0),  # past the map's end, its GPS 6.2 m
         }
         photos = d / "src"
         photos.mkdir()
@@ -87,7 +90,7 @@ def test_each_photo_is_localized_or_has_a_status(
     assert rows["p4.jpg"]["status"] == "no_gnss" and rows["p4.jpg"]["lat_deg"] == ""
     assert rows["p5.jpg"]["status"] == "outside_map"
     m_per_deg_lat = 111_200.0
-    for name in ("p1.jpg", "p2.jpg", "p3.jpg"):
+    for name in ("p1.jpg", "p2.jpg", "p3.jpg", "p6.jpg"):
         r = rows[name]
         assert r["status"] == "ok", (name, r)
         lon, lat, _, _, bearing, _ = truth[name]
@@ -114,6 +117,14 @@ def test_geojson_has_the_offsets_from_gps_and_the_gimbal(
         assert p["offset_east_m"] == pytest.approx(-GPS_ERROR_EN_M[0], abs=0.5)
         assert p["offset_north_m"] == pytest.approx(-GPS_ERROR_EN_M[1], abs=0.5)
         assert p["image_turn_deg"] == 0.0
+    # p6's GPS is 6.2 m past the map's end: localized from its view of the map behind its
+    # nadir, as deep inside as its image covers, at most 3 sigma (4.5 m) inside the end
+    p6 = feats["p6.jpg"]["properties"]
+    assert -(6.2 + 4.5) - 0.3 <= p6["view_offset_forward_m"] <= -6.2 - 1.0
+    assert p6["view_offset_left_m"] == pytest.approx(0.0, abs=0.3)  # EXIF GPS: ~0.1 m
+    assert p6["offset_east_m"] == pytest.approx(-GPS_ERROR_EN_M[0], abs=0.5)
+    assert p6["offset_north_m"] == pytest.approx(-GPS_ERROR_EN_M[1], abs=0.5)
+    assert "view_offset_forward_m" not in feats["p1.jpg"]["properties"]
     p3 = feats["p3.jpg"]["properties"]
     assert p3["image_turn_deg"] == 180.0
     assert abs(abs(p3["yaw_minus_gimbal_deg"]) - 180.0) < 2.0
@@ -213,6 +224,39 @@ def test_outside_corridor_counts_past_the_ends_and_beyond_the_lateral_extent() -
     assert outside_corridor_m(path, [20.0, -5.0], 2.0) == pytest.approx(3.0)
     assert outside_corridor_m(path, [46.5, 0.0], 2.0) == pytest.approx(6.5)  # past the end
     assert outside_corridor_m(path, [-3.0, 6.0], 2.0) == pytest.approx(5.0)  # hypot(3, 4)
+
+
+def test_views_of_a_photo_off_the_corridor_go_from_inside_the_map_to_its_nearest_point() -> None:
+    from geonav.geo.path import PathPolyline
+    from replay.runs.photos import view_offsets_m
+
+    path = PathPolyline.from_world_xy([[0.0, 0.0], [40.0, 0.0]])
+    # past the end, 5 m to the left; the body heading north (forward = +y, left = -x)
+    views = view_offsets_m(path, np.array([46.0, 5.0]), 2.0, math.pi / 2, inset_m=4.0)
+    stations = [s for _, s in views]
+    assert stations[0] == pytest.approx(36.0) and stations[-1] == pytest.approx(40.0)
+    assert np.all(np.diff(stations) > 0) and np.all(np.diff(stations) <= 1.0 + 1e-9)
+    for (forward, left), s in views:
+        # the body's offset turned into the world lands on the corridor's edge at s
+        world = np.array([46.0, 5.0]) + np.array([-left, forward])
+        assert world == pytest.approx([s, 2.0])
+
+
+def test_an_offset_view_moves_the_fix_back_to_the_nadir_and_widens_its_covariance() -> None:
+    from geonav.localize.fixes import FixStatus, LocalizerFix
+    from replay.runs.photos import OFFSET_SCALE_SIGMA, photo_fix_from_offset_view
+
+    cov = np.diag([0.2, 0.3])
+    fix = LocalizerFix(
+        t_ns=0, status=FixStatus.OK, world_xy=np.array([10.0, 20.0]), yaw_rad=math.pi / 2,
+        cov_xy_m2=cov, std_yaw_rad=0.01, cov_along_cross_m2=cov, window=(0, 1), station_m=0.0,
+    )  # fmt: skip
+    out = photo_fix_from_offset_view(fix, (-8.0, 0.0), 0.0)  # the view 8 m behind, north up
+    assert out.world_xy == pytest.approx([10.0, 28.0])  # the fix's heading turns the offset
+    grown = np.asarray(out.cov_xy_m2) - cov
+    assert grown[1, 1] == pytest.approx((OFFSET_SCALE_SIGMA * 8.0) ** 2)  # along the offset
+    assert grown[0, 0] == pytest.approx((0.01 * 8.0) ** 2)  # across it: the heading's
+    assert grown[0, 1] == pytest.approx(0.0, abs=1e-12)
 
 
 def test_a_photo_set_with_the_nid_method_is_one_line_exit_2(
