@@ -226,6 +226,40 @@ def test_outside_corridor_counts_past_the_ends_and_beyond_the_lateral_extent() -
     assert outside_corridor_m(path, [-3.0, 6.0], 2.0) == pytest.approx(5.0)  # hypot(3, 4)
 
 
+def test_photos_over_an_area_map_are_localized_wherever_they_fall_in_it(
+    run: tuple[Path, dict[str, tuple[float, ...]]], tmp_path: Path
+) -> None:
+    """The same photos on a map of a region (`map build --area`) instead of a corridor:
+    each photo's window is on the track under its GPS."""
+    out, truth = run
+    info = json.loads((out / "run.json").read_text())
+    d = Path(info["flight"]).parent
+    area = tmp_path / "area.csv"
+    area.write_text("x,y\n" + "".join(
+        f"{X0 + x},{Y0 + y}\n" for x, y in ((45, -62), (105, -62), (105, -40), (45, -40))
+    ))  # fmt: skip
+    map_dir = tmp_path / "area_map"
+    res = geonav("map", "build", "--ortho", d / "t.tif", "--area", area, "--out", map_dir,
+                 "--lateral", "2", "--spacing", "1", "--hfov", "60", "-q")  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    res = geonav("map", "train", map_dir, "--encoder", "pca", "--calibration-views", "0", "-q")
+    assert res.returncode == 0, res.stderr
+    run_dir = tmp_path / "r"
+    res = geonav("localize", "--map", map_dir, "--flight", info["flight"], "--prior", "gnss",
+                 "--prior-sigma", "1.5", "--out", run_dir, "-q")  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    with (run_dir / "photos.csv").open() as f:
+        rows = {r["file"]: r for r in csv.DictReader(f)}
+    m_per_deg_lat = 111_200.0
+    for name in ("p1.jpg", "p2.jpg", "p3.jpg", "p6.jpg"):
+        r = rows[name]
+        assert r["status"] == "ok", (name, r)
+        lon, lat = truth[name][:2]
+        de = (float(r["lon_deg"]) - lon) * m_per_deg_lat * math.cos(math.radians(lat))
+        dn = (float(r["lat_deg"]) - lat) * m_per_deg_lat
+        assert math.hypot(de, dn) < 0.5, (name, de, dn)
+
+
 def test_views_of_a_photo_off_the_corridor_go_from_inside_the_map_to_its_nearest_point() -> None:
     from geonav.geo.path import PathPolyline
     from replay.runs.photos import view_offsets_m
