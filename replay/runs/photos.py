@@ -253,23 +253,28 @@ def photo_fix_from_offset_view(
     """The photo's own fix from the fix of its view `offset_m` from its nadir.
 
     The offset is turned by the fix's heading (the prior's where it has none) and taken
-    off; its uncertainty joins the covariance: the heading's sigma across it and
+    off; its uncertainty joins the covariances: the heading's sigma across it and
     `OFFSET_SCALE_SIGMA` along it.
     """
-    if not fix.accepted:
-        return fix
     yaw = fix.yaw_rad if fix.has_heading else yaw_prior_rad
     d = _rot(yaw) @ np.array(offset_m, dtype=np.float64)
     n = float(np.hypot(*d))
     u = d / n if n > 0 else np.zeros(2)
     across = np.array([-u[1], u[0]])
     std_yaw = fix.std_yaw_rad if math.isfinite(fix.std_yaw_rad) else math.radians(5.0)
-    cov = (
-        np.asarray(fix.cov_xy_m2, dtype=np.float64)
-        + (OFFSET_SCALE_SIGMA * n) ** 2 * np.outer(u, u)
-        + (std_yaw * n) ** 2 * np.outer(across, across)
+    added = (OFFSET_SCALE_SIGMA * n) ** 2 * np.outer(u, u) + (std_yaw * n) ** 2 * np.outer(
+        across, across
     )
-    return replace(fix, world_xy=np.asarray(fix.world_xy, dtype=np.float64) - d, cov_xy_m2=cov)
+    cov_ac = np.asarray(fix.cov_along_cross_m2, dtype=np.float64)
+    if math.isfinite(fix.tangent_yaw_rad):  # the same, in the path's along and cross axes
+        r = _rot(fix.tangent_yaw_rad)
+        cov_ac = cov_ac + r.T @ added @ r
+    return replace(
+        fix,
+        world_xy=np.asarray(fix.world_xy, dtype=np.float64) - d,
+        cov_xy_m2=np.asarray(fix.cov_xy_m2, dtype=np.float64) + added,
+        cov_along_cross_m2=cov_ac,
+    )
 
 
 def _rot(yaw_rad: float) -> FloatArray:

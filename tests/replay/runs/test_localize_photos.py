@@ -284,6 +284,7 @@ def test_an_offset_view_moves_the_fix_back_to_the_nadir_and_widens_its_covarianc
     fix = LocalizerFix(
         t_ns=0, status=FixStatus.OK, world_xy=np.array([10.0, 20.0]), yaw_rad=math.pi / 2,
         cov_xy_m2=cov, std_yaw_rad=0.01, cov_along_cross_m2=cov, window=(0, 1), station_m=0.0,
+        tangent_yaw_rad=0.0,
     )  # fmt: skip
     out = photo_fix_from_offset_view(fix, (-8.0, 0.0), 0.0)  # the view 8 m behind, north up
     assert out.world_xy == pytest.approx([10.0, 28.0])  # the fix's heading turns the offset
@@ -291,6 +292,8 @@ def test_an_offset_view_moves_the_fix_back_to_the_nadir_and_widens_its_covarianc
     assert grown[1, 1] == pytest.approx((OFFSET_SCALE_SIGMA * 8.0) ** 2)  # along the offset
     assert grown[0, 0] == pytest.approx((0.01 * 8.0) ** 2)  # across it: the heading's
     assert grown[0, 1] == pytest.approx(0.0, abs=1e-12)
+    # the along-cross covariance grows alike, in the path's axes (tangent along x here)
+    np.testing.assert_allclose(np.asarray(out.cov_along_cross_m2) - cov, grown, atol=1e-12)
 
 
 def test_a_photo_set_with_the_nid_method_is_one_line_exit_2(
