@@ -156,8 +156,9 @@ def _check_states(
     assert started and t_ns[0] >= min(started), (t_ns[0], min(started))
     # each message is a state the run recorded as sent, its sigma the graph's at the frame
     # it was propagated from, grown a little on the IMU since
+    # (keyed by microseconds: a message's time_usec is the state's t_ns // 1000)
     sent = {
-        r["t_ns"]: r
+        r["t_ns"] // 1000: r
         for r in map(json.loads, (run / "outputs.jsonl").read_text().splitlines())
         if r["has_pose"]
     }
@@ -165,9 +166,9 @@ def _check_states(
     fr_t = np.array(sorted(by_t))
     ratio, short = [], []
     for t, s in zip(t_ns.tolist(), sigma_m.tolist(), strict=True):
-        r = sent[t]
+        r = sent[t // 1000]
         assert s == pytest.approx(_sigma(r["cov_enu_m2"]), rel=1e-3)
-        t_snap = t - round(r["propagated_s"] * 1e9)
+        t_snap = r["t_ns"] - round(r["propagated_s"] * 1e9)
         f = by_t[int(fr_t[np.argmin(np.abs(fr_t - t_snap))])]
         ratio.append(s / _sigma(f["cov_enu_m2"]))
         short.append(r["propagated_s"] <= delay_s + 0.25)  # the frame's delay, a step or two
