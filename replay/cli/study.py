@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 from typing import Any
 
 from replay.cli.args import positive_int, progress
+from replay.runs.report import fmt
 
 
 def _cmd_study(args: argparse.Namespace) -> None:
@@ -41,16 +41,13 @@ def _cmd_study(args: argparse.Namespace) -> None:
         m = s.get(mode)
         if m:
             print(
-                f"{mode}: RMSE {_f(m['rmse_m'])} m pooled, {_f(m['rmse_median_m'])} m median, "
-                f"NEES {_f(m['nees_mean'])}, "
-                f"3-sigma {_f(100 * (m['coverage_3sigma'] or math.nan))}%"
+                f"{mode}: RMSE {fmt(m['rmse_m'], '.3g')} m pooled, "
+                f"{fmt(m['rmse_median_m'], '.3g')} m median, "
+                f"NEES {fmt(m['nees_mean'], '.3g')}, "
+                f"3-sigma {fmt(m['coverage_3sigma'], '.3g', 100.0)}%"
             )
     print(args.out / "results.csv")
     print(args.out / "summary.json")
-
-
-def _f(v: Any) -> str:
-    return "-" if v is None or not math.isfinite(v) else f"{v:.3g}"
 
 
 def add_command(sub: Any, common: argparse.ArgumentParser) -> None:

@@ -87,6 +87,7 @@ from replay.runs.image_pairs import (
     read_gray,
     registered_orthos,
 )
+from replay.runs.report import fmt
 
 logger = logging.getLogger(__name__)
 
@@ -430,12 +431,6 @@ def renavigate(out: Path | str) -> dict[str, Any]:
     return result
 
 
-def _f(v: Any, digits: int = 2, pct: bool = False) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
-    return f"{100 * v:.1f}" if pct else f"{v:.{digits}f}"
-
-
 def _geometry(result: dict[str, Any]) -> str:
     alt, grid = result.get("altitude_m"), result.get("grid")
     if alt is None or not grid:
@@ -470,23 +465,24 @@ def report_markdown(result: dict[str, Any]) -> str:
             c, s = place[enc]["cross_date"], place[enc]["same_date"]
             r = place[enc].get("cross_date_as_shipped", {})
             lines.append(
-                f"| {name} | {enc} | {dx:+.1f}, {dy:+.1f} ({_f(place.get('coregistration_m'))} m) "
-                f"| {_f(c['success_rate'], pct=True)} | {_f(c['rmse_m'])} "
-                f"| {_f(c['rmse_along_m'])} | {_f(c['rmse_cross_m'])} "
-                f"| {_f(c['nees_same_date_calibration'])} "
-                f"| {_f(c.get('nees_cross_date_calibration'))} "
-                f"| {_f(r.get('success_rate'), pct=True)} | {_f(r.get('rmse_m'))} "
-                f"| {_f(s['success_rate'], pct=True)} | {_f(s['rmse_m'])} |"
+                f"| {name} | {enc} | {dx:+.1f}, {dy:+.1f} ({fmt(place.get('coregistration_m'))} m) "
+                f"| {fmt(c['success_rate'], '.1f', 100.0)} | {fmt(c['rmse_m'])} "
+                f"| {fmt(c['rmse_along_m'])} | {fmt(c['rmse_cross_m'])} "
+                f"| {fmt(c['nees_same_date_calibration'])} "
+                f"| {fmt(c.get('nees_cross_date_calibration'))} "
+                f"| {fmt(r.get('success_rate'), '.1f', 100.0)} | {fmt(r.get('rmse_m'))} "
+                f"| {fmt(s['success_rate'], '.1f', 100.0)} | {fmt(s['rmse_m'])} |"
             )
     for enc in result["encoders"]:
         o = result["overall"][enc]
         c, s, r = o["cross_date"], o["same_date"], o.get("cross_date_as_shipped", {})
         lines.append(
-            f"| **all** | {enc} | | {_f(c['success_rate'], pct=True)} | {_f(c['rmse_m'])} | | "
-            f"| {_f(c.get('nees_same_date_calibration'))} "
-            f"| {_f(c.get('nees_cross_date_calibration'))} "
-            f"| {_f(r.get('success_rate'), pct=True)} | {_f(r.get('rmse_m'))} "
-            f"| {_f(s['success_rate'], pct=True)} | {_f(s['rmse_m'])} |"
+            f"| **all** | {enc} | | {fmt(c['success_rate'], '.1f', 100.0)} "
+            f"| {fmt(c['rmse_m'])} | | "
+            f"| {fmt(c.get('nees_same_date_calibration'))} "
+            f"| {fmt(c.get('nees_cross_date_calibration'))} "
+            f"| {fmt(r.get('success_rate'), '.1f', 100.0)} | {fmt(r.get('rmse_m'))} "
+            f"| {fmt(s['success_rate'], '.1f', 100.0)} | {fmt(s['rmse_m'])} |"
         )
     band = next(iter(result["overall"].values()))["cross_date"].get("nees_band95")
     if band:

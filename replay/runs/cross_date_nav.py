@@ -33,6 +33,7 @@ import numpy.typing as npt
 
 from geonav.errors import InputError
 from geonav.evaluate import chi2_band_95
+from replay.runs.report import fmt, fmt_band
 
 if TYPE_CHECKING:
     from geonav.localize.cross_date_model import CrossDateModel
@@ -314,18 +315,6 @@ def pooled_navigation(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def _f(v: Any, digits: int = 2, pct: bool = False) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
-    return f"{100 * v:.1f}" if pct else f"{v:.{digits}f}"
-
-
-def _band(b: Any) -> str:
-    if not b or any(v is None or not math.isfinite(v) for v in b):
-        return "-"
-    return f"{b[0]:.2f} - {b[1]:.2f}"
-
-
 def _count(v: Any) -> str:
     return "-" if v is None else str(int(v))
 
@@ -383,10 +372,10 @@ def nav_report_lines(result: dict[str, Any]) -> list[str]:
                     searching, lost = st.get("searching"), st.get("lost")
                 used = r["fixes_used"] / r["frames"] if r["frames"] else math.nan
                 lines.append(
-                    f"| {name} | {enc} | {_LABELS[key]} | {_f(r['rmse_m'])} "
-                    f"| {_f(r.get('localizer_rmse_m'))} | {le} | {_f(r['nees_mean'])} "
-                    f"| {_band(band)} | {_band(band_eff)} "
-                    f"| {_f(r.get('coverage_3sigma'), pct=True)} | {_f(used, pct=True)} "
+                    f"| {name} | {enc} | {_LABELS[key]} | {fmt(r['rmse_m'])} "
+                    f"| {fmt(r.get('localizer_rmse_m'))} | {le} | {fmt(r['nees_mean'])} "
+                    f"| {fmt_band(band, ' - ')} | {fmt_band(band_eff, ' - ')} "
+                    f"| {fmt(r.get('coverage_3sigma'), '.1f', 100.0)} | {fmt(used, '.1f', 100.0)} "
                     f"| {_count(r.get('fixes_used_over_5sigma'))} | {_count(searching)} "
                     f"| {_count(lost)} |"
                 )

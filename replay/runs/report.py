@@ -230,15 +230,18 @@ def nav_report_markdown(rows: list[tuple[str, dict[str, Any]]]) -> str:
         eff = m.get("nees_band_95_effective") or [math.nan, math.nan]
         out.append(
             f"| {name} | {m.get('mode', '')} | {m.get('condition', '') or '-'} | {m['frames']} | "
-            f"{m['frames_with_pose']} | {_f(m.get('rmse_horizontal_m'))} | "
-            f"{_f(m.get('rmse_along_m'))} | {_f(m.get('rmse_cross_m'))} | "
-            f"{_f(m.get('rmse_yaw_deg'))} | {_f(m.get('nees_mean'))} ({_f(band[0])}-"
-            f"{_f(band[1])}) | {_f(m.get('nees_n_effective'), 1)} ({_f(eff[0])}-{_f(eff[1])}) | "
-            f"{_f(m.get('max_horizontal_error_m'))} | "
-            f"{_f(100 * m['localizer_success_rate'], 1)} | "
-            f"{_f(m.get('localizer_rmse_horizontal_m'))} | {_f(m.get('localizer_rmse_yaw_deg'))} | "
-            f"{_f(m.get('per_frame_ms_median'), 1)} ({_f(m.get('per_frame_ms_p95'), 1)}) | "
-            f"{_f(p[1])} | {_f(p[2])} | {_f(p[3])} |"
+            f"{m['frames_with_pose']} | {fmt(m.get('rmse_horizontal_m'))} | "
+            f"{fmt(m.get('rmse_along_m'))} | {fmt(m.get('rmse_cross_m'))} | "
+            f"{fmt(m.get('rmse_yaw_deg'))} | {fmt(m.get('nees_mean'))} ({fmt(band[0])}-"
+            f"{fmt(band[1])}) | {fmt(m.get('nees_n_effective'), '.1f')} "
+            f"({fmt(eff[0])}-{fmt(eff[1])}) | "
+            f"{fmt(m.get('max_horizontal_error_m'))} | "
+            f"{fmt(100 * m['localizer_success_rate'], '.1f')} | "
+            f"{fmt(m.get('localizer_rmse_horizontal_m'))} | "
+            f"{fmt(m.get('localizer_rmse_yaw_deg'))} | "
+            f"{fmt(m.get('per_frame_ms_median'), '.1f')} "
+            f"({fmt(m.get('per_frame_ms_p95'), '.1f')}) | "
+            f"{fmt(p[1])} | {fmt(p[2])} | {fmt(p[3])} |"
         )
     for name, m in rows:
         faults = m.get("faults") or {}
@@ -246,7 +249,7 @@ def nav_report_markdown(rows: list[tuple[str, dict[str, Any]]]) -> str:
         if "blackout" in faults:
             b = faults["blackout"]
             parts.append(
-                f"blackout of {b['frames']} frames: worst error {_f(b['max_error_m'])} m, "
+                f"blackout of {b['frames']} frames: worst error {fmt(b['max_error_m'])} m, "
                 f"first fix {b['frames_to_first_fix']} frames after it, back under 1 m for "
                 f"10 frames after {b['frames_to_recover']} frames"
             )
@@ -261,7 +264,7 @@ def nav_report_markdown(rows: list[tuple[str, dict[str, Any]]]) -> str:
             parts.append(
                 f"{b['injected']} biased fixes injected, {b['localizer_ok']} of them accepted by "
                 f"the localizer, {b['used']} used by the graph, worst error during them "
-                f"{_f(b['max_error_m'])} m"
+                f"{fmt(b['max_error_m'])} m"
             )
         st = faults.get("start") or {}
         if st:
@@ -355,10 +358,18 @@ def evaluate_runs(
     return [m for _, m in rows]
 
 
-def _f(v: Any, digits: int = 2) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+def fmt(v: Any, spec: str = ".2f", scale: float = 1.0) -> str:
+    """A number for a report's table: `scale` v in the format `spec`; "-" for None or NaN."""
+    if v is None or not math.isfinite(float(v)):
         return "-"
-    return f"{v:.{digits}f}"
+    return format(scale * v, spec)
+
+
+def fmt_band(band: Any, sep: str = "-") -> str:
+    """A (low, high) band as "low-high" with two decimals; "-" when either end is missing."""
+    if not band or any(v is None or not math.isfinite(float(v)) for v in band):
+        return "-"
+    return f"{band[0]:.2f}{sep}{band[1]:.2f}"
 
 
 def report_markdown(rows: list[tuple[str, dict[str, Any]]], images: list[str] | None = None) -> str:
@@ -380,11 +391,12 @@ def report_markdown(rows: list[tuple[str, dict[str, Any]]], images: list[str] | 
         band = m.get("localizer_nees_band95") or [math.nan, math.nan]
         out.append(
             f"| {name} | {m.get('method', '')} | {m.get('condition', '') or '-'} | "
-            f"{_f(100 * m['localizer_success_rate'], 1)} | {_f(m['localizer_rmse_along_m'])} | "
-            f"{_f(m['localizer_rmse_cross_m'])} | ({_f(m['localizer_rmse_east_m'])} | "
-            f"{_f(m['localizer_rmse_north_m'])}) | {_f(m['localizer_rmse_yaw_deg'])} | "
-            f"{_f(m['localizer_nees_mean'])} ({_f(band[0])}-{_f(band[1])}) | "
-            f"{_f(p[0], 1)} | {_f(p[1])} | {_f(p[2])} | {_f(p[3])} |"
+            f"{fmt(100 * m['localizer_success_rate'], '.1f')} | "
+            f"{fmt(m['localizer_rmse_along_m'])} | "
+            f"{fmt(m['localizer_rmse_cross_m'])} | ({fmt(m['localizer_rmse_east_m'])} | "
+            f"{fmt(m['localizer_rmse_north_m'])}) | {fmt(m['localizer_rmse_yaw_deg'])} | "
+            f"{fmt(m['localizer_nees_mean'])} ({fmt(band[0])}-{fmt(band[1])}) | "
+            f"{fmt(p[0], '.1f')} | {fmt(p[1])} | {fmt(p[2])} | {fmt(p[3])} |"
         )
     out += [
         "",
@@ -398,9 +410,9 @@ def report_markdown(rows: list[tuple[str, dict[str, Any]]], images: list[str] | 
         p2 = PAPER_TABLE_II.get(m.get("condition", ""), (math.nan,) * 3)
         out.append(
             f"| {name} | {m.get('condition', '') or '-'} | {m['frames']} | "
-            f"{m['frames_with_pose']} | {_f(m['rmse_along_m'])} | {_f(m['rmse_cross_m'])} | "
-            f"{_f(m['rmse_yaw_deg'])} | {_f(m['max_horizontal_error_m'])} | "
-            f"{_f(p2[0])} | {_f(p2[1])} | {_f(p2[2])} |"
+            f"{m['frames_with_pose']} | {fmt(m['rmse_along_m'])} | {fmt(m['rmse_cross_m'])} | "
+            f"{fmt(m['rmse_yaw_deg'])} | {fmt(m['max_horizontal_error_m'])} | "
+            f"{fmt(p2[0])} | {fmt(p2[1])} | {fmt(p2[2])} |"
         )
     out += [
         "",
@@ -412,7 +424,8 @@ def report_markdown(rows: list[tuple[str, dict[str, Any]]], images: list[str] | 
     for name, m in rows:
         stages = ", ".join(f"{k} {v:.2f}" for k, v in m.get("stage_ms_median", {}).items())
         out.append(
-            f"| {name} | {_f(m['per_frame_ms_median'])} | {_f(m['per_frame_ms_p95'])} | {stages} |"
+            f"| {name} | {fmt(m['per_frame_ms_median'])} | {fmt(m['per_frame_ms_p95'])} "
+            f"| {stages} |"
         )
     for name, m in rows:
         counts = ", ".join(f"{k}: {v}" for k, v in m.get("status_counts", {}).items())

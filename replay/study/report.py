@@ -23,6 +23,7 @@ from typing import Any
 from geonav.evaluate import json_safe
 from geonav.files import atomic_file
 from replay.runs.cross_date_nav import nav_row, pooled_navigation
+from replay.runs.report import fmt, fmt_band
 from replay.study.spec import RunSpec, Study, describe
 
 METRIC_COLUMNS = (
@@ -182,18 +183,6 @@ def write_results(
     return s
 
 
-def _f(v: Any, fmt: str = ".3f") -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
-    return format(v, fmt)
-
-
-def _band(b: Any) -> str:
-    if not b or any(x is None or not math.isfinite(x) for x in b):
-        return "-"
-    return f"{b[0]:.2f}-{b[1]:.2f}"
-
-
 def report_md(study: Study, results: Sequence[dict[str, Any]], s: dict[str, Any]) -> str:
     """The study as Markdown: the pooled table, per axis value, then every run."""
     lines = [f"# Study {study.name}", ""]
@@ -215,10 +204,10 @@ def report_md(study: Study, results: Sequence[dict[str, Any]], s: dict[str, Any]
                 continue
             band = m.get("nees_band95_effective") or m.get("nees_band95")
             out.append(
-                f"| {label} {mode} | {p['runs_ok']} | {_f(m['rmse_m'])} m | "
-                f"{_f(m['rmse_median_m'])} m | {_f(m['rmse_worst_m'])} m | "
-                f"{_f(m['nees_mean'], '.2f')} ({_band(band)}) | "
-                f"{_f(m['coverage_3sigma'], '.1%')} |"
+                f"| {label} {mode} | {p['runs_ok']} | {fmt(m['rmse_m'], '.3f')} m | "
+                f"{fmt(m['rmse_median_m'], '.3f')} m | {fmt(m['rmse_worst_m'], '.3f')} m | "
+                f"{fmt(m['nees_mean'], '.2f')} ({fmt_band(band)}) | "
+                f"{fmt(m['coverage_3sigma'], '.1%')} |"
             )
         return out
 
@@ -235,9 +224,9 @@ def report_md(study: Study, results: Sequence[dict[str, Any]], s: dict[str, Any]
         cells = [r["run"], describe(run) if run else "", r["status"]]
         for mode in study.modes:
             m = r.get("metrics", {}).get(mode, {})
-            cells += [_f(m.get("rmse_horizontal_m")), _f(m.get("nees_mean"), ".2f")]
+            cells += [fmt(m.get("rmse_horizontal_m"), ".3f"), fmt(m.get("nees_mean"), ".2f")]
         online = r.get("metrics", {}).get("online", {})
-        cells.append(_f(online.get("per_frame_ms_median"), ".1f"))
+        cells.append(fmt(online.get("per_frame_ms_median"), ".1f"))
         if r["status"] != "ok":
             cells[2] = f"failed: {r.get('error', '')}"
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
@@ -256,11 +245,12 @@ def _pairs_md(study: Study, results: Sequence[dict[str, Any]]) -> list[str]:
         else:
             p = r["pairs"]
             cd, nav = p["cross_date"], p.get("nav_cross_date") or {}
-            cells += [_f(cd.get("success_rate"), ".1%"), _f(cd.get("rmse_m")) + " m",
-                      _f(cd.get("nees_cross_date_calibration"), ".2f"),
-                      _f(p["cross_date_as_shipped"].get("rmse_m")) + " m",
-                      _f(p["same_date"].get("rmse_m")) + " m",
-                      _f(nav.get("rmse_m")) + " m", _f(nav.get("nees_mean"), ".2f")]  # fmt: skip
+            cells += [fmt(cd.get("success_rate"), ".1%"), fmt(cd.get("rmse_m"), ".3f") + " m",
+                      fmt(cd.get("nees_cross_date_calibration"), ".2f"),
+                      fmt(p["cross_date_as_shipped"].get("rmse_m"), ".3f") + " m",
+                      fmt(p["same_date"].get("rmse_m"), ".3f") + " m",
+                      fmt(nav.get("rmse_m"), ".3f") + " m",
+                      fmt(nav.get("nees_mean"), ".2f")]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
