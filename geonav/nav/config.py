@@ -89,11 +89,11 @@ class FuseConfig:
     fix_loss_k: float = 3.0
     """Robust loss scale on the whitened fix error [sigmas]."""
     gate_probability: float | None = 0.9999
-    """Chi-square gate of each fix against the prediction (online); None: no gate."""
-    gate_reacquire_s: float = 3.0
-    """When fixes keep coming but none passed the gate for this long, the estimate has
-    drifted off: the next fix (if `Fuser.push` allows it to re-acquire) is accepted
-    without the robust loss [s]."""
+    """Chi-square gate of each fix against the prediction (online); None: no gate. A fix
+    outside it is never used, however long the rejections last or however well the
+    rejected fixes agree with each other: a prediction whose covariance is honest grows
+    until a right fix falls inside, and a consistent alias (another place's views, a
+    wrong map) agrees with itself too."""
     startup_hold_s: float = 30.0
     """The fixed-lag smoother marginalizes nothing until this long after the start-up [s]:
     the biases and attitude the start-up found still move, and a variable marginalized

@@ -114,8 +114,6 @@ class Fuser:
         """What was done about GTSAM failures, online and offline, in order."""
         self._logged = 0  # entries of the back end's recovery log in `recoveries`
         self.t0_ns = 0
-        self.rejections = 0
-        self.last_accepted_ns = 0
         self.alignment: Alignment | None = None
         """The start-up solution's alignment; None before it."""
         self.pending: list[Keyframe] = []  # buffered until the start-up solution
@@ -225,16 +223,15 @@ class Fuser:
             kf.recovery = "; ".join(filter(None, [kf.recovery] + [r.action for r in new]))
             self._logged = len(log)
 
-    def _step(self, k: int, prev: Keyframe, kf: Keyframe, reacquire: bool = True) -> None:
+    def _step(self, k: int, prev: Keyframe, kf: Keyframe) -> None:
         """Solve keyframe k; on a GTSAM failure restart the smoother from k - 1 and retry.
 
         With the fix, then without it (`geonav.nav.solver_restart`); a third failure is raised.
         """
-        rejections, last_ns = self.rejections, self.last_accepted_ns
         attempts = (True, True, False) if kf.fix >= 0 else (True, True)
         for i, use_fix in enumerate(attempts):
             try:
-                self._solve(k, prev, kf, reacquire, use_fix)
+                self._solve(k, prev, kf, use_fix)
                 self._note_backend(k, kf)
                 return
             except SOLVER_ERRORS as exc:
@@ -244,20 +241,17 @@ class Fuser:
                 action = restart_action(k, drops_fix=kf.fix >= 0 and not attempts[i + 1])
                 self.recoveries.append(failure(exc, k, kf.t_ns, action))
                 kf.recovery = "; ".join(filter(None, [kf.recovery, action]))
-            self.rejections, self.last_accepted_ns = rejections, last_ns
             t_s = (prev.t_ns - self.t0_ns) * 1e-9
             infl = self.cfg.restart_inflation
             self.backend = restarted(self.new_backend(), k - 1, prev, self.noise, infl, t_s)
             self._logged = 0
             self.factors.restart_chains()
 
-    def _solve(
-        self, k: int, prev: Keyframe, kf: Keyframe, reacquire: bool, use_fix: bool = True
-    ) -> None:
+    def _solve(self, k: int, prev: Keyframe, kf: Keyframe, use_fix: bool = True) -> None:
         assert prev.state is not None and prev.bias is not None  # noqa: S101
         assert kf.pim is not None  # noqa: S101
         pred = kf.pim.predict(prev.state, prev.bias)
-        with_fix, robust = kf.fix >= 0 and use_fix, True
+        with_fix = kf.fix >= 0 and use_fix
         if with_fix and self.cfg.gate_probability is not None:
             fix = self.factors.fix_factor(kf.fix)
             expected = chained_fix(self.backend, self.factors, k, prev, kf, fix.cov)
@@ -267,29 +261,13 @@ class Fuser:
                 expected.mean, expected.cov, fix.mean, expected.cov_fix, self.cfg.gate_probability
             )
             kf.gate_d2 = res.d2
-            stale = (kf.t_ns - self.last_accepted_ns) * 1e-9 > self.cfg.gate_reacquire_s
-            if res.accepted:
-                self.rejections = 0
-            elif reacquire and stale and self.rejections >= 2:
-                logger.warning(
-                    "re-acquiring: the fix at %d ns is accepted without the robust loss after "
-                    "%d rejected in a row (d2 %.1f)",
-                    kf.t_ns,
-                    self.rejections,
-                    res.d2,
-                )
-                robust = False
-                self.rejections = 0
-            else:
-                self.rejections += 1
+            if not res.accepted:
                 with_fix = False
                 logger.debug(
                     "fix at %d ns rejected: d2 %.1f > %.1f", kf.t_ns, res.d2, res.threshold
                 )
         kf.accepted = with_fix
-        if with_fix:
-            self.last_accepted_ns = kf.t_ns
-        g = self.factors.keyframe(k, kf, pred.attitude(), with_fix, robust)
+        g = self.factors.keyframe(k, kf, pred.attitude(), with_fix)
         alt = self.factors.stream_altitude(k, kf)
         online = gtsam.NonlinearFactorGraph(g)
         online.push_back(alt)
@@ -378,7 +356,6 @@ class Fuser:
         row: int,
         pim: gtsam.PreintegratedCombinedMeasurements | None = None,
         force: bool = False,
-        reacquire: bool = True,
         odometry: Odometry | None = None,
     ) -> list[Keyframe]:
         """Add the keyframe at `t_ns` with fix `row` (-1: none).
@@ -388,10 +365,6 @@ class Fuser:
             row: The fix's row in the fix table, or -1.
             pim: The IMU since the previous keyframe (from `predict`), or None to integrate.
             force: Before start-up: align now with what there is (the last keyframe).
-            reacquire: The fix may pass over the gate when the gate has rejected every fix
-                for `FuseConfig.gate_reacquire_s` (the estimate drifted off). The
-                navigator allows it only for a fix a consensus of recent fixes agrees
-                with (`geonav.nav.integrity`).
             odometry: The motion since the last keyframe (visual odometry), once running.
 
         Returns:
@@ -423,7 +396,7 @@ class Fuser:
             kf.step_ms = (time.perf_counter() - t_start) * 1e3
             return []
         assert self.last is not None  # noqa: S101
-        self._step(k, self.last, kf, reacquire)
+        self._step(k, self.last, kf)
         kf.step_ms = (time.perf_counter() - t_start) * 1e3
         self.last = kf
         return [kf]

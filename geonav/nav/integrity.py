@@ -67,11 +67,6 @@ class IntegrityConfig:
     coast_after_s: float = 2.0
     """No fix used for this long: the status is coasting (or lost), and a fix needs a
     consensus again (re-localisation) [s]."""
-    reacquire_after_s: float = 10.0
-    """After this long without a used fix, a fix a consensus agrees with may pass over the
-    gate (`FuseConfig.gate_reacquire_s`): the estimate has drifted off its covariance.
-    Longer than a run of consistently wrong fixes is taken to last (they agree with each
-    other, not with the IMU), so such a run cannot drag the state [s]."""
     startup_probability: float = 0.9999
     """Start-up: each fix of the solution must be within this chi-square probability of
     its solved position, or the start-up is refused and the search goes on [-]."""
@@ -83,7 +78,6 @@ class IntegrityConfig:
             "consensus_window_s",
             "agree_window_s",
             "coast_after_s",
-            "reacquire_after_s",
             "kinematic_sigma_m",
             "max_accel_mps2",
         ):

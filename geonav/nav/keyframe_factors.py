@@ -203,7 +203,7 @@ class KeyframeFactors:
         return g
 
     def keyframe(
-        self, k: int, kf: Keyframe, ref: gtsam.Rot3, with_fix: bool, robust: bool = True
+        self, k: int, kf: Keyframe, ref: gtsam.Rot3, with_fix: bool
     ) -> gtsam.NonlinearFactorGraph:
         """Keyframe k's IMU factor and odometry from k - 1; with `with_fix`, its fix's factors."""
         g = gtsam.NonlinearFactorGraph()
@@ -213,7 +213,7 @@ class KeyframeFactors:
         if odometry is not None:
             g.add(odometry)
         if kf.fix >= 0 and with_fix:
-            fix = self.fix_factor(kf.fix, robust)
+            fix = self.fix_factor(kf.fix)
             parts = fix.built_in(X(k), ref)
             rho = self._rho_prev(kf.fix)
             levelled = self.world_R_levelled(
@@ -224,13 +224,13 @@ class KeyframeFactors:
             else:
                 rho_view = self._rho_prev(kf.fix, "rho_view_prev")
                 self._error_state(g, k, kf.t_ns, fix, rho, rho_view, levelled)
-            heading = self._heading_with_altitude(X(k), kf.fix, robust)
+            heading = self._heading_with_altitude(X(k), kf.fix)
             for factor in parts[1:]:  # heading
                 g.add(factor if heading is None else heading)
             z, sz = float(self.fixes.z_m[kf.fix]), float(self.fixes.std_z_m[kf.fix])
             if math.isfinite(z):
                 g.add(altitude_factor(X(k), z, sz))
-            tilt = self.tilt_factor(X(k), kf.fix, robust)
+            tilt = self.tilt_factor(X(k), kf.fix)
             if tilt is not None:
                 g.add(tilt)
         return g
@@ -280,7 +280,7 @@ class KeyframeFactors:
                 g.add(altitude_factor(X(k), self.z_ref_m, self.cfg.unobserved_z_sigma_m))
         return g
 
-    def _heading_with_altitude(self, key: int, i: int, robust: bool) -> gtsam.CustomFactor | None:
+    def _heading_with_altitude(self, key: int, i: int) -> gtsam.CustomFactor | None:
         """Fix i's heading coupled to z when the table says it errs with the altitude."""
         f = self.fixes
         k_col, z_col = getattr(f, "yaw_per_z_rad_per_m", None), getattr(f, "yaw_z_ref_m", None)
@@ -289,9 +289,10 @@ class KeyframeFactors:
         k, z_ref, yaw = float(k_col[i]), float(z_col[i]), float(f.yaw_rad[i])
         if not (math.isfinite(k) and math.isfinite(z_ref) and math.isfinite(yaw)) or k == 0.0:
             return None
-        loss = self.cfg.fix_loss if robust else None
         sigma = float(f.std_yaw_rad[i])
-        return heading_with_altitude(key, yaw, sigma, k, z_ref, loss, self.cfg.fix_loss_k)
+        return heading_with_altitude(
+            key, yaw, sigma, k, z_ref, self.cfg.fix_loss, self.cfg.fix_loss_k
+        )
 
     def _rho_prev(self, i: int, column: str = "rho_prev") -> float | None:
         """Fix i's error correlation with the previous used fix, or None (independent)."""

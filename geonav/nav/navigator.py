@@ -433,11 +433,11 @@ class Navigator(NavigatorChecks):
         fuser = self.fuser
         if fuser.n_keyframes == 0:  # searching: no start-up consensus yet
             return self._search(nf, scaled)
-        row, reacquire = -1, False
+        row = -1
         if scaled is not None:
             assert nf.fix is not None  # noqa: S101
             if fuser.started:
-                ok, reacquire = self._agrees(nf, scaled, pred)
+                ok = self._agrees(nf, scaled, pred)
             else:
                 ok = self._fits_startup(nf, scaled)
             if ok:
@@ -445,7 +445,7 @@ class Navigator(NavigatorChecks):
         self._waiting[nf.t_ns] = nf
         was_started = fuser.started
         pim = pred[2] if pred is not None else None
-        kfs = fuser.push(nf.t_ns, row, pim, reacquire=reacquire, odometry=odometry)
+        kfs = fuser.push(nf.t_ns, row, pim, odometry=odometry)
         self._last_pushed_ns = nf.t_ns
         if not was_started:
             return self._started(kfs) if fuser.started else []

@@ -79,8 +79,8 @@ class NavigatorChecks:
     def _store(self, kfs: list[Keyframe]) -> list[NavFrame]:
         raise NotImplementedError
 
-    def _agrees(self, nf: NavFrame, scaled: Scaled, pred: Any) -> tuple[bool, bool]:
-        """Running: does the fix agree with its recent neighbours? (agrees, may re-acquire)."""
+    def _agrees(self, nf: NavFrame, scaled: Scaled, pred: Any) -> bool:
+        """Running: does the fix agree with its recent neighbours?"""
         assert nf.fix is not None  # noqa: S101
         icfg = self.config.integrity
         pose = pred[0].pose()
@@ -92,19 +92,15 @@ class NavigatorChecks:
         )
         loose = reach_m(inn.cov_pred_m2) > self.localizer.config.window_half_m
         if self._coasting(nf.t_ns) and loose:  # re-localisation: a consensus, as at start-up
-            ok = self.innovations.consensus(inn)
-            last = self._last_used_ns
-            stale = last is None or (nf.t_ns - last) * 1e-9 > icfg.reacquire_after_s
-            check, reacquire = "no_consensus", ok and stale
+            ok, check = self.innovations.consensus(inn), "no_consensus"
         else:
-            ok = bool(self.innovations.agreeing(inn, icfg.agree_window_s))
-            check, reacquire = "disagrees", False
+            ok, check = bool(self.innovations.agreeing(inn, icfg.agree_window_s)), "disagrees"
         self.innovations.add(inn)
         keep_s = max(icfg.agree_window_s, icfg.consensus_window_s)
         self.innovations.drop_before(nf.t_ns - round(keep_s * 1e9))
         if not ok:
             nf.fix_check = check
-        return ok, reacquire
+        return ok
 
     def _coasting(self, t_ns: int) -> bool:
         """No fix used for `IntegrityConfig.coast_after_s`."""

@@ -234,8 +234,6 @@ def feed(fuser: Any, kfs: list[Keyframe], al: Alignment, sol: Solution) -> Align
         kf.cov_vel = lm.marginal_covariance(V(k))
         kf.cov_bias = lm.marginal_covariance(B(k))
         kf.accepted = kf.fix >= 0
-        if kf.accepted:
-            fuser.last_accepted_ns = kf.t_ns
     t_start = time.perf_counter()
     graph, values, stamps = gtsam.NonlinearFactorGraph(search.priors(al)), gtsam.Values(), {}
     for k, kf in enumerate(kfs):

@@ -83,6 +83,9 @@ def write_codes(
 ) -> Path:
     """Store an encoder and the codes of every reference view in a map folder, atomically.
 
+    A calibration the map held (same date or cross-date) was of the codes replaced, and is
+    dropped.
+
     Args:
         map_dir: A map folder (`geonav map build`).
         encoder_file: The encoder to store (``.onnx`` for ae, ``.npz`` for pca).
@@ -128,6 +131,7 @@ def write_codes(
             "normalisation": "l2",
             **(info or {}),
         }
+        stale = manifest.pop("calibration", None)
         manifest["codes"] = {
             "file": CODES,
             "dtype": dtype,
@@ -136,6 +140,13 @@ def write_codes(
         }
         (tmp / MANIFEST).unlink()
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    if stale:
+        logger.warning(
+            "%s: its calibration (%s) was of the codes now replaced: dropped (geonav map "
+            "calibrate MAP makes a new one)",
+            root,
+            ", ".join(k for k in ("same date", "cross-date") if _has(stale, k)),
+        )
     logger.info(
         "stored %d codes (%s, D=%d) and the %s encoder in %s",
         n,
@@ -145,6 +156,11 @@ def write_codes(
         root,
     )
     return root
+
+
+def _has(calibration: dict[str, Any], kind: str) -> bool:
+    """Does a manifest's calibration hold the same-date or the cross-date part?"""
+    return "cov_scale" in calibration if kind == "same date" else "cross_date" in calibration
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:

@@ -148,6 +148,39 @@ def test_fix_yaw_starts_at_once_and_outliers_are_gated(sim: SimFlight) -> None:
     assert np.degrees(np.sqrt(np.mean(yaw_err**2))) < 1.0
 
 
+@pytest.mark.parametrize("offset_m", [7.0, 40.0, 150.0])
+def test_a_run_of_shifted_fixes_is_never_taken_over_the_gate(
+    sim: SimFlight, offset_m: float
+) -> None:
+    # From 20 s on every fix is shifted by the same offset: a consistent alias (a wrong map
+    # of look-alike ground). However long the rejections last, no fix outside the gate is
+    # used; the IMU-only covariance grows and stays honest about the truth, and where it
+    # grows to hold the offset (7 m, after some seconds) the shifted fixes pass the gate
+    # like any other. (The old rule took a fix over the gate after 3 s of rejections: at
+    # 40 m, d2 72 against the gate's 18.4, 8 sigma off.)
+    t_end, t_shift = 40e9, 20e9
+    keep = sim.fixes.t_ns < t_end
+    t = sim.fixes.t_ns[keep]
+    xy = np.column_stack([sim.fixes.x_m, sim.fixes.y_m])[keep].copy()
+    xy[t >= t_shift] += [0.0, offset_m]
+    imu = ImuBlock(
+        *(a[sim.imu.t_ns <= t_end] for a in (sim.imu.t_ns, sim.imu.gyro_radps, sim.imu.accel_mps2))
+    )
+    cfg = FuseConfig()
+    res = fuse_fixes(imu, FixTable.from_xy(t, xy, 1.0), sim.altitude, sim.noise, config=cfg)
+    assert cfg.gate_probability is not None
+    thr = chi2_quantile(cfg.gate_probability, 2)
+    late = (res.fix_index >= 0) & (res.t_ns >= t_shift)
+    assert res.gate_d2[late].max() > thr  # the run started outside the gate
+    assert np.all(res.gate_d2[res.fix_accepted & late] <= thr)
+    err, nees = horizontal_errors(sim, res)
+    if offset_m > 100:
+        assert not (res.fix_accepted & late).any()
+    coasting = late & ~res.fix_accepted
+    assert np.mean(nees[coasting] <= CHI2_2DOF_3SIGMA) >= 0.95
+    assert np.abs(err[res.t_ns < t_shift]).max() < 1.5
+
+
 def test_headings_erring_with_the_altitude_are_coupled_to_z(sim: SimFlight) -> None:
     # Heading fixes off by k (z_ref - z): their images magnified as if from z_ref, which
     # errs slowly (0.3 m + 0.4 m sin). Taken as independent, the fused yaw follows that

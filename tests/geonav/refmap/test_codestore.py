@@ -12,6 +12,12 @@ import pytest
 from geonav.codes.encoder import PcaEncoder
 from geonav.errors import InputError
 from geonav.geo.ortho import write_geotiff
+from geonav.localize.calibration_store import (
+    cross_date_model,
+    store_cross_date_model,
+    stored_calibration,
+)
+from geonav.localize.cross_date_model import CrossDateModel
 from geonav.map_train import train_map
 from geonav.refmap.codestore import dequantise, quantise, write_codes
 from geonav.refmap.grid import GridConfig
@@ -152,3 +158,23 @@ def _grid(root: Path) -> np.ndarray:
 def _pca_file(root: Path) -> Path:
     views = np.random.default_rng(2).integers(0, 255, (20, 160, 320), dtype=np.uint8)
     return PcaEncoder.fit(views, code_dim=4).save(root.parent / "pca.npz")
+
+
+def test_new_codes_drop_the_calibration_of_the_old(
+    tiny_map: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # A covariance scale fitted on one encoder's codes says nothing of another's.
+    root = _store(tiny_map)
+    store_cross_date_model(root, CrossDateModel(cov_scale=0.05))
+    assert cross_date_model(root).cov_scale == 0.05
+    with caplog.at_level("WARNING", logger="geonav.refmap.codestore"):
+        write_codes(root, _pca_file(root), "pca", np.ones((len(_grid(root)), 4)))
+    assert "cross-date" in caplog.text and "dropped" in caplog.text
+    assert "calibration" not in json.loads((root / "manifest.json").read_text())
+    with pytest.raises(InputError, match="no cross-date calibration"):
+        cross_date_model(root)
+    m = ReferenceMap.open(root)
+    try:
+        assert stored_calibration(m) is None
+    finally:
+        m.close()
