@@ -66,6 +66,17 @@ PCA_CODE_DIM = 256
 """The PCA encoder's code length unless told otherwise."""
 
 
+def default_encoder(refmap: ReferenceMap) -> str:
+    """The encoder `train_map` fits when none is named: ``pca`` or ``ae``.
+
+    PCA on edges on a corridor map: it matches imagery of other dates and the same date
+    better than the autoencoder on every real set measured (docs/results.md sections 17,
+    18 and 26). The `cpu` autoencoder on an area map, whose whole-map search PCA on edges
+    cannot make over repeating fields (its null lies above every peak, section 25).
+    """
+    return "ae" if refmap.is_area else "pca"
+
+
 def split_train_val(
     station_ids: int | npt.ArrayLike, val_fraction: float, seed: int = 0, block_stations: int = 1
 ) -> tuple[BoolArray, BoolArray]:
@@ -159,7 +170,7 @@ def autoencoder_config(
 
 def train_map(
     map_dir: Path | str,
-    encoder_kind: str = "ae",
+    encoder_kind: str | None = None,
     preset: str = "cpu",
     epochs: int | None = None,
     code_dtype: str = "int8",
@@ -183,7 +194,7 @@ def train_map(
         map_dir: A map folder (`geonav map build`).
         encoder_kind: ``ae`` (the paper's autoencoder) or ``pca`` (PCA of the views, on
             edges unless `input_norm` says otherwise, `PCA_INPUT_NORM`: the best measured
-            across dates).
+            across dates); None: `default_encoder`.
         preset: Autoencoder preset (`geonav.codes.config.PRESETS`), built for the map
             camera's view size (`autoencoder_config`).
         epochs: Override the preset's epochs.
@@ -230,9 +241,18 @@ def train_map(
     enc_from = None if encoder_file is None else encoder_from(encoder_file)
     refmap = ReferenceMap.open(root)
     try:
+        if encoder_kind is None and enc_from is None:
+            encoder_kind = default_encoder(refmap)
+            logger.info(
+                "%s: fitting %s, the default for %s map (--encoder %s for the other)",
+                root,
+                "PCA on edges" if encoder_kind == "pca" else "the cpu autoencoder",
+                "an area" if refmap.is_area else "a corridor",
+                "ae" if encoder_kind == "pca" else "pca",
+            )
         _train_map(
             refmap,
-            encoder_kind,
+            encoder_kind or "file",
             preset,
             epochs,
             code_dtype,

@@ -62,8 +62,9 @@ def add_command(sub: Any, common: argparse.ArgumentParser) -> None:
         "--encoder",
         choices=["ae", "pca"],
         default="ae",
-        help="the map's encoder: the cpu autoencoder (geonav map train's default) or PCA on "
-        "edges (default: %(default)s)",
+        help="the map's encoder: the cpu autoencoder (better than PCA on this procedural "
+        "world) or PCA on edges (geonav map train's default on a corridor map) (default: "
+        "%(default)s)",
     )
     algo.add_argument(
         "--epochs", type=int, default=2, help="with --encoder ae: epochs (default: %(default)s)"

@@ -306,9 +306,10 @@ def _add_train(msub: Any, common: argparse.ArgumentParser) -> None:
         "train",
         parents=[common],
         help="fit the encoder on the map's views and store their codes",
-        description="Train the paper's autoencoder (torch) on the map's own reference views, "
-        "or fit PCA on them (--encoder pca, on edges: the best measured on imagery years "
-        "older than the flight); export the encoder, encode every reference view "
+        description="Fit PCA on the map's own reference views (on edges: the best measured "
+        "on real imagery, of the same date or years older than the flight) or train the "
+        "paper's autoencoder on them (--encoder ae, torch; the default on an area map); "
+        "export the encoder, encode every reference view "
         "with it and store the codes in MAP (int8, or float16), "
         "and the settings in MAP/config.toml.",
     )
@@ -330,8 +331,10 @@ def _add_train(msub: Any, common: argparse.ArgumentParser) -> None:
         "--encoder",
         key="encoder",
         choices=["ae", "pca"],
-        help="ae (the paper's autoencoder, --preset) or pca (PCA of the views; with "
-        "--input-norm unit the raw-pixel baseline) (default: %(default)s)",
+        help="ae (the paper's autoencoder, --preset) or pca (PCA of the views, on edges: "
+        "the best measured on real imagery of the same or other dates; with --input-norm "
+        "unit the raw-pixel baseline) (default: pca on a corridor map, ae on an area map, "
+        "whose whole-map search needs the autoencoder's codes)",
     )
     TRAIN.option(
         algo,

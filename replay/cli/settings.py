@@ -77,9 +77,10 @@ class MapBuildSettings:
 class MapTrainSettings:
     """`geonav map train` (``[map.train]``; `geonav.map_train.train_map`'s arguments)."""
 
-    encoder: Literal["ae", "pca"] = "ae"
+    encoder: Literal["ae", "pca"] | None = None
     """The paper's autoencoder, or PCA of the views (on edges unless input_norm says
-    otherwise: the best measured across dates)."""
+    otherwise: the best measured across dates); left out: pca on a corridor map, ae on an
+    area map (`geonav.map_train.default_encoder`)."""
     preset: str = "cpu"
     """Autoencoder preset, a name of `geonav.codes.autoencoder.PRESETS`."""
     epochs: int | None = None

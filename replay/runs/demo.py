@@ -119,8 +119,9 @@ def run_demo(
 
     `flight_conditions` are flown over the map's own world, then a noon flight over its
     other date (``other_date`` in the headline). `encoder` is ``ae`` (the `cpu`
-    autoencoder, the default of `geonav map train`; `train_epochs`, `train_views` and
-    `train_steps` apply to it alone) or ``pca`` (PCA on edges).
+    autoencoder, better than PCA on edges on the procedural world; `train_epochs`,
+    `train_views` and `train_steps` apply to it alone) or ``pca`` (PCA on edges, the default
+    of `geonav map train` on a corridor map).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,7 @@ from geonav.imaging.camera import NadirCamera
 from geonav.localize.fixes import FixStatus
 from geonav.localize.kernel import null_quantiles
 from geonav.localize.localizer import Localizer
-from geonav.map_train import train_map
+from geonav.map_train import default_encoder, train_map
 from geonav.refmap.area import long_axis_deg, read_area, serpentine
 from geonav.refmap.grid import GridConfig
 from geonav.refmap.store import ReferenceMap, build_map
@@ -187,6 +187,7 @@ def test_a_wide_search_of_an_area_must_beat_the_null_of_its_size(
     train_map(root, encoder_kind="pca", calibration_views=0)
     m = ReferenceMap.open(root)
     try:
+        assert default_encoder(m) == "ae"  # PCA on edges only when asked, on an area map
         loc = Localizer(m)
         sizes = list(loc.search_nulls)
         mid = m.window(float(m.grid.station_m[len(m) // 2]), loc.config.window_half_m)

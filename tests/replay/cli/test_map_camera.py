@@ -234,5 +234,5 @@ def test_autoencoder_refuses_a_camera_not_a_multiple_of_its_step(
     assert "multiples of 32" in message and "250x128" in message and "224x128" in message
     assert "codes" not in json.loads((root / "manifest.json").read_text())
     # The CLI says it in one line, exit 2.
-    res = geonav("map", "train", root, "--calibration-views", "0")
+    res = geonav("map", "train", root, "--encoder", "ae", "--calibration-views", "0")
     one_line_exit_2(res, str(root), "multiples of 32", "--camera")

@@ -1,4 +1,5 @@
-"""`geonav map train MAP --encoder pca`: PCA on edges, codes that hold over another date.
+"""`geonav map train MAP`: PCA on edges (the default on a corridor map), codes that hold
+over another date.
 
 The procedural world's epoch 1 is the same place on another date (fields cut, trees
 grown, buildings added): the map is built and trained on epoch 0, the flight is rendered
@@ -61,10 +62,10 @@ def _localize_other_date(
     return m, _localize_over(m, other, out)
 
 
-def test_pca_fits_edges_in_256_bytes_and_beats_raw_pixels_across_dates(
+def test_the_default_fits_pca_on_edges_in_256_bytes_and_beats_raw_pixels_across_dates(
     two_dates: tuple[Path, Path, Path], tmp_path: Path
 ) -> None:
-    m, edges = _localize_other_date(two_dates, tmp_path / "edges", "--encoder", "pca")
+    m, edges = _localize_other_date(two_dates, tmp_path / "edges")  # no --encoder
     manifest = json.loads((m / "manifest.json").read_text())
     assert manifest["encoder"]["kind"] == "pca"
     assert manifest["encoder"]["input_norm"] == "grad"
