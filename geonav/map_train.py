@@ -69,10 +69,10 @@ PCA_CODE_DIM = 256
 def default_encoder(refmap: ReferenceMap) -> str:
     """The encoder `train_map` fits when none is named: ``pca`` or ``ae``.
 
-    PCA on edges on a corridor map: it matches imagery of other dates and the same date
-    better than the autoencoder on every real set measured (docs/results.md sections 17,
-    18 and 26). The `cpu` autoencoder on an area map, whose whole-map search PCA on edges
-    cannot make over repeating fields (its null lies above every peak, section 25).
+    PCA on edges on a corridor map: it matches real imagery of other dates, and real
+    photos of the same date, far better than the autoencoder (docs/results.md sections
+    15.1, 17, 18 and 26). The `cpu` autoencoder on an area map, whose whole-map search PCA
+    on edges cannot make over repeating fields (its null lies above every peak, section 25).
     """
     return "ae" if refmap.is_area else "pca"
 
