@@ -8,9 +8,10 @@ navigated twice on this machine, one run after the other:
   paper's 11 turns unless the settings say otherwise);
 - ``live``: `geonav nav --live` on the same flight (`replay.runs.live.nav_live`), played in
   real time (``--source playback``) or served as MAVLink IMU and frames written into a
-  folder (``--source mavlink``, `replay.live.serve`), with GPS_INPUT going out over UDP to
-  a pymavlink receiver in this process. Reported: the per-frame step again (now beside the
-  source and output threads), the latency from a frame's arrival to its solved state and
+  folder (``--source mavlink``, `replay.live.serve`, in a process of its own as a vehicle's
+  autopilot and camera are), with GPS_INPUT going out over UDP to a pymavlink receiver in
+  another process. Reported: the per-frame step again (now beside geonav's own source
+  and output threads), the latency from a frame's arrival to its solved state and
   to the first message that carries it (median, p95), frames dropped, the messages the
   receiver decoded (rate in sensor time, the largest gap between two in wall time, and
   the worst step of any frame: a gap no larger than the output period while frames take
@@ -26,10 +27,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import socket
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -44,6 +45,10 @@ from replay.runs.live import nav_live
 from replay.runs.nav import nav_flight
 
 ROOT = Path(__file__).resolve().parents[1]
+PROCESSES = multiprocessing.get_context("spawn")
+"""The receiver and the MAVLink source run in processes of their own, as the autopilot and
+the camera do on a vehicle: in this one they would hold the interpreter's lock beside the
+navigator."""
 
 
 def _port() -> int:
@@ -52,16 +57,24 @@ def _port() -> int:
         return int(s.getsockname()[1])
 
 
-def _receive(port: int, done: threading.Event, into: list[dict[str, Any]]) -> None:
+def _receive(port: int, done: Any, into: str) -> None:
+    """The autopilot's side: decode GPS_INPUT into JSON Lines at `into` until `done`."""
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
 
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common")
-    while not done.is_set():
-        m = conn.recv_match(type="GPS_INPUT", blocking=True, timeout=0.2)
-        if m is not None:
-            into.append({**m.to_dict(), "wall_s": time.monotonic()})
+    with open(into, "w") as f:
+        while not done.is_set():
+            m = conn.recv_match(type="GPS_INPUT", blocking=True, timeout=0.2)
+            if m is not None:  # CLOCK_MONOTONIC: one clock for every process
+                f.write(json.dumps({**m.to_dict(), "wall_s": time.monotonic()}) + "\n")
     conn.close()
+
+
+def _serve(delay_s: float, *args: Any, **kwargs: Any) -> None:
+    """The vehicle's side: the flight served as MAVLink and frames, after `delay_s`."""
+    time.sleep(delay_s)
+    serve_flight(*args, **kwargs)
 
 
 def _steps(run: Path) -> dict[str, float]:
@@ -118,9 +131,9 @@ def main() -> None:
             "rmse_horizontal_m"
         ]
         port = _port()
-        got: list[dict[str, Any]] = []
-        done = threading.Event()
-        rx = threading.Thread(target=_receive, args=(port, done, got), daemon=True)
+        done = PROCESSES.Event()
+        received = work / "received.jsonl"
+        rx = PROCESSES.Process(target=_receive, args=(port, done, str(received)), daemon=True)
         rx.start()
         out = f"udpout:127.0.0.1:{port}"
         t = time.perf_counter()
@@ -132,9 +145,9 @@ def main() -> None:
             port_in = _port()
             frames = work / "frames"
             frames.mkdir()
-            server = threading.Thread(
-                target=serve_flight,
-                args=(args.flight, f"udpout:127.0.0.1:{port_in}", frames),
+            server = PROCESSES.Process(
+                target=_serve,
+                args=(2.0, args.flight, f"udpout:127.0.0.1:{port_in}", frames),  # 2 s: link open
                 kwargs={
                     "frame_delay_s": args.frame_delay_ms * 1e-3,
                     "n_frames": args.max_frames,
@@ -142,7 +155,7 @@ def main() -> None:
                 },
                 daemon=True,
             )
-            threading.Timer(2.0, server.start).start()  # after the link is open
+            server.start()
             nav_live(args.map, args.flight, work / "live", mavlink_in=f"udpin:127.0.0.1:{port_in}",
                      frames=str(frames), mavlink_out=out, out_rate_hz=args.out_rate,
                      end_after_silence_s=2.0)  # fmt: skip
@@ -150,6 +163,7 @@ def main() -> None:
         time.sleep(0.5)
         done.set()
         rx.join()
+        got = [json.loads(line) for line in received.read_text().splitlines()]
         stats = json.loads((work / "live" / "run.json").read_text())["live_stats"]
         fixes = [g for g in got if g["fix_type"] == 3]
         t_ns = np.array([g["time_usec"] * 1000 for g in fixes], dtype=np.int64)
