@@ -47,6 +47,7 @@ def test_factors_imports_neither_torch_cv2_nor_rerun() -> None:
         "geonav",
         "geonav.evaluate",
         "geonav.map_train",
+        "geonav.map_calibrate",
         "geonav.geo.frames",
         "geonav.geo.ortho",
         "geonav.geo.path",

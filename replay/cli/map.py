@@ -130,7 +130,7 @@ def _tiles(args: argparse.Namespace) -> Any:
 
 
 def _cmd_map_calibrate(args: argparse.Namespace) -> None:
-    from geonav.map_train import calibrate_map
+    from geonav.map_calibrate import calibrate_map
 
     if args.pairs is not None:
         _cross_date(args)

@@ -21,7 +21,7 @@ from geonav.codes.config import PRESETS, AutoencoderConfig  # noqa: E402
 from geonav.codes.encoder import OnnxEncoder, preprocess  # noqa: E402
 from geonav.codes.export import encode_torch, export_onnx  # noqa: E402
 from geonav.codes.train import train_autoencoder  # noqa: E402
-from geonav.map_train import split_train_val  # noqa: E402
+from geonav.map_calibrate import split_train_val  # noqa: E402
 from tests.conftest import textured  # noqa: E402
 
 H, W = 160, 320
