@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -43,6 +44,15 @@ def geonav(*args: object, cwd: Path | None = None) -> subprocess.CompletedProces
         cwd=cwd,
         check=False,
     )
+
+
+def sigint_default() -> None:
+    """`preexec_fn` for a child a test will stop with SIGINT: the signal's default action.
+
+    A job started in the background by a non-interactive shell inherits SIGINT ignored,
+    and Python then installs no Ctrl-C handler; the test means the operator's Ctrl-C.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def one_line_exit_2(res: subprocess.CompletedProcess[str], *words: str) -> str:

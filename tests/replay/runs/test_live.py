@@ -39,7 +39,7 @@ from replay.live.serve import serve_flight
 from replay.sim.flight import SimConfig, simulate_flight
 from replay.sim.trajectory import TrajectoryConfig
 from replay.viz import rerun_paths as P
-from tests.conftest import geonav, one_line_exit_2
+from tests.conftest import geonav, one_line_exit_2, sigint_default
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # MAVLink 2 must be chosen before this import
@@ -436,7 +436,7 @@ def test_a_live_run_stopped_by_sigint_keeps_what_it_has(
     run = tmp_path / "run"
     proc = subprocess.Popen(
         [*GEONAV, "nav", "--live", "--map", m, "--flight", flight, "--out", run],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=sigint_default,
     )  # fmt: skip
     time.sleep(10.0)  # its imports, then some seconds of the 22 s flight
     proc.send_signal(signal.SIGINT)

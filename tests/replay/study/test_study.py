@@ -34,7 +34,7 @@ from geonav.world.build import write_world
 from replay.study.runner import run_study
 from replay.study.spec import read_study
 from replay.study.tasks import TIMING_KEYS
-from tests.conftest import geonav, one_line_exit_2
+from tests.conftest import geonav, one_line_exit_2, sigint_default
 
 GEONAV = [sys.executable, "-m", "replay.cli"]
 RAY = str(Path(sys.executable).parent / "ray")
@@ -247,6 +247,7 @@ def test_an_interrupted_study_resumes_with_each_run_done_once(
     proc = subprocess.Popen(
         [*GEONAV, "study", study, "--out", out, "--workers", "2"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        preexec_fn=sigint_default,
     )  # fmt: skip
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None:
