@@ -232,13 +232,10 @@ class Innovations:
         if not items:
             return []
         bound = chi2_quantile(self.cfg.consensus_probability, 2)
-        r = np.array([new.r_xy_m - it.r_xy_m for it in items])
-        cov = np.array(
-            [
-                new.cov_fix_m2 + it.cov_fix_m2 + _psd_part(new.cov_pred_m2 - it.cov_pred_m2)
-                for it in items
-            ]
-        )
+        r = new.r_xy_m - np.array([it.r_xy_m for it in items])
+        cov_fix = np.array([it.cov_fix_m2 for it in items])
+        cov_pred = np.array([it.cov_pred_m2 for it in items])
+        cov = new.cov_fix_m2 + cov_fix + _psd_part(new.cov_pred_m2 - cov_pred)
         ok = _d2(r, cov) <= bound
         return [it for it, k in zip(items, ok, strict=True) if k]
 
@@ -252,9 +249,9 @@ class Innovations:
 
 
 def _psd_part(m: FloatArray) -> FloatArray:
-    """The positive semi-definite part of a symmetric matrix."""
-    w, v = np.linalg.eigh(0.5 * (m + m.T))
-    return (v * np.maximum(w, 0.0)) @ v.T
+    """The positive semi-definite part of a symmetric matrix, or of each of a stack (..., n, n)."""
+    w, v = np.linalg.eigh(0.5 * (m + np.swapaxes(m, -1, -2)))
+    return (v * np.maximum(w, 0.0)[..., None, :]) @ np.swapaxes(v, -1, -2)
 
 
 def startup_consistent(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -119,3 +121,26 @@ def test_settings_refuse_nonsense() -> None:
         IntegrityConfig(coast_after_s=0.0)
     with pytest.raises(ValueError, match="consensus_probability"):
         IntegrityConfig(consensus_probability=1.0)
+
+
+def test_two_innovations_agree_within_the_growth_of_the_prediction_between_them() -> None:
+    # The bound: the two fixes' covariances plus the part of the newer prediction's
+    # covariance the older one lacks (a shrunken prediction adds nothing). Worked by hand
+    # with diagonal covariances: the bound at 2 dof is -2 ln(1 - p).
+    bound = -2.0 * math.log(1.0 - CFG.consensus_probability)
+    var_fix = 0.5**2
+    older = [
+        Innovation(0, np.zeros(2), np.eye(2) * var_fix, np.diag([1.0, 9.0])),  # pred grows in x
+        Innovation(1, np.zeros(2), np.eye(2) * var_fix, np.diag([16.0, 16.0])),  # shrinks
+    ]
+    inns = Innovations(CFG)
+    for it in older:
+        inns.add(it)
+    new_pred = np.diag([9.0, 4.0])  # against the first: +8 in x, -5 in y (dropped)
+    var_x = [2 * var_fix + 8.0, 2 * var_fix]  # the variance along x each pair is judged by
+    for k, var in enumerate(var_x):
+        edge = math.sqrt(bound * var)
+        inside = Innovation(5, np.array([0.99 * edge, 0.0]), np.eye(2) * var_fix, new_pred)
+        outside = Innovation(5, np.array([1.01 * edge, 0.0]), np.eye(2) * var_fix, new_pred)
+        assert any(it is older[k] for it in inns.agreeing(inside, 1.0))
+        assert not any(it is older[k] for it in inns.agreeing(outside, 1.0))
