@@ -438,10 +438,18 @@ def test_a_live_run_stopped_by_sigint_keeps_what_it_has(
         [*GEONAV, "nav", "--live", "--map", m, "--flight", flight, "--out", run],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=sigint_default,
     )  # fmt: skip
-    time.sleep(10.0)  # its imports, then some seconds of the 22 s flight
+    assert proc.stderr is not None
+    seen, deadline = [], time.monotonic() + 120.0
+    for line in proc.stderr:  # however long its imports take, until the navigator starts
+        seen.append(line)
+        if "geonav.nav.fuser: start at" in line or time.monotonic() > deadline:
+            break
+    time.sleep(3.0)  # then some seconds of the 22 s flight
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    _, rest = proc.communicate(timeout=60)
+    err = "".join(seen) + rest
     assert proc.returncode == 0, err[-3000:]
+    assert "geonav.nav.fuser: start at" in seen[-1], err[-3000:]  # stopped while flying
     frames = _frames(run)
     n_cam = len(Flight.open(flight).camera_t_ns)
     assert 0 < len(frames) < n_cam and any(f["has_pose"] for f in frames)
