@@ -70,6 +70,34 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     return m, simulate_flight(m, d / "flight", cfg)
 
 
+def _wait_for(proc: subprocess.Popen[str], marker: str, timeout_s: float = 120.0) -> list[str]:
+    """The child's log lines up to the first that holds `marker` (however long its imports
+    take), or to its end or the deadline."""
+    assert proc.stderr is not None
+    seen, deadline = [], time.monotonic() + timeout_s
+    for line in proc.stderr:
+        seen.append(line)
+        if marker in line or time.monotonic() > deadline:
+            break
+    return seen
+
+
+def _wait_for_udp(proc: subprocess.Popen[str], port: int, timeout_s: float = 120.0) -> None:
+    """Until a UDP socket is bound to `port` (the child's `udpin:`, however long its imports
+    take): what is sent to it after that is kept, not lost. Read from /proc/net/udp, so the
+    probe never holds the port itself; without it, 3 s."""
+    table = Path("/proc/net/udp")
+    if not table.exists():
+        time.sleep(3.0)
+        return
+    deadline = time.monotonic() + timeout_s
+    while proc.poll() is None and time.monotonic() < deadline:
+        rows = table.read_text().splitlines()[1:]
+        if any(int(r.split()[1].rsplit(":", 1)[1], 16) == port for r in rows):
+            return
+        time.sleep(0.05)
+
+
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -285,7 +313,7 @@ def _served_run(
          "--end-after-silence", "2", "--mavlink-out", f"udpout:127.0.0.1:{port_out}", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    time.sleep(3.0)  # its imports
+    _wait_for_udp(proc, port_in)
     sent = serve_flight(flight, f"udpout:127.0.0.1:{port_in}", frames, rate=1.0, **serve)
     _, err = proc.communicate(timeout=120)
     rx.done.set()
@@ -417,7 +445,7 @@ def test_frames_on_another_clock_are_named_not_navigated(
          "--end-after-silence", "2"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    time.sleep(3.0)
+    _wait_for_udp(proc, port)
     # the camera's clock 60 s ahead of the IMU's, not UNIX time: nothing maps it
     for i in range(5):
         (frames / f"{(60 + i) * 10**9}.png").write_bytes(b"")
@@ -438,12 +466,7 @@ def test_a_live_run_stopped_by_sigint_keeps_what_it_has(
         [*GEONAV, "nav", "--live", "--map", m, "--flight", flight, "--out", run],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=sigint_default,
     )  # fmt: skip
-    assert proc.stderr is not None
-    seen, deadline = [], time.monotonic() + 120.0
-    for line in proc.stderr:  # however long its imports take, until the navigator starts
-        seen.append(line)
-        if "geonav.nav.fuser: start at" in line or time.monotonic() > deadline:
-            break
+    seen = _wait_for(proc, "geonav.nav.fuser: start at")
     time.sleep(3.0)  # then some seconds of the 22 s flight
     proc.send_signal(signal.SIGINT)
     _, rest = proc.communicate(timeout=60)
