@@ -164,10 +164,10 @@ class KeyframeFactors:
         self._e_prev = None
         self._w_prev = None
 
-    def fix_factor(self, i: int, robust: bool = True) -> KernelPoseFactor:
-        """Fix row i as a kernel pose factor (under the robust loss unless `robust` is False)."""
+    def fix_factor(self, i: int) -> KernelPoseFactor:
+        """Fix row i as a kernel pose factor, under the fixes' robust loss."""
         f = self.fixes
-        loss = self.cfg.fix_loss if robust else None
+        loss = self.cfg.fix_loss
         yaw = float(f.yaw_rad[i])
         if math.isfinite(yaw):
             cov = np.zeros((3, 3))
@@ -250,7 +250,7 @@ class KeyframeFactors:
         d = (m.forward_m, m.left_m, m.dyaw_rad)
         return planar_odometry_factor(X(k - 1), X(k), *d, cov, loss=loss, loss_k=loss_k)
 
-    def tilt_factor(self, key: int, i: int, robust: bool = True) -> gtsam.NonlinearFactor | None:
+    def tilt_factor(self, key: int, i: int) -> gtsam.NonlinearFactor | None:
         """Fix row i's measured tilt as an attitude factor on `key`; None: not measured."""
         f = self.fixes
         names = ("tilt_up_x", "tilt_up_y", "tilt_up_z", "std_tilt_rad")
@@ -260,7 +260,7 @@ class KeyframeFactors:
         ux, uy, uz, sigma = (float(c[i]) for c in cols)  # type: ignore[index]
         if not all(math.isfinite(v) for v in (ux, uy, uz, sigma)):
             return None
-        loss, k = (self.cfg.fix_loss, self.cfg.fix_loss_k) if robust else (None, 0.0)
+        loss, k = self.cfg.fix_loss, self.cfg.fix_loss_k
         wrap = None if loss is None else (lambda n: robust_noise(n, loss, k))
         return up_factor(key, (ux, uy, uz), sigma, wrap)
 

@@ -135,9 +135,9 @@ def test_a_fix_row_with_a_measured_tilt_puts_an_up_factor_on_its_keyframe() -> N
     fixes.append(1, (1.0, 2.0), np.eye(2) * 0.04)  # a gimbal's: no tilt
     fixes.append(2, (1.0, 2.0), np.eye(2) * 0.04, ref_ypr_rad=(0.2, 0.0, 0.0),
                  tilt_up_body=R.matrix().T @ E_UP, std_tilt_rad=3e-4)  # fmt: skip
-    kf = KeyframeFactors(FuseConfig(), fixes, None, False)
+    kf = KeyframeFactors(FuseConfig(fix_loss=None), fixes, None, False)  # the plain Gaussian
     assert kf.tilt_factor(7, 0) is None
-    f = kf.tilt_factor(7, 1, robust=False)
+    f = kf.tilt_factor(7, 1)
     assert f is not None
     v = gtsam.Values()
     v.insert(7, gtsam.Pose3(R, np.zeros(3)))
